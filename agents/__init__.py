@@ -1,0 +1,1 @@
+"""The behaviours of the paper, one process each (DESIGN section 3)."""

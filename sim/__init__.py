@@ -1,0 +1,1 @@
+"""The kinematic simulator: servo and time-of-flight sensor models, targets and scenarios."""

@@ -1,0 +1,1 @@
+"""tendril: a plant-inspired behaviour-based reaching controller for continuum arms."""

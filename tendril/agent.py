@@ -1,0 +1,341 @@
+"""The Agent base: one behaviour, one OS process, talking over Zenoh.
+
+A behaviour declares its inputs with `@on(key)`, its periodic work with
+`@every(seconds)`, and returns the message it wants published (`out=`), or calls
+`self.publish`. The base hides the rest: the session, the liveliness token
+`agents/<name>` and the `agents/<name>/info` queryable, one liveliness token per
+key it publishes, the msgpack codec, the command line, logging to stderr and to
+`log/<name>`, and a clean exit on every way out.
+
+Every handler runs on the agent's main thread, one message at a time, in arrival
+order, so a behaviour needs no locks. A payload that does not decode to the key's
+message is dropped, counted and logged; the handler never sees it.
+
+    class Echo(Agent):
+        @on(keys.BEND_CMD, out=keys.pull("echo"))
+        def follow(self, cmd: BendCmd) -> Pull: ...
+
+    if __name__ == "__main__":
+        Echo.main()
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import socket
+import sys
+import threading
+import time
+import traceback
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import zenoh
+
+from tendril import bus, config, keys
+from tendril.messages import AgentInfo, BadPayload, Log, Message, decode, encode
+
+LOG_FIRST_DROPS = 5
+"""Drops on a key logged one by one; after these, one line every LOG_DROPS_EVERY."""
+LOG_DROPS_EVERY = 1000
+
+
+@dataclass(frozen=True)
+class _Input:
+    key: keys.Key
+    handler: str
+    out: keys.Key | None
+
+
+@dataclass(frozen=True)
+class _Timer:
+    period_s: float
+    handler: str
+    out: keys.Key | None
+
+
+def on(key: keys.Key, *, out: keys.Key | None = None) -> Callable:
+    """Run the method on every message of `key`; publish what it returns on `out`.
+
+    A key with a wildcard (`pull/*`) passes the concrete relative key as a second
+    argument: `def compose(self, pull: Pull, key: str)`.
+    """
+
+    def mark(fn: Callable) -> Callable:
+        fn._tendril_input = (key, out)
+        return fn
+
+    return mark
+
+
+def every(period_s: float, *, out: keys.Key | None = None) -> Callable:
+    """Run the method every `period_s` seconds; publish what it returns on `out`."""
+
+    def mark(fn: Callable) -> Callable:
+        fn._tendril_timer = (period_s, out)
+        return fn
+
+    return mark
+
+
+def module_name(cls: type) -> str:
+    """The importable module of `cls`, also when it runs as `python -m MODULE`
+    (a package's `__main__` counts as the package)."""
+    spec = getattr(sys.modules[cls.__module__], "__spec__", None)
+    return (spec.name if spec else cls.__module__).removesuffix(".__main__")
+
+
+def agent_name(cls: type) -> str:
+    """An agent's name is its module's last part (`agents.resist` -> `resist`)."""
+    return module_name(cls).rsplit(".", 1)[-1]
+
+
+class Agent:
+    """Base of every tendril process; see the module docstring."""
+
+    publishes: ClassVar[tuple[keys.Key, ...]] = ()
+    """Keys published with `self.publish` besides the handlers' `out` keys."""
+
+    def __init__(self, cfg: config.Config, args: argparse.Namespace) -> None:
+        self.cfg = cfg
+        self.args = args
+        self.arm: str = args.arm or cfg.network.arm
+        self.name: str = args.name or agent_name(type(self))
+        self.log = logging.getLogger(self.name)
+        self.dropped: Counter[str] = Counter()
+        self.handler_errors = 0
+        self._inputs = [
+            _Input(key, attr, out) for attr, (key, out) in _marked(type(self), "_tendril_input")
+        ]
+        self._timers = [
+            _Timer(period_s, attr, out)
+            for attr, (period_s, out) in _marked(type(self), "_tendril_timer")
+        ]
+        outs = [i.out for i in self._inputs + self._timers if i.out] + list(self.publishes)
+        self._outputs: dict[str, keys.Key] = {k.expr: k for k in outs}
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._stopping = threading.Event()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._live: dict[str, set[str]] = {}
+        self._live_lock = threading.Lock()
+        self.session: zenoh.Session | None = None
+
+    # -- what a behaviour overrides ---------------------------------------------------
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Add the agent's own command-line flags."""
+
+    def setup(self) -> None:
+        """Called once the session is open, before the first message."""
+
+    def teardown(self) -> None:
+        """Called once on the way out, while the session is still open."""
+
+    # -- what a behaviour calls ------------------------------------------------------
+
+    def publish(self, key: keys.Key, msg: Message) -> None:
+        if key.expr not in self._outputs:
+            raise KeyError(f"{self.name} publishes {key.expr} but did not declare it")
+        self._publishers[key.expr].put(encode(msg))
+
+    def now(self) -> float:
+        """Seconds on this agent's clock (wall time, comparable across machines)."""
+        return time.time()
+
+    def live_publishers(self, key: keys.Key) -> frozenset[str]:
+        """The relative keys matching `key` that some live agent holds a publisher token for."""
+        with self._live_lock:
+            return frozenset(self._live.get(key.expr, ()))
+
+    def stop(self) -> None:
+        """Leave the main loop after the current handler."""
+        self._stopping.set()
+        self._inbox.put(None)
+
+    # -- lifecycle -------------------------------------------------------------------
+
+    @classmethod
+    def main(cls, argv: Sequence[str] | None = None) -> None:
+        """Parse the command line, run the agent, exit 0 on a clean stop."""
+        name = agent_name(cls)
+        parser = argparse.ArgumentParser(
+            prog=f"python -m {module_name(cls)}", description=(cls.__doc__ or "").strip()
+        )
+        add_common_arguments(parser)
+        cls.add_arguments(parser)
+        args = parser.parse_args(argv)
+        try:
+            cfg = config.load(args.config)
+        except config.ConfigError as e:
+            print(f"{name}: {e}", file=sys.stderr)
+            sys.exit(2)
+        sys.exit(cls(cfg, args).run())
+
+    def run(self) -> int:
+        """Open the session, serve until stopped, close the session; the exit code."""
+        self._setup_logging()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop())
+        endpoint = self.args.connect or self.cfg.network.endpoint
+        try:
+            self.session = bus.open_session(endpoint, self.args.mode or self.cfg.network.mode)
+        except bus.BusError as e:
+            self.log.error("%s", e)
+            return 1
+        try:
+            self._declare()
+            self.setup()
+            self.log.info("%s live on %s (pid %d)", self.name, endpoint, os.getpid())
+            self._loop()
+            self.teardown()
+            return 0
+        except Exception:
+            self.log.critical("stopped by an error:\n%s", traceback.format_exc())
+            return 1
+        finally:
+            self.session.close()
+
+    def _declare(self) -> None:
+        s, arm = self.session, self.arm
+        self._tokens = [s.liveliness().declare_token(f"{keys.prefix(arm)}/{keys.agent(self.name)}")]
+        for expr, key in self._outputs.items():
+            self._publishers[expr] = s.declare_publisher(key.on(arm))
+            token = f"{keys.prefix(arm)}/{keys.publisher_token(self.name, key)}"
+            self._tokens.append(s.liveliness().declare_token(token))
+        self._subscribers = []
+        for index, spec in enumerate(self._inputs):
+            self._subscribers.append(s.declare_subscriber(spec.key.on(arm), self._enqueue(index)))
+            watch = f"{keys.prefix(arm)}/agents/*/pub/{spec.key.expr}"
+            self._subscribers.append(
+                s.liveliness().declare_subscriber(watch, self._track(spec.key), history=True)
+            )
+        self._queryable = s.declare_queryable(keys.agent_info(self.name).on(arm), self._answer_info)
+
+    def _enqueue(self, index: int) -> Callable[[zenoh.Sample], None]:
+        put = self._inbox.put
+        return lambda sample: put((index, str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _track(self, key: keys.Key) -> Callable[[zenoh.Sample], None]:
+        def update(sample: zenoh.Sample) -> None:
+            published = str(sample.key_expr).split("/pub/", 1)[1]
+            with self._live_lock:
+                live = self._live.setdefault(key.expr, set())
+                if sample.kind == zenoh.SampleKind.PUT:
+                    live.add(published)
+                else:
+                    live.discard(published)
+
+        return update
+
+    def _loop(self) -> None:
+        start = time.monotonic()
+        due = [start + t.period_s for t in self._timers]
+        prefix_len = len(keys.prefix(self.arm)) + 1
+        while not self._stopping.is_set():
+            wait = min(due, default=start + 3600) - time.monotonic()
+            try:
+                item = self._inbox.get(timeout=min(max(wait, 0.0), 0.1))
+            except queue.Empty:
+                item = None
+            if item is not None:
+                index, full_key, payload = item
+                self._deliver(self._inputs[index], full_key[prefix_len:], payload)
+            now = time.monotonic()
+            for i, timer in enumerate(self._timers):
+                if now >= due[i] and not self._stopping.is_set():
+                    due[i] = max(due[i] + timer.period_s, now)
+                    self._call(timer.handler, timer.out)
+
+    def _deliver(self, spec: _Input, key: str, payload: bytes) -> None:
+        try:
+            msg = decode(spec.key.message, payload)
+        except BadPayload as e:
+            self._drop(key, str(e))
+            return
+        extra = (key,) if "*" in spec.key.expr else ()
+        self._call(spec.handler, spec.out, msg, *extra)
+
+    def _call(self, handler: str, out: keys.Key | None, *args: Any) -> None:
+        try:
+            result = getattr(self, handler)(*args)
+            if out is not None and result is not None:
+                self.publish(out, result)
+        except Exception:
+            self.handler_errors += 1
+            self.log.error("%s failed:\n%s", handler, traceback.format_exc())
+
+    def _drop(self, key: str, reason: str) -> None:
+        self.dropped[key] += 1
+        n = self.dropped[key]
+        if n <= LOG_FIRST_DROPS or n % LOG_DROPS_EVERY == 0:
+            self.log.warning("dropped payload #%d on %s: %s", n, key, reason)
+
+    def info(self) -> AgentInfo:
+        return AgentInfo(
+            t=self.now(),
+            name=self.name,
+            pid=os.getpid(),
+            host=socket.gethostname(),
+            publishes=tuple(sorted(self._outputs)),
+            subscribes=tuple(spec.key.expr for spec in self._inputs),
+            dropped_payloads=sum(self.dropped.values()),
+        )
+
+    def _answer_info(self, query: zenoh.Query) -> None:
+        query.reply(keys.agent_info(self.name).on(self.arm), encode(self.info()))
+
+    def _setup_logging(self) -> None:
+        level = self.args.log_level or self.cfg.logging.level
+        self.log.setLevel(level)
+        self.log.propagate = False
+        stderr = logging.StreamHandler(sys.stderr)
+        stderr.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        self.log.addHandler(stderr)
+        self.log.addHandler(_NetworkLog(self))
+
+
+class _NetworkLog(logging.Handler):
+    """Publishes the agent's log records on `log/<name>`."""
+
+    def __init__(self, agent: Agent) -> None:
+        super().__init__()
+        self.agent = agent
+        self.key = keys.log(agent.name)
+        agent._outputs[self.key.expr] = self.key
+
+    def emit(self, record: logging.LogRecord) -> None:
+        publisher = self.agent._publishers.get(self.key.expr)
+        if publisher is None or self.agent.session is None or self.agent.session.is_closed():
+            return
+        msg = Log(t=record.created, level=record.levelname, msg=record.getMessage())
+        publisher.put(encode(msg))
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags every agent takes (and the launcher passes on)."""
+    parser.add_argument("--arm", help="arm name, the key prefix tendril/<arm>/ (default: arm0)")
+    parser.add_argument("--connect", metavar="ENDPOINT",
+                        help="Zenoh router endpoint (default: tcp/127.0.0.1:7447)")
+    parser.add_argument("--config", metavar="FILE", help="TOML config file (default: paper values)")
+    parser.add_argument("--mode", choices=("peer", "client"),
+                        help="Zenoh session mode (default: peer)")
+    parser.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    parser.add_argument("--name", help="agent name, when running a second instance")
+    parser.add_argument("--run-dir", default="runs/standalone", metavar="DIR",
+                        help="folder for the files this agent writes (default: %(default)s)")
+
+
+def _marked(cls: type, mark: str) -> list[tuple[str, Any]]:
+    """(method name, mark) of every method of `cls` decorated with `on` or `every`."""
+    return [
+        (attr, getattr(fn, mark))
+        for attr in dir(cls)
+        if not attr.startswith("__") and hasattr(fn := getattr(cls, attr), mark)
+    ]

@@ -1,0 +1,254 @@
+"""Every setting of tendril in one TOML file, loaded into frozen dataclasses.
+
+Defaults are the arm of the paper (Donato et al., section II; DESIGN section 1).
+A file only needs the keys it changes:
+
+    [robot]
+    tendon_offset_mm = [20.0, 18.0, 16.0]
+
+    [controller]
+    steps_per_rotation = 100
+
+An unknown key, a wrong type or a list of the wrong length is a `ConfigError`
+that names the key and the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+ROUTES = 3
+"""Tendons per section, one per actuation route, 120 degrees apart (paper II)."""
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be used; the message names the key and the file."""
+
+
+@dataclass(frozen=True)
+class Robot:
+    """Geometry and stiffness of the modular continuum arm (paper II, Fig. 1)."""
+
+    sections: int = 3
+    units_per_section: int = 2
+    unit_length_mm: float = 42.0
+    """Rest length of an activation unit's spring backbone (h = 42 mm)."""
+    outer_diameter_mm: tuple[float, ...] = (50.0, 45.0, 40.0)
+    """Plate diameter per section, base to tip: tapers from 50 mm to 40 mm."""
+    tendon_offset_mm: tuple[float, ...] = (20.0, 18.0, 16.0)
+    """Radial offset d of the tendon-guiding holes per section."""
+    route_angle_deg: tuple[float, ...] = (0.0, 120.0, 240.0)
+    """Angle beta_k of actuation route k around the arm, from +x toward +y."""
+    max_bend_deg: float = 60.0
+    """Bending angle of the whole arm at its largest bend (paper IV.A)."""
+    kappa_max_per_mm: tuple[float, ...] = (math.radians(60.0) / 252.0,) * 3
+    """Curvature of each section at the maximum bend; normalises alpha (DESIGN section 2)."""
+    solid_length_ratio: float = 0.55
+    """A section cannot compress below this fraction of its rest length (spring solid)."""
+    bending_stiffness_nmm2: float = 2.0e4
+    """EI of a section's spring backbone with its rubber bands."""
+    axial_stiffness_n_per_mm: float = 0.5
+    """Axial stiffness of a section's spring backbone."""
+
+    @property
+    def section_length_mm(self) -> float:
+        return self.unit_length_mm * self.units_per_section
+
+    @property
+    def motor_count(self) -> int:
+        return self.sections * ROUTES
+
+    @property
+    def route_angle_rad(self) -> tuple[float, ...]:
+        return tuple(math.radians(a) for a in self.route_angle_deg)
+
+
+@dataclass(frozen=True)
+class Motors:
+    """The nine Dynamixel XM430-W210-R servos at the base, motor m = 3*section + route."""
+
+    port: str = "/dev/ttyUSB0"
+    baudrate: int = 57600
+    ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8, 9)
+    direction: tuple[int, ...] = (1, 1, 1, 1, 1, 1, 1, 1, 1)
+    """+1 when a positive tick count winds the tendon in, -1 when it pays it out."""
+    spool_radius_mm: float = 10.0
+    ticks_per_rev: int = 4096
+    max_pull_mm: float = 40.0
+    profile_velocity_rpm: float = 30.0
+    profile_acceleration_rpm2: float = 2000.0
+    current_limit_ma: float = 1000.0
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """The three VL53L0X time-of-flight sensors around the distal section (paper II.B)."""
+
+    azimuth_deg: tuple[float, ...] = (60.0, 180.0, 300.0)
+    """Where each sensor sits around the distal section, measured like the routes."""
+    tilt_deg: tuple[float, ...] = (30.0, 30.0, 30.0)
+    """Angle between each sensor's optical axis and the tip axis, tilted outward."""
+    mount_radius_mm: float = 20.0
+    along_section_mm: float = 84.0
+    """Distance of the sensor ring from the base of the distal section."""
+    cone_deg: float = 25.0
+    max_range_mm: float = 2000.0
+    no_target_mm: float = 8190.0
+    timing_budget_s: float = 0.033
+    noise_mm: float = 1.0
+    noise_fraction: float = 0.01
+    """Range noise standard deviation: noise_mm + noise_fraction * range."""
+    i2c_bus: int = 1
+    i2c_addresses: tuple[int, ...] = (0x30, 0x31, 0x32)
+
+
+@dataclass(frozen=True)
+class Controller:
+    """Behaviour parameters (paper III and IV.C-D)."""
+
+    steps_per_rotation: int = 100
+    rotations: int = 6
+    amplitude_start_mm: float = 2.0
+    amplitude_max_mm: float = 12.0
+    early_stop: bool = False
+    early_stop_rise_mm: float = 30.0
+    strategy: Literal["off", "constant", "proportional"] = "proportional"
+    restore_mm: float = 2.0
+    approach_steps: int = 50
+    contact_mm: float = 5.0
+
+
+@dataclass(frozen=True)
+class Arbiter:
+    """Composition of every pull/* contribution into one safe motor goal."""
+
+    max_rate_mm_per_s: float = 60.0
+    lockstep_timeout_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class Sim:
+    tick_s: float = 0.02
+    seed: int = 0
+    scenario: str = "default"
+
+
+@dataclass(frozen=True)
+class Network:
+    arm: str = "arm0"
+    endpoint: str = "tcp/127.0.0.1:7447"
+    mode: Literal["peer", "client"] = "peer"
+
+
+@dataclass(frozen=True)
+class Logging:
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: Robot = field(default_factory=Robot)
+    motors: Motors = field(default_factory=Motors)
+    sensors: Sensors = field(default_factory=Sensors)
+    controller: Controller = field(default_factory=Controller)
+    arbiter: Arbiter = field(default_factory=Arbiter)
+    sim: Sim = field(default_factory=Sim)
+    network: Network = field(default_factory=Network)
+    logging: Logging = field(default_factory=Logging)
+
+
+def load(path: str | Path | None = None) -> Config:
+    """The config of `path` (a TOML file) over the paper's defaults; None gives the defaults."""
+    if path is None:
+        return _checked(Config(), "<defaults>")
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    return _checked(_build(Config, data, str(path), ""), str(path))
+
+
+def _build(cls: type, data: Any, where: str, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: [{prefix.rstrip('.')}] must be a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    values = {}
+    for key, value in data.items():
+        if key not in names:
+            raise ConfigError(
+                f"{where}: unknown key '{prefix}{key}' (known: {', '.join(sorted(names))})"
+            )
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            values[key] = _build(hint, value, where, f"{prefix}{key}.")
+        else:
+            values[key] = _coerce(hint, value, where, f"{prefix}{key}")
+    return cls(**values)
+
+
+def _coerce(hint: Any, value: Any, where: str, key: str) -> Any:
+    origin = get_origin(hint)
+    if origin is tuple:
+        item = get_args(hint)[0]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: '{key}' must be a list, got {value!r}")
+        return tuple(_coerce(item, v, where, key) for v in value)
+    if origin is Literal:
+        if value not in get_args(hint):
+            choices = ", ".join(repr(a) for a in get_args(hint))
+            raise ConfigError(f"{where}: '{key}' must be one of {choices}, got {value!r}")
+        return value
+    if origin is types.UnionType:
+        raise TypeError(f"config field {key} has an unsupported type {hint}")
+    ok = {
+        float: isinstance(value, int | float) and not isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool),
+        bool: isinstance(value, bool),
+        str: isinstance(value, str),
+    }[hint]
+    if not ok:
+        raise ConfigError(f"{where}: '{key}' must be {hint.__name__}, got {value!r}")
+    if hint is float and not math.isfinite(value):
+        raise ConfigError(f"{where}: '{key}' must be finite, got {value!r}")
+    return hint(value)
+
+
+def _checked(cfg: Config, where: str) -> Config:
+    """Cross-field checks: list lengths that follow from the counts."""
+    robot, n_motors, n_sensors = cfg.robot, cfg.robot.motor_count, len(cfg.sensors.azimuth_deg)
+    lengths = {
+        "robot.outer_diameter_mm": (robot.outer_diameter_mm, robot.sections),
+        "robot.tendon_offset_mm": (robot.tendon_offset_mm, robot.sections),
+        "robot.kappa_max_per_mm": (robot.kappa_max_per_mm, robot.sections),
+        "robot.route_angle_deg": (robot.route_angle_deg, ROUTES),
+        "motors.ids": (cfg.motors.ids, n_motors),
+        "motors.direction": (cfg.motors.direction, n_motors),
+        "sensors.tilt_deg": (cfg.sensors.tilt_deg, n_sensors),
+        "sensors.i2c_addresses": (cfg.sensors.i2c_addresses, n_sensors),
+    }
+    for key, (values, expected) in lengths.items():
+        if len(values) != expected:
+            raise ConfigError(f"{where}: '{key}' needs {expected} values, got {len(values)}")
+    positive = {
+        "robot.unit_length_mm": robot.unit_length_mm,
+        "motors.spool_radius_mm": cfg.motors.spool_radius_mm,
+        "sim.tick_s": cfg.sim.tick_s,
+        "controller.steps_per_rotation": cfg.controller.steps_per_rotation,
+    }
+    for key, value in positive.items():
+        if value <= 0:
+            raise ConfigError(f"{where}: '{key}' must be positive, got {value}")
+    if any(d not in (1, -1) for d in cfg.motors.direction):
+        raise ConfigError(f"{where}: 'motors.direction' values must be 1 or -1")
+    return cfg

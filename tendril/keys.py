@@ -1,0 +1,88 @@
+"""Every key expression of the network in one place (docs/protocol.md, section Keys).
+
+Keys here are relative to the arm's prefix `tendril/<arm>/`; `Key.on(arm)` gives
+the full expression. Each key names the message type its payloads carry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tendril import messages as m
+
+ROOT = "tendril"
+
+
+@dataclass(frozen=True)
+class Key:
+    """A relative key expression and the message its payloads decode to."""
+
+    expr: str
+    message: type[m.Message]
+
+    def on(self, arm: str) -> str:
+        return f"{ROOT}/{arm}/{self.expr}"
+
+    def relative(self, full_key: str, arm: str) -> str:
+        """`full_key` without the arm prefix."""
+        return full_key.removeprefix(f"{ROOT}/{arm}/")
+
+
+def prefix(arm: str) -> str:
+    return f"{ROOT}/{arm}"
+
+
+CLOCK = Key("clock", m.Clock)
+MOTOR_GOAL = Key("motor/goal", m.MotorGoal)
+MOTOR_STATE = Key("motor/state", m.MotorState)
+SENSOR_PROXIMITY = Key("sensor/proximity", m.Proximity)
+SIM_TRUTH = Key("sim/truth", m.SimTruth)
+BEND_CMD = Key("bend/cmd", m.BendCmd)
+PULL_ANY = Key("pull/*", m.Pull)
+RESIST_MODE = Key("resist/mode", m.ResistMode)
+PHASE = Key("phase", m.Phase)
+ESTOP = Key("estop", m.Estop)
+EPISODE_RESULT = Key("episode/result", m.EpisodeResult)
+LOG_ANY = Key("log/*", m.Log)
+AGENT_INFO_ANY = Key("agents/*/info", m.AgentInfo)
+
+AGENTS_ANY = "agents/*"
+"""Liveliness tokens of the live agents, one per agent."""
+
+ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, BEND_CMD, PULL_ANY,
+       RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, AGENT_INFO_ANY)
+
+
+def pull(behaviour: str) -> Key:
+    """The key a behaviour publishes its tendon-pull contribution on."""
+    return Key(f"pull/{behaviour}", m.Pull)
+
+
+def log(agent: str) -> Key:
+    return Key(f"log/{agent}", m.Log)
+
+
+def agent(name: str) -> str:
+    """The liveliness token an agent holds while it lives."""
+    return f"agents/{name}"
+
+
+def agent_info(name: str) -> Key:
+    return Key(f"agents/{name}/info", m.AgentInfo)
+
+
+def publisher_token(agent_name: str, key: Key) -> str:
+    """The liveliness token an agent holds for each key it publishes; the arbiter and
+    the lockstep join read these to know who is live on a key (DESIGN section 5)."""
+    return f"agents/{agent_name}/pub/{key.expr}"
+
+
+def for_key(relative_key: str) -> Key | None:
+    """The declared key whose expression matches `relative_key`, for tools such as echo."""
+    parts = relative_key.split("/")
+    for key in ALL:
+        pattern = key.expr.split("/")
+        same_length = len(pattern) == len(parts)
+        if same_length and all(p in ("*", q) for p, q in zip(pattern, parts, strict=True)):
+            return key
+    return None

@@ -1,0 +1,323 @@
+"""`python launch.py`: a Zenoh router, every agent of a mode as a child process,
+supervision, one episode, a summary (DESIGN section 6, docs/protocol.md).
+
+Children run in their own process group, so Ctrl-C reaches only the launcher,
+which then stops them in order: SIGTERM, then SIGKILL after the grace period.
+They also get SIGTERM from the kernel if the launcher itself dies, so no agent
+is left orphaned.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from tendril import bus, config, keys
+from tendril.messages import EpisodeResult, as_dict, decode
+
+BEHAVIOURS = ("circumnutation", "bend", "resist", "knowledge", "reach", "arbiter")
+MODES = {
+    "sim": ("sim", *BEHAVIOURS, "rerun_bridge"),
+    "hardware": ("dynamixel", "proximity", *BEHAVIOURS, "rerun_bridge"),
+}
+MODULES = {
+    "sim": "sim",
+    "dynamixel": "drivers.dynamixel",
+    "proximity": "drivers.proximity",
+    "rerun_bridge": "agents.rerun_bridge",
+    **{name: f"agents.{name}" for name in BEHAVIOURS},
+}
+POLL_S = 0.05
+TAIL_LINES = 20
+
+
+class LaunchError(RuntimeError):
+    """The launch cannot go on; the message says which agent and why."""
+
+
+@dataclass
+class Child:
+    """One supervised agent process."""
+
+    name: str
+    module: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    starts: int = 0
+    restarts: collections.deque = field(default_factory=collections.deque)
+    restart_at: float | None = None
+    was_live: bool = False
+    tail: collections.deque = field(default_factory=lambda: collections.deque(maxlen=TAIL_LINES))
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python launch.py",
+        description="Run the tendril controller: a Zenoh router, every agent of the mode, "
+        "one episode (explore, then reach), and a summary in <out>/summary.json.",
+    )
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--sim", action="store_const", const="sim", dest="mode",
+                      help="run against the kinematic simulator")
+    mode.add_argument("--hardware", action="store_const", const="hardware", dest="mode",
+                      help="run the real arm: Dynamixel servos and VL53L0X sensors")
+    net = p.add_mutually_exclusive_group()
+    net.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
+                     help="start a router here (default: %(default)s; "
+                     "tcp/0.0.0.0:7447 lets other machines join)")
+    net.add_argument("--connect", metavar="ENDPOINT",
+                     help="join the router of another launcher instead of starting one")
+    p.add_argument("--only", metavar="NAMES", help="run only these agents (comma-separated)")
+    p.add_argument("--without", metavar="NAMES", help="run every agent but these")
+    p.add_argument("--add", metavar="MODULES", default="",
+                   help="extra agent modules to run, e.g. mylab.wiggle (comma-separated)")
+    p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's values)")
+    p.add_argument("--arm", help="arm name, the key prefix tendril/<arm>/ (default: arm0)")
+    p.add_argument("--out", metavar="DIR", help="run folder (default: runs/<run id>)")
+    p.add_argument("--episodes", type=int, default=1,
+                   help="stop after this many episode results; 0 runs until Ctrl-C "
+                   "(default: %(default)s)")
+    p.add_argument("--timeout", type=float, metavar="S",
+                   help="give up when no episode result arrives within S seconds")
+    p.add_argument("--grace", type=float, default=2.0, metavar="S",
+                   help="seconds between SIGTERM and SIGKILL on stop (default: %(default)s)")
+    p.add_argument("--max-restarts", type=int, default=5,
+                   help="restarts of one agent within --restart-window before giving up "
+                   "(default: %(default)s)")
+    p.add_argument("--restart-window", type=float, default=60.0, metavar="S",
+                   help="(default: %(default)s)")
+    p.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--quiet", action="store_true", help="do not echo the agents' log lines")
+    return p.parse_args(argv)
+
+
+def select(mode: str, only: str | None, without: str | None, add: str) -> dict[str, str]:
+    """name -> module of the agents this launcher runs."""
+    names = list(MODES[mode])
+    for flag, given in (("--only", only), ("--without", without)):
+        unknown = sorted(set(_split(given)) - set(MODULES))
+        if unknown:
+            raise LaunchError(f"{flag}: unknown agent {', '.join(unknown)} "
+                              f"(agents: {', '.join(MODULES)})")
+    if only is not None:
+        names = [n for n in names if n in _split(only)]
+    names = [n for n in names if n not in _split(without)]
+    chosen = {n: MODULES[n] for n in names}
+    for module in _split(add):
+        chosen[module.rsplit(".", 1)[-1]] = module
+    return chosen
+
+
+def _split(names: str | None) -> list[str]:
+    return [n.strip() for n in (names or "").split(",") if n.strip()]
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the launcher dies (Linux prctl)."""
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class Launcher:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.cfg = config.load(args.config)
+        self.arm = args.arm or self.cfg.network.arm
+        run_id = time.strftime("%Y%m%d-%H%M%S") + f"-{args.mode}"
+        self.out = Path(args.out or Path("runs") / run_id)
+        self.endpoint = args.connect or _local(args.listen)
+        agents = select(args.mode, args.only, args.without, args.add)
+        common = ["--arm", self.arm, "--connect", self.endpoint, "--run-dir", str(self.out)]
+        if args.config:
+            common += ["--config", str(Path(args.config).resolve())]
+        if args.log_level:
+            common += ["--log-level", args.log_level]
+        self.children = [
+            Child(name, module, [sys.executable, "-m", module, *common],
+                  self.out / "logs" / f"{name}.log")
+            for name, module in agents.items()
+        ]
+        self.results: list[EpisodeResult] = []
+        self.live: set[str] = set()
+        self.stopping = threading.Event()
+        self.print_lock = threading.Lock()
+
+    def say(self, line: str) -> None:
+        with self.print_lock:
+            print(line, flush=True)
+
+    def run(self) -> int:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "logs").mkdir(exist_ok=True)
+        router = None if self.args.connect else bus.open_router(self.args.listen)
+        session = bus.open_session(self.endpoint, "client")
+        where = (f"joined {self.args.connect}" if self.args.connect
+                 else f"router on {self.args.listen}")
+        self.say(f"tendril: {where}, arm {self.arm}, run folder {self.out}")
+        watchers = [
+            session.liveliness().declare_subscriber(
+                f"{keys.prefix(self.arm)}/{keys.AGENTS_ANY}", self._on_liveliness, history=True),
+            session.declare_subscriber(keys.EPISODE_RESULT.on(self.arm), self._on_result),
+        ]
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stopping.set())
+        try:
+            for child in self.children:
+                self._start(child)
+            return self._supervise()
+        except LaunchError as e:
+            self.say(f"tendril: {e}")
+            return 1
+        finally:
+            self._stop_all()
+            for w in watchers:
+                w.undeclare()
+            session.close()
+            if router is not None:
+                router.close()
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.live.add(name)
+        else:
+            self.live.discard(name)
+
+    def _on_result(self, sample: zenoh.Sample) -> None:
+        try:
+            self.results.append(decode(EpisodeResult, sample.payload.to_bytes()))
+        except ValueError as e:
+            self.say(f"tendril: ignored a malformed episode/result: {e}")
+
+    def _start(self, child: Child) -> None:
+        child.starts += 1
+        child.was_live = False
+        child.proc = subprocess.Popen(
+            child.argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent,
+            text=True, bufsize=1,
+        )
+        threading.Thread(target=self._pump, args=(child, child.proc), daemon=True).start()
+        again = f" (restart {child.starts - 1})" if child.starts > 1 else ""
+        self.say(f"tendril: started {child.name}{again}, pid {child.proc.pid}")
+
+    def _pump(self, child: Child, proc: subprocess.Popen) -> None:
+        """Copy a child's output lines to its log file and, prefixed, to the console."""
+        width = max(len(c.name) for c in self.children)
+        with child.log_path.open("a") as log:
+            for line in proc.stdout:
+                line = line.rstrip("\n")
+                child.tail.append(line)
+                log.write(line + "\n")
+                log.flush()
+                if not self.args.quiet:
+                    self.say(f"[{child.name:>{width}}] {line}")
+
+    def _supervise(self) -> int:
+        deadline = time.monotonic() + self.args.timeout if self.args.timeout else None
+        all_live_said = False
+        while not self.stopping.is_set():
+            now = time.monotonic()
+            for child in self.children:
+                child.was_live |= child.name in self.live
+                self._check(child, now)
+            if not all_live_said and all(c.name in self.live for c in self.children):
+                all_live_said = True
+                self.say(f"tendril: all {len(self.children)} agents live")
+            if self.args.episodes and len(self.results) >= self.args.episodes:
+                self._summarise(self.results[-1])
+                return 0
+            if deadline is not None and now > deadline:
+                raise LaunchError(f"no episode result within {self.args.timeout:g} s; "
+                                  f"see the agents' logs in {self.out / 'logs'}")
+            time.sleep(POLL_S)
+        self.say("tendril: stopping")
+        return 0
+
+    def _check(self, child: Child, now: float) -> None:
+        if child.restart_at is not None:
+            if now >= child.restart_at:
+                child.restart_at = None
+                self._start(child)
+            return
+        code = child.proc.poll()
+        if code is None or self.stopping.is_set():
+            return
+        if code == 0:
+            self.say(f"tendril: {child.name} finished")
+            child.restart_at = float("inf")
+            return
+        time.sleep(POLL_S)  # let the pump take the last lines
+        tail = "\n".join(f"    {line}" for line in child.tail)
+        if not child.was_live and child.starts == 1:
+            raise LaunchError(f"agent {child.name} ({child.module}) could not start "
+                              f"(exit code {code}); its last lines:\n{tail}")
+        while child.restarts and now - child.restarts[0] > self.args.restart_window:
+            child.restarts.popleft()
+        if len(child.restarts) >= self.args.max_restarts:
+            raise LaunchError(f"agent {child.name} died {len(child.restarts) + 1} times within "
+                              f"{self.args.restart_window:g} s; giving up. Its last lines:\n{tail}")
+        child.restarts.append(now)
+        backoff = 0.1 * 2 ** (len(child.restarts) - 1)
+        self.say(f"tendril: {child.name} exited with code {code}; restarting in {backoff:.1f} s")
+        child.restart_at = now + backoff
+
+    def _summarise(self, result: EpisodeResult) -> None:
+        summary = as_dict(result)
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        final = result.final_distance_mm
+        best = result.best_sensed_mm
+        self.say(
+            f"tendril: episode done: strategy {result.strategy}, "
+            f"reached {'yes' if result.reached else 'no'}, "
+            f"best sensed {'-' if best is None else f'{best:.1f} mm'}, "
+            f"final distance {'-' if final is None else f'{final:.1f} mm'}, "
+            f"{result.ticks} ticks in {result.wall_s:.1f} s -> {self.out / 'summary.json'}"
+        )
+
+    def _stop_all(self) -> None:
+        running = [c.proc for c in self.children if c.proc and c.proc.poll() is None]
+        for proc in running:
+            _signal(proc, signal.SIGTERM)
+        end = time.monotonic() + self.args.grace
+        while time.monotonic() < end and any(p.poll() is None for p in running):
+            time.sleep(0.02)
+        for proc in running:
+            if proc.poll() is None:
+                self.say(f"tendril: pid {proc.pid} ignored SIGTERM; killing it")
+                _signal(proc, signal.SIGKILL)
+            proc.wait()
+
+
+def _signal(proc: subprocess.Popen, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, sig)
+
+
+def _local(listen: str) -> str:
+    """The endpoint local children connect to, for a router listening on `listen`."""
+    return listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        return Launcher(args).run()
+    except (LaunchError, config.ConfigError, bus.BusError) as e:
+        print(f"tendril: {e}", file=sys.stderr)
+        return 1

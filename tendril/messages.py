@@ -1,0 +1,240 @@
+"""Every message of the network, defined once, with its msgpack codec (docs/protocol.md).
+
+A message is a frozen dataclass; its type hints are its schema. `decode` accepts
+only a msgpack map with exactly the message's fields, of the right types,
+vector lengths and finite values, and raises `BadPayload` with the reason
+otherwise. `encode` checks the same on the way out, so no agent can send what
+no agent would accept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
+
+import msgpack
+
+MOTORS = 9
+SENSORS = 3
+
+Floats9 = Annotated[tuple[float, ...], MOTORS]
+Ints9 = Annotated[tuple[int, ...], MOTORS]
+Point = Annotated[tuple[float, ...], 3]
+Ranges = Annotated[tuple[float | None, ...], SENSORS]
+Statuses = Annotated[tuple[int, ...], SENSORS]
+
+ResistModeName = Literal["off", "constant", "proportional"]
+PhaseName = Literal["explore", "reach", "done"]
+
+
+class BadPayload(ValueError):
+    """A payload that is not a valid message; the text says why."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Message:
+    """Fields every payload carries: `t`, seconds on the sender's clock (simulated time
+    under the simulator), and `tick`, the lockstep tick or -1 outside lockstep."""
+
+    t: float = 0.0
+    tick: int = -1
+
+
+@dataclass(frozen=True, kw_only=True)
+class Clock(Message):
+    """The simulator's tick in lockstep: just `t` and `tick`."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotorGoal(Message):
+    pull_mm: Floats9
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotorState(Message):
+    pull_mm: Floats9
+    current_ma: Floats9
+    temperature_c: Floats9
+    hw_error: Ints9
+    torque_on: bool
+
+
+@dataclass(frozen=True, kw_only=True)
+class Proximity(Message):
+    """VL53L0X ranges; None where the sensor sees no target (its status says why)."""
+
+    range_mm: Ranges
+    status: Statuses
+
+
+@dataclass(frozen=True)
+class Target:
+    center_mm: Point
+    radius_mm: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimTruth(Message):
+    backbone_mm: tuple[Point, ...]
+    tip_mm: Point
+    targets: tuple[Target, ...]
+    distance_mm: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class BendCmd(Message):
+    direction_rad: float
+    amplitude_mm: float
+    source: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class Pull(Message):
+    """One behaviour's contribution to the tendon pulls, composed by the arbiter."""
+
+    pull_mm: Floats9
+
+
+@dataclass(frozen=True, kw_only=True)
+class ResistMode(Message):
+    mode: ResistModeName
+    restore_mm: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class Phase(Message):
+    phase: PhaseName
+
+
+@dataclass(frozen=True, kw_only=True)
+class Estop(Message):
+    reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class EpisodeResult(Message):
+    strategy: str
+    reached: bool
+    best_sensed_mm: float | None
+    final_distance_mm: float | None
+    ticks: int
+    wall_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class Log(Message):
+    level: str
+    msg: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class AgentInfo(Message):
+    """The reply of an agent's `agents/<name>/info` queryable."""
+
+    name: str
+    pid: int
+    host: str
+    publishes: tuple[str, ...]
+    subscribes: tuple[str, ...]
+    dropped_payloads: int
+
+
+M = TypeVar("M", bound=Message)
+
+
+def encode(msg: Message) -> bytes:
+    """The msgpack bytes of `msg`; numpy arrays and scalars become plain lists and numbers."""
+    data = _plain(dataclasses.asdict(msg))
+    _check_fields(type(msg), data)
+    return msgpack.packb(data, use_bin_type=True)
+
+
+def decode(cls: type[M], payload: bytes) -> M:
+    """The `cls` message in `payload`, or `BadPayload` saying what is wrong with it."""
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types on garbage
+        raise BadPayload(f"not msgpack: {type(e).__name__}: {e}") from None
+    return cls(**_check_fields(cls, data))
+
+
+def as_dict(msg: Message) -> dict[str, Any]:
+    """The message as the plain map that goes on the wire."""
+    return _plain(dataclasses.asdict(msg))
+
+
+@cache
+def _schema(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
+
+
+def _check_fields(cls: type, data: Any) -> dict[str, Any]:
+    if not isinstance(data, dict):
+        raise BadPayload(f"{cls.__name__}: payload must be a map, got {type(data).__name__}")
+    schema = _schema(cls)
+    missing = schema.keys() - data.keys()
+    extra = data.keys() - schema.keys()
+    if missing or extra:
+        parts = [f"missing {sorted(missing)}"] * bool(missing)
+        parts += [f"unknown {sorted(map(str, extra))}"] * bool(extra)
+        raise BadPayload(f"{cls.__name__}: {', '.join(parts)}")
+    return {name: _check(hint, data[name], name) for name, hint in schema.items()}
+
+
+def _check(hint: Any, value: Any, where: str) -> Any:
+    """`value` converted to `hint` (lists to tuples, maps to dataclasses), or BadPayload."""
+    origin = get_origin(hint)
+    if origin is Annotated:
+        inner, length = get_args(hint)
+        if isinstance(value, list | tuple) and len(value) != length:
+            raise BadPayload(f"{where}: needs {length} values, got {len(value)}")
+        return _check(inner, value, where)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise BadPayload(f"{where}: must be a list, got {type(value).__name__}")
+        item = get_args(hint)[0]
+        return tuple(_check(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+    if origin is types.UnionType:  # X | None
+        if value is None:
+            return None
+        (inner,) = (a for a in get_args(hint) if a is not type(None))
+        return _check(inner, value, where)
+    if origin is Literal:
+        if value not in get_args(hint):
+            raise BadPayload(f"{where}: must be one of {get_args(hint)}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(hint):
+        return hint(**_check_fields(hint, value))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise BadPayload(f"{where}: must be a number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise BadPayload(f"{where}: must be finite, got {value}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise BadPayload(f"{where}: must be an integer, got {type(value).__name__}")
+        return value
+    if hint in (bool, str):
+        if not isinstance(value, hint):
+            raise BadPayload(f"{where}: must be {hint.__name__}, got {type(value).__name__}")
+        return value
+    raise TypeError(f"unsupported message field type {hint!r} at {where}")
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, str | bytes):
+        return value
+    if isinstance(value, Sequence) or hasattr(value, "tolist"):
+        value = value.tolist() if hasattr(value, "tolist") else value
+        return [_plain(v) for v in value] if isinstance(value, list | tuple) else value
+    return value
+

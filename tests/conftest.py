@@ -1,0 +1,143 @@
+"""Shared test helpers: real routers, real agent processes, real sessions."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from tendril import bus
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def wait_for(predicate: Callable[[], object], timeout_s: float, what: str) -> object:
+    """Poll `predicate` until it is truthy; fail the test naming `what` on time-out."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def python(*args: str, **kwargs) -> subprocess.Popen:
+    """A Python child process run from the repository root, as a user would run it."""
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, text=True, **kwargs)
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    status = Path(f"/proc/{pid}/status")
+    return not (status.exists() and "\nState:\tZ" in status.read_text())
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    """A real Zenoh router on a free loopback port; yields its endpoint."""
+    endpoint = free_endpoint()
+    session = bus.open_router(endpoint)
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture
+def client(router: str):
+    session = bus.open_session(router, "client")
+    yield session
+    session.close()
+
+
+@pytest.fixture
+def spawn(router: str):
+    """Start agent modules against the router; every one is stopped at the end."""
+    procs: list[subprocess.Popen] = []
+
+    def start(module: str, *args: str) -> subprocess.Popen:
+        proc = python("-m", module, "--connect", router, *args,
+                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    for proc in procs:
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class Launch:
+    """`python launch.py ...` as a child, its output lines collected as they come."""
+
+    def __init__(self, *args: str, cwd: Path = ROOT) -> None:
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *args], cwd=cwd,
+                                     text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_line(self, text: str, timeout_s: float = 20.0, after: int = 0) -> str:
+        def found() -> str | None:
+            return next((ln for ln in self.lines[after:] if text in ln), None)
+
+        if self.proc.poll() is not None and not found():
+            time.sleep(0.2)
+        return wait_for(found, timeout_s, f"launcher line {text!r}; got:\n" + self.output())
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"launcher still running after {timeout_s} s:\n{self.output()}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+def launch():
+    """Start launchers; each is stopped with Ctrl-C at the end of the test."""
+    started: list[Launch] = []
+
+    def start(*args: str, cwd: Path = ROOT) -> Launch:
+        started.append(Launch(*args, cwd=cwd))
+        return started[-1]
+
+    yield start
+    for launcher in started:
+        launcher.stop()

@@ -1,0 +1,112 @@
+"""The Agent base through real processes: lifecycle, bad input, --help."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from tendril import keys
+from tendril.__main__ import list_agents
+from tendril.messages import BendCmd, Pull, decode, encode
+from tests.conftest import ROOT, wait_for
+
+FLOOD = 10_000
+
+
+def malformed(i: int) -> bytes:
+    """Ten kinds of bad payload in turn: garbage, wrong fields, types, lengths, NaN, inf."""
+    good = {"t": 0.0, "tick": -1, "direction_rad": 0.0, "amplitude_mm": 1.0, "source": "x"}
+    kind = i % 10
+    if kind == 0:
+        return bytes([0xC1, i % 256])
+    if kind == 1:
+        return b""
+    if kind == 2:
+        return msgpack.packb([1, 2, 3])
+    bad = dict(good)
+    if kind == 3:
+        bad["direction_rad"] = float("nan")
+    elif kind == 4:
+        bad["amplitude_mm"] = float("inf")
+    elif kind == 5:
+        bad["source"] = 17
+    elif kind == 6:
+        del bad["t"]
+    elif kind == 7:
+        bad["pull_mm"] = [0.0] * 9
+    elif kind == 8:
+        bad["direction_rad"] = [0.0, 1.0]
+    else:
+        bad["tick"] = True
+    return msgpack.packb(bad)
+
+
+def info_of(session, name):
+    return next((a for a in list_agents(session, "arm0") if a.name == name), None)
+
+
+def test_an_agent_flooded_with_malformed_payloads_stays_alive_and_counts_them(spawn, client):
+    agent = spawn("tests.fixtures.listener")
+    info = wait_for(lambda: info_of(client, "listener"), 15, "the listener to come up")
+    assert info.dropped_payloads == 0
+    publishers = {k: client.declare_publisher(f"tendril/arm0/{k}",
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
+                  for k in info.subscribes}
+    for pub in publishers.values():
+        for i in range(FLOOD):
+            pub.put(malformed(i))
+    total = FLOOD * len(publishers)
+    wait_for(lambda: (i := info_of(client, "listener")) and i.dropped_payloads >= total, 60,
+             f"{total} dropped payloads counted")
+    assert info_of(client, "listener").dropped_payloads == total
+    assert agent.poll() is None
+    # and it still does its job: a good command still gets its pull
+    pulls = []
+    client.declare_subscriber(keys.pull("listener").on("arm0"),
+                              lambda s: pulls.append(decode(Pull, s.payload.to_bytes())))
+    publishers["bend/cmd"].put(encode(BendCmd(direction_rad=0.0, amplitude_mm=4.5, source="t")))
+    wait_for(lambda: pulls, 10, "a pull answering a good command")
+    assert pulls[0].pull_mm[0] == 4.5
+
+
+def test_sigterm_and_sigint_close_the_session_and_exit_0_within_1_s(spawn, client):
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        agent = spawn("tests.fixtures.talker")
+        wait_for(lambda: info_of(client, "talker"), 15, "the talker to come up")
+        start = time.monotonic()
+        agent.send_signal(sig)
+        assert agent.wait(5) == 0
+        assert time.monotonic() - start < 1.0
+        wait_for(lambda: info_of(client, "talker") is None, 5, "the talker's token to go")
+
+
+def test_an_unreachable_router_is_a_clear_error():
+    out = subprocess.run([sys.executable, "-m", "tests.fixtures.talker", "--connect",
+                          "tcp/127.0.0.1:9"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=30)
+    assert out.returncode == 1
+    assert "cannot reach the Zenoh router at tcp/127.0.0.1:9" in out.stderr
+    assert "launch.py" in out.stderr
+
+
+def test_a_bad_config_is_named_before_anything_starts(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[robot]\nsectons = 3\n")
+    out = subprocess.run([sys.executable, "-m", "tests.fixtures.talker", "--config", str(bad)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2
+    assert "robot.sectons" in out.stderr and "bad.toml" in out.stderr
+
+
+@pytest.mark.parametrize("command", [
+    ["launch.py"], ["-m", "tendril"], ["-m", "tendril", "echo"], ["-m", "tests.fixtures.talker"],
+])
+def test_every_command_has_help(command):
+    out = subprocess.run([sys.executable, *command, "--help"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30)
+    assert out.returncode == 0 and "usage:" in out.stdout, out.stderr
+    assert "--" in out.stdout

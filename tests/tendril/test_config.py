@@ -1,0 +1,72 @@
+import math
+from pathlib import Path
+
+import pytest
+
+from tendril import config
+from tendril.config import ConfigError
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "arm.toml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_are_the_paper_arm():
+    cfg = config.load()
+    assert cfg.robot.sections == 3
+    assert cfg.robot.section_length_mm == 84.0
+    assert cfg.robot.sections * cfg.robot.section_length_mm == 252.0
+    assert cfg.robot.outer_diameter_mm[0] == 50.0 and cfg.robot.outer_diameter_mm[-1] == 40.0
+    assert cfg.robot.route_angle_deg == (0.0, 120.0, 240.0)
+    assert cfg.motors.ids == tuple(range(1, 10))
+    assert cfg.sensors.cone_deg == 25.0 and cfg.sensors.max_range_mm == 2000.0
+    assert cfg.sensors.no_target_mm == 8190.0
+    assert cfg.controller.steps_per_rotation == 100
+    assert math.isclose(cfg.robot.kappa_max_per_mm[0] * 252.0, math.radians(60.0))
+
+
+def test_a_file_overrides_only_what_it_names(tmp_path):
+    cfg = config.load(write(tmp_path, "[controller]\nsteps_per_rotation = 50\n"
+                                      "[robot]\ntendon_offset_mm = [21, 18.5, 16]\n"))
+    assert cfg.controller.steps_per_rotation == 50
+    assert cfg.robot.tendon_offset_mm == (21.0, 18.5, 16.0)
+    assert isinstance(cfg.robot.tendon_offset_mm[0], float)
+    assert cfg.robot.unit_length_mm == 42.0
+
+
+def test_config_is_frozen():
+    cfg = config.load()
+    with pytest.raises(AttributeError):
+        cfg.robot.sections = 4
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("[robot]\nsprings = 3\n", ["robot.springs", "arm.toml", "unknown"]),
+        ("[robots]\nsections = 3\n", ["robots", "arm.toml"]),
+        ("[controller]\nsteps_per_rotation = 'many'\n", ["controller.steps_per_rotation", "int"]),
+        ("[controller]\nsteps_per_rotation = 1.5\n", ["controller.steps_per_rotation", "int"]),
+        ("[sim]\nseed = true\n", ["sim.seed", "int"]),
+        ("[robot]\nunit_length_mm = nan\n", ["robot.unit_length_mm", "finite"]),
+        ("[robot]\ntendon_offset_mm = [20, 18]\n", ["robot.tendon_offset_mm", "3 values"]),
+        ("[robot]\ntendon_offset_mm = 20\n", ["robot.tendon_offset_mm", "list"]),
+        ("[controller]\nstrategy = 'strong'\n", ["controller.strategy", "proportional"]),
+        ("[motors]\ndirection = [1, 1, 1, 1, 1, 1, 1, 1, 2]\n", ["motors.direction"]),
+        ("[robot]\nunit_length_mm = -4\n", ["robot.unit_length_mm", "positive"]),
+        ("robot = 3\n", ["robot", "table"]),
+        ("[robot\n", ["not valid TOML", "arm.toml"]),
+    ],
+)
+def test_bad_files_name_the_key_and_the_file(tmp_path, text, words):
+    with pytest.raises(ConfigError) as err:
+        config.load(write(tmp_path, text))
+    for word in words:
+        assert word in str(err.value)
+
+
+def test_missing_file_is_named(tmp_path):
+    with pytest.raises(ConfigError, match=r"nowhere\.toml"):
+        config.load(tmp_path / "nowhere.toml")

@@ -1,0 +1,49 @@
+"""Launcher errors a user meets: unknown names, agents that cannot start, crash loops."""
+
+import subprocess
+import sys
+
+from tendril import launcher
+from tests.conftest import ROOT, free_endpoint
+
+
+def run(*args, timeout=60):
+    return subprocess.run([sys.executable, "launch.py", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_unknown_agent_names_are_listed_with_the_known_ones():
+    out = run("--sim", "--only", "sim,planner")
+    assert out.returncode == 1
+    assert "--only: unknown agent planner" in out.stderr and "circumnutation" in out.stderr
+
+
+def test_only_and_without_pick_agents():
+    assert list(launcher.select("sim", "sim,arbiter", None, "")) == ["sim", "arbiter"]
+    chosen = launcher.select("hardware", None, "rerun_bridge,dynamixel", "lab.wiggle")
+    assert "rerun_bridge" not in chosen and "dynamixel" not in chosen
+    assert chosen["wiggle"] == "lab.wiggle" and chosen["proximity"] == "drivers.proximity"
+
+
+def test_an_agent_that_cannot_start_is_named_with_its_last_lines(tmp_path):
+    out = run("--sim", "--only", "", "--add", "tests.fixtures.nonexistent", "--listen",
+              free_endpoint(), "--out", str(tmp_path))
+    assert out.returncode == 1
+    assert "agent nonexistent (tests.fixtures.nonexistent) could not start" in out.stdout
+    assert "No module named tests.fixtures.nonexistent" in out.stdout
+
+
+def test_a_crash_loop_gives_up_after_max_restarts(tmp_path):
+    out = run("--sim", "--only", "", "--add", "tests.fixtures.talker,tests.fixtures.crasher",
+              "--listen", free_endpoint(), "--max-restarts", "2", "--out", str(tmp_path))
+    assert out.returncode == 1, out.stdout
+    assert "agent crasher died 3 times within 60 s; giving up" in out.stdout
+    assert "RuntimeError: crasher" in out.stdout
+    assert "started crasher (restart 2)" in out.stdout
+
+
+def test_no_episode_result_within_the_timeout_is_an_error(tmp_path):
+    out = run("--sim", "--only", "", "--add", "tests.fixtures.talker", "--listen",
+              free_endpoint(), "--timeout", "2", "--out", str(tmp_path))
+    assert out.returncode == 1
+    assert "no episode result within 2 s" in out.stdout

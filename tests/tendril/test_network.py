@@ -1,0 +1,131 @@
+"""Real router, real agent processes, real launcher (issue: foundation)."""
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+
+from tendril import keys
+from tendril.__main__ import list_agents
+from tendril.messages import BendCmd, Pull, decode
+from tests.conftest import ROOT, alive, free_endpoint, wait_for
+
+FIXTURES = "tests.fixtures.talker,tests.fixtures.listener"
+
+
+def fixtures_launch(launch, endpoint, tmp_path, *extra):
+    return launch("--sim", "--only", "", "--add", FIXTURES, "--listen", endpoint,
+                  "--episodes", "0", "--out", str(tmp_path / "run"), *extra)
+
+
+def test_messages_flow_between_two_agents_through_the_launchers_router(launch, tmp_path):
+    from tendril import bus
+
+    endpoint = free_endpoint()
+    launcher = fixtures_launch(launch, endpoint, tmp_path)
+    launcher.wait_line("all 2 agents live")
+    session = bus.open_session(endpoint, "client")
+    commands, pulls = [], []
+    session.declare_subscriber(keys.BEND_CMD.on("arm0"), lambda s: commands.append(
+        decode(BendCmd, s.payload.to_bytes())))
+    session.declare_subscriber(keys.pull("listener").on("arm0"), lambda s: pulls.append(
+        decode(Pull, s.payload.to_bytes())))
+    wait_for(lambda: len(pulls) >= 20, 10, "20 pulls from the listener")
+    session.close()
+    assert all(p.pull_mm[0] == 1.0 and p.pull_mm[1:] == (0.0,) * 8 for p in pulls)
+    # the talker's commands are numbered; every one of them was seen in order
+    numbers = [int(c.source.split(":")[1]) for c in commands]
+    assert numbers == sorted(numbers) and len(numbers) >= 20
+    assert (tmp_path / "run" / "logs" / "talker.log").read_text().count("live on") == 1
+
+
+def test_the_agents_tool_lists_the_live_agents(launch, tmp_path):
+    endpoint = free_endpoint()
+    launcher = fixtures_launch(launch, endpoint, tmp_path)
+    launcher.wait_line("all 2 agents live")
+    out = subprocess.run([sys.executable, "-m", "tendril", "--connect", endpoint, "agents"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"^listener\s+pid \d+", out.stdout, re.M), out.stdout
+    assert re.search(r"^talker\s+pid \d+", out.stdout, re.M), out.stdout
+    assert "subscribes: bend/cmd" in out.stdout
+    assert "publishes:  bend/cmd, log/talker" in out.stdout
+    as_json = subprocess.run([sys.executable, "-m", "tendril", "--connect", endpoint, "agents",
+                              "--json"], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    infos = {a["name"]: a for a in json.loads(as_json.stdout)}
+    assert set(infos) == {"talker", "listener"}
+    assert infos["listener"]["publishes"] == ["log/listener", "pull/listener"]
+    assert all(alive(a["pid"]) for a in infos.values())
+
+
+def test_echo_and_hz_read_the_network(launch, tmp_path):
+    endpoint = free_endpoint()
+    launcher = fixtures_launch(launch, endpoint, tmp_path)
+    launcher.wait_line("all 2 agents live")
+    tool = [sys.executable, "-m", "tendril", "--connect", endpoint]
+    echo = subprocess.run([*tool, "echo", "pull/*", "--count", "3"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=30)
+    lines = [json.loads(line) for line in echo.stdout.splitlines()]
+    assert len(lines) == 3 and all(line["key"] == "pull/listener" for line in lines)
+    assert lines[0]["pull_mm"][0] == 1.0
+    hz = subprocess.run([*tool, "hz", "bend/cmd", "--duration", "3.5"], cwd=ROOT,
+                        capture_output=True, text=True, timeout=30)
+    rates = [float(x) for x in re.findall(r"([\d.]+) Hz", hz.stdout)]
+    assert rates and 25 <= rates[-1] <= 60, hz.stdout  # the talker publishes at 50 Hz
+
+
+def test_kill_9_of_an_agent_is_restarted_within_1_s(launch, tmp_path):
+    from tendril import bus
+
+    endpoint = free_endpoint()
+    launcher = fixtures_launch(launch, endpoint, tmp_path)
+    launcher.wait_line("all 2 agents live")
+    pid = int(re.search(r"started listener, pid (\d+)", launcher.output()).group(1))
+    mark = len(launcher.lines)
+    killed_at = time.monotonic()
+    subprocess.run(["kill", "-9", str(pid)], check=True)
+    line = launcher.wait_line("started listener (restart 1)", timeout_s=5, after=mark)
+    restarted_s = time.monotonic() - killed_at
+    assert restarted_s < 1.0, f"restarted after {restarted_s:.2f} s"
+    new_pid = int(line.rsplit("pid ", 1)[1])
+    assert new_pid != pid and alive(new_pid) and not alive(pid)
+    session = bus.open_session(endpoint, "client")
+    wait_for(lambda: any(a.pid == new_pid for a in list_agents(session, "arm0")), 10,
+             "the restarted listener to answer its info query")
+    session.close()
+
+
+def test_ctrl_c_ends_everything_within_3_s(launch, tmp_path):
+    endpoint = free_endpoint()
+    launcher = fixtures_launch(launch, endpoint, tmp_path)
+    launcher.wait_line("all 2 agents live")
+    pids = [int(p) for p in re.findall(r"started \w+, pid (\d+)", launcher.output())]
+    assert len(pids) == 2
+    start = time.monotonic()
+    launcher.proc.send_signal(signal.SIGINT)
+    assert launcher.wait(3.0) == 0, launcher.output()
+    assert time.monotonic() - start < 3.0
+    assert not any(alive(p) for p in pids)
+    assert "ignored SIGTERM" not in launcher.output()
+
+
+def test_a_second_launcher_adds_agents_with_connect(launch, tmp_path):
+    endpoint = free_endpoint()
+    first = launch("--sim", "--only", "", "--add", "tests.fixtures.talker", "--listen", endpoint,
+                   "--episodes", "0", "--out", str(tmp_path / "a"))
+    first.wait_line("all 1 agents live")
+    second = launch("--sim", "--only", "", "--add", "tests.fixtures.listener", "--connect",
+                    endpoint, "--episodes", "0", "--out", str(tmp_path / "b"))
+    second.wait_line("all 1 agents live")
+    from tendril import bus
+
+    session = bus.open_session(endpoint, "client")
+    names = wait_for(lambda: {a.name for a in list_agents(session, "arm0")} >= {"talker",
+                     "listener"}, 10, "both agents on the first router")
+    assert names
+    pulls = []
+    session.declare_subscriber(keys.pull("listener").on("arm0"), lambda s: pulls.append(s))
+    wait_for(lambda: len(pulls) >= 5, 10, "the remote listener answering the talker")
+    session.close()
