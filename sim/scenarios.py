@@ -157,7 +157,8 @@ def _placement(p: dict[str, Any], path: Path, i: int) -> Placement:
 def _table(
     data: Any, schema: dict[str, tuple[str, Callable[[Any], Any]]], path: Path, prefix: str
 ) -> dict[str, Any]:
-    """`data` checked against `schema` (key -> (what it must be, converter or None))."""
+    """`data` checked against `schema`: key -> (what it must be, a converter that returns
+    the value or None when it is wrong)."""
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: '{prefix.rstrip('.')}' must be a table, got {data!r}")
     unknown = sorted(data.keys() - schema.keys())

@@ -191,4 +191,5 @@ class ServoBank:
 
     def _update_temperature(self, dt_s: float) -> None:
         steady = self._ambient_c + self._heating * (self._current_ma / 1000.0) ** 2
-        self._temperature += (steady - self._temperature) * -math.expm1(-dt_s / self._thermal_time_s)
+        settled = -math.expm1(-dt_s / self._thermal_time_s)  # first-order lag over dt_s
+        self._temperature += (steady - self._temperature) * settled

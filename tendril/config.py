@@ -24,6 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
+from tendril.messages import SECTIONS as PROTOCOL_SECTIONS
+from tendril.messages import SENSORS as PROTOCOL_SENSORS
+
 ROUTES = 3
 """Tendons per section, one per actuation route, 120 degrees apart (paper II)."""
 
@@ -227,6 +230,12 @@ def _coerce(hint: Any, value: Any, where: str, key: str) -> Any:
 def _checked(cfg: Config, where: str) -> Config:
     """Cross-field checks: list lengths that follow from the counts."""
     robot, n_motors, n_sensors = cfg.robot, cfg.robot.motor_count, len(cfg.sensors.azimuth_deg)
+    if (robot.sections, n_sensors) != (PROTOCOL_SECTIONS, PROTOCOL_SENSORS):
+        raise ConfigError(
+            f"{where}: the protocol carries {PROTOCOL_SECTIONS} sections and {PROTOCOL_SENSORS} "
+            f"sensors (docs/protocol.md); got robot.sections = {robot.sections} and "
+            f"{n_sensors} values in sensors.azimuth_deg"
+        )
     lengths = {
         "robot.outer_diameter_mm": (robot.outer_diameter_mm, robot.sections),
         "robot.tendon_offset_mm": (robot.tendon_offset_mm, robot.sections),

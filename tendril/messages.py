@@ -20,6 +20,7 @@ from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
 
 import msgpack
 
+SECTIONS = 3
 MOTORS = 9
 SENSORS = 3
 
@@ -81,10 +82,18 @@ class Target:
 
 @dataclass(frozen=True, kw_only=True)
 class SimTruth(Message):
+    """The simulator's ground truth: what motion capture would show on the bench."""
+
     backbone_mm: tuple[Point, ...]
     tip_mm: Point
     targets: tuple[Target, ...]
     distance_mm: float
+    """Arm to nearest target surface; 0 at contact."""
+    contact: bool
+    slack: Annotated[tuple[bool, ...], MOTORS]
+    """Tendons that carry no tension: their pull asked a segment to lengthen."""
+    clamped: Annotated[tuple[bool, ...], SECTIONS]
+    """Sections held at their rest or solid length."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -196,7 +197,7 @@ def test_update_rate_matches_the_device_at_the_sim_tick() -> None:
     for _ in range(500):  # 10 s of simulated time, summed the way the simulator sums it
         readings.append(tuple(model.read(*sensor_facing(400.0), t_s=t)[0]))
         t += tick
-    updates = 1 + sum(a != b for a, b in zip(readings, readings[1:], strict=False))
+    updates = 1 + sum(a != b for a, b in itertools.pairwise(readings))
     assert updates == math.floor(499 * tick / sensors.timing_budget_s) + 1
 
 

@@ -12,11 +12,12 @@ from sim import scenarios as sc
 from tendril.config import Robot, Sensors
 from tendril.messages import Target
 
-HALF_ANGLE = math.radians(Sensors().cone_deg) / 2
+ROBOT, SENSORS = Robot(), Sensors()
+HALF_ANGLE = math.radians(SENSORS.cone_deg) / 2
 
 
 def standin_workspace(
-    robot: Robot = Robot(), sensors: Sensors = Sensors(), bends: int = 61, azimuths: int = 180
+    robot: Robot = ROBOT, sensors: Sensors = SENSORS, bends: int = 61, azimuths: int = 180
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tip points (N, 3), sensor origins and axes (N, 3, 3) of the whole arm bent uniformly.
 
@@ -103,8 +104,9 @@ def test_paper_placements_cover_the_workspace(name: str, count: int, radius: flo
     assert {(True, True), (False, True), (False, False)} <= kinds
     quadrants = {int(np.degrees(np.arctan2(y, x)) % 360 // 90) for x, y, _ in centres
                  if math.hypot(x, y) > 1.0}
-    assert quadrants == {0, 1, 2, 3}
-    assert np.ptp(centres[:, 2]) > 200.0 and np.ptp(np.linalg.norm(centres, axis=1)) > 200.0
+    assert quadrants == {0, 1, 2, 3}  # azimuths all around
+    assert np.ptp(centres[:, 2]) > 200.0  # heights
+    assert np.ptp(np.hypot(centres[:, 0], centres[:, 1])) > 200.0  # distances from the axis
 
 
 def test_tag_placement_reach_and_sight() -> None:
@@ -115,7 +117,7 @@ def test_tag_placement_reach_and_sight() -> None:
         False, True)
     behind = [Target((0.0, 0.0, -500.0), 50.0)]
     assert sc.tag_placement(behind, tips, origins, axes, HALF_ANGLE) == (False, False)
-    far = [Target((0.0, 0.0, 252.0 + 3000.0), 1000.0)]
+    far = [Target((0.0, 0.0, 252.0 + 3000.0), 1500.0)]  # 1661 mm along a cone edge
     assert sc.tag_placement(far, tips, origins, axes, HALF_ANGLE).observable
     assert not sc.tag_placement(far, tips, origins, axes, HALF_ANGLE, max_range_mm=1000.0)[1]
 
@@ -128,7 +130,7 @@ def test_load_by_path_and_find_a_placement(tmp_path: Path) -> None:
     placement = scenario.placement("p")
     assert placement.targets == (Target((1.0, 2.0, 3.0), 4.0),)
     assert isinstance(placement.targets[0].center_mm, tuple)
-    with pytest.raises(sc.ScenarioError, match="no placement 'q' .*placements: p"):
+    with pytest.raises(sc.ScenarioError, match=r"no placement 'q' .*placements: p"):
         scenario.placement("q")
 
 
@@ -186,8 +188,8 @@ def test_empty_placements_and_missing_files(tmp_path: Path) -> None:
     path.write_text('name = "e"\ndescription = ""\nplacements = []\n')
     with pytest.raises(sc.ScenarioError, match="'placements' is empty"):
         sc.load_scenario(path)
-    with pytest.raises(sc.ScenarioError, match="no scenario 'nosuch'.*nosuch.toml does not "
-                       "exist.*available: .*default.*paper_100"):
+    with pytest.raises(sc.ScenarioError, match=r"no scenario 'nosuch'.*nosuch.toml does not "
+                       r"exist.*available: .*default.*paper_100"):
         sc.load_scenario("nosuch")
-    with pytest.raises(sc.ScenarioError, match="gone.toml does not exist"):
+    with pytest.raises(sc.ScenarioError, match=r"gone\.toml does not exist"):
         sc.load_scenario(tmp_path / "gone.toml")

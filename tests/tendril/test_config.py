@@ -70,3 +70,8 @@ def test_bad_files_name_the_key_and_the_file(tmp_path, text, words):
 def test_missing_file_is_named(tmp_path):
     with pytest.raises(ConfigError, match=r"nowhere\.toml"):
         config.load(tmp_path / "nowhere.toml")
+
+
+def test_the_counts_the_protocol_carries_are_enforced(tmp_path):
+    with pytest.raises(ConfigError, match="protocol carries 3 sections"):
+        config.load(write(tmp_path, "[robot]\nsections = 4\n"))
