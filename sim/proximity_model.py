@@ -122,8 +122,8 @@ class ProximityModel:
         `t_s`."""
         if self._epoch_s is None:
             self._epoch_s = t_s
-        elapsed = (t_s - self._epoch_s) / self.sensors.timing_budget_s
-        measurement = math.floor(elapsed + _CLOCK_SLACK)
+        budgets = (t_s - self._epoch_s) / self.sensors.timing_budget_s
+        measurement = math.floor(budgets + _CLOCK_SLACK)
         if measurement > self._measurement:
             self._measurement = measurement
             exact = cone_sphere_range(origins, axes, self.half_angle_rad, centres, radii)

@@ -1,8 +1,10 @@
 """The Agent base: one behaviour, one OS process, talking over Zenoh.
 
-A behaviour declares its inputs with `@on(key)`, its periodic work with
-`@every(seconds)`, and returns the message it wants published (`out=`), or calls
-`self.publish`. The base hides the rest: the session, the liveliness token
+A behaviour declares its inputs with `@on(key)`, a rule over several inputs with
+`@each_tick(key, key, ...)`, its periodic work with `@every(seconds)`, and returns
+the message it wants published (`out=`), or calls `self.publish`. Outgoing
+messages left at the default `t` and `tick` are stamped with the agent's clock
+and the tick being handled. The base hides the rest: the session, the liveliness token
 `agents/<name>` and the `agents/<name>/info` queryable, one liveliness token per
 key it publishes, the msgpack codec, the command line, logging to stderr and to
 `log/<name>`, and a clean exit on every way out.
@@ -22,6 +24,7 @@ message is dropped, counted and logged; the handler never sees it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import queue
@@ -51,6 +54,8 @@ class _Input:
     key: keys.Key
     handler: str
     out: keys.Key | None
+    join: _TickJoin | None = None
+    slot: int = 0
 
 
 @dataclass(frozen=True)
@@ -69,6 +74,24 @@ def on(key: keys.Key, *, out: keys.Key | None = None) -> Callable:
 
     def mark(fn: Callable) -> Callable:
         fn._tendril_input = (key, out)
+        return fn
+
+    return mark
+
+
+def each_tick(*inputs: keys.Key, out: keys.Key | None = None) -> Callable:
+    """Run the method once per tick with that tick's message of every input, in order;
+    publish what it returns on `out`.
+
+    Lockstep (DESIGN section 5): tick n runs once every live publisher of each input
+    (its `agents/*/pub/<key>` token) has delivered tick n, or after the config's
+    `arbiter.lockstep_timeout_s` with what has come (a warning names what is missing).
+    A wildcard input passes a dict {relative key: message}. Realtime (tick -1): the
+    method runs on every message, with the latest message of each other input.
+    """
+
+    def mark(fn: Callable) -> Callable:
+        fn._tendril_tick = (inputs, out)
         return fn
 
     return mark
@@ -113,11 +136,18 @@ class Agent:
         self._inputs = [
             _Input(key, attr, out) for attr, (key, out) in _marked(type(self), "_tendril_input")
         ]
+        for attr, (inputs, out) in _marked(type(self), "_tendril_tick"):
+            join = _TickJoin(self, inputs, attr, out, cfg.arbiter.lockstep_timeout_s)
+            self._inputs += [_Input(k, attr, out, join, i) for i, k in enumerate(inputs)]
+        self._joins = list({id(i.join): i.join for i in self._inputs if i.join}.values())
+        self.tick = -1
+        """The tick being handled; -1 outside lockstep."""
+        self._tick_t: float | None = None
         self._timers = [
             _Timer(period_s, attr, out)
             for attr, (period_s, out) in _marked(type(self), "_tendril_timer")
         ]
-        outs = [i.out for i in self._inputs + self._timers if i.out] + list(self.publishes)
+        outs = [i.out for i in [*self._inputs, *self._timers] if i.out] + list(self.publishes)
         self._outputs: dict[str, keys.Key] = {k.expr: k for k in outs}
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stopping = threading.Event()
@@ -141,13 +171,17 @@ class Agent:
     # -- what a behaviour calls ------------------------------------------------------
 
     def publish(self, key: keys.Key, msg: Message) -> None:
+        """Send `msg` on `key`, stamped with `now()` and `self.tick` if left at the defaults."""
         if key.expr not in self._outputs:
             raise KeyError(f"{self.name} publishes {key.expr} but did not declare it")
+        if msg.t == 0.0 and msg.tick == -1:
+            msg = dataclasses.replace(msg, t=self.now(), tick=self.tick)
         self._publishers[key.expr].put(encode(msg))
 
     def now(self) -> float:
-        """Seconds on this agent's clock (wall time, comparable across machines)."""
-        return time.time()
+        """Seconds on this agent's clock: the handled message's time in lockstep (simulated
+        time), wall time otherwise (comparable across machines)."""
+        return self._tick_t if self._tick_t is not None else time.time()
 
     def live_publishers(self, key: keys.Key) -> frozenset[str]:
         """The relative keys matching `key` that some live agent holds a publisher token for."""
@@ -248,6 +282,9 @@ class Agent:
                 index, full_key, payload = item
                 self._deliver(self._inputs[index], full_key[prefix_len:], payload)
             now = time.monotonic()
+            for join in self._joins:
+                for tick, args in join.overdue(now):
+                    self._run_tick(join, tick, args)
             for i, timer in enumerate(self._timers):
                 if now >= due[i] and not self._stopping.is_set():
                     due[i] = max(due[i] + timer.period_s, now)
@@ -259,8 +296,19 @@ class Agent:
         except BadPayload as e:
             self._drop(key, str(e))
             return
+        if spec.join is not None:
+            for tick, args in spec.join.offer(spec.slot, key, msg, time.monotonic()):
+                self._run_tick(spec.join, tick, args)
+            return
         extra = (key,) if "*" in spec.key.expr else ()
+        self.tick, self._tick_t = msg.tick, msg.t if msg.tick >= 0 else None
         self._call(spec.handler, spec.out, msg, *extra)
+
+    def _run_tick(self, join: _TickJoin, tick: int, args: list[Any]) -> None:
+        self.tick = tick
+        stamps = [m.t for a in args for m in (a.values() if isinstance(a, dict) else [a])]
+        self._tick_t = max(stamps) if tick >= 0 and stamps else None
+        self._call(join.handler, join.out, *args)
 
     def _call(self, handler: str, out: keys.Key | None, *args: Any) -> None:
         try:
@@ -299,6 +347,81 @@ class Agent:
         stderr.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         self.log.addHandler(stderr)
         self.log.addHandler(_NetworkLog(self))
+
+
+class _TickJoin:
+    """Gathers the inputs of one `@each_tick` handler and says when a tick may run."""
+
+    def __init__(self, agent: Agent, inputs: Sequence[keys.Key], handler: str,
+                 out: keys.Key | None, timeout_s: float) -> None:
+        self.agent = agent
+        self.inputs = inputs
+        self.handler = handler
+        self.out = out
+        self.timeout_s = timeout_s
+        self.wildcard = ["*" in k.expr for k in inputs]
+        self.latest: list[dict[str, Message]] = [{} for _ in inputs]
+        self.pending: dict[int, list[dict[str, Message]]] = {}
+        self.first_seen: dict[int, float] = {}
+        self.done = -1
+
+    def _args(self, per_input: list[dict[str, Message]]) -> list[Any] | None:
+        """Handler arguments, or None while a single-key input has no message."""
+        args = []
+        for wildcard, got in zip(self.wildcard, per_input, strict=True):
+            if wildcard:
+                args.append(dict(sorted(got.items())))
+            elif got:
+                args.append(next(iter(got.values())))
+            else:
+                return None
+        return args
+
+    def offer(self, slot: int, key: str, msg: Message, now: float) -> list[tuple[int, list]]:
+        if msg.tick < 0:
+            self.latest[slot][key] = msg
+            args = self._args(self.latest)
+            return [] if args is None else [(-1, args)]
+        if msg.tick <= self.done:
+            return []  # a resent tick already handled
+        tick = self.pending.setdefault(msg.tick, [{} for _ in self.inputs])
+        self.first_seen.setdefault(msg.tick, now)
+        tick[slot][key] = msg
+        return self._release(self._complete)
+
+    def _complete(self, n: int) -> bool:
+        for key, got in zip(self.inputs, self.pending[n], strict=True):
+            live = self.agent.live_publishers(key)
+            if not live <= got.keys() or not (got or "*" in key.expr):
+                return False
+        return True
+
+    def overdue(self, now: float) -> list[tuple[int, list]]:
+        def late(n: int) -> bool:
+            if now - self.first_seen[n] < self.timeout_s:
+                return False
+            missing = [k.expr for k, got in zip(self.inputs, self.pending[n], strict=True)
+                       if not self.agent.live_publishers(k) <= got.keys()]
+            self.agent.log.warning("tick %d: ran without %s after %.1f s", n,
+                                   ", ".join(missing), self.timeout_s)
+            return self._args(self.pending[n]) is not None
+
+        return self._release(late)
+
+    def _release(self, ready: Callable[[int], bool]) -> list[tuple[int, list]]:
+        """The oldest pending tick, if ready, else the newest ready one (older ones are
+        abandoned: they will not complete once a later tick has)."""
+        for n in sorted(self.pending, reverse=True):
+            if ready(n):
+                args = self._args(self.pending[n])
+                if args is None:
+                    continue
+                for old in [m for m in self.pending if m <= n]:
+                    del self.pending[old]
+                    del self.first_seen[old]
+                self.done = n
+                return [(n, args)]
+        return []
 
 
 class _NetworkLog(logging.Handler):

@@ -139,8 +139,14 @@ class Arbiter:
 @dataclass(frozen=True)
 class Sim:
     tick_s: float = 0.02
+    """Simulated seconds per tick; in realtime mode also the wall period."""
+    lockstep: bool = True
+    """Advance one tick only when the goal of the last one has arrived (DESIGN section 5)."""
     seed: int = 0
     scenario: str = "default"
+    """A name in sim/scenarios/ or a path to a scenario TOML file."""
+    placement: int = 0
+    """Which placement of the scenario this episode uses."""
 
 
 @dataclass(frozen=True)
@@ -179,6 +185,45 @@ def load(path: str | Path | None = None) -> Config:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     return _checked(_build(Config, data, str(path), ""), str(path))
+
+
+def override(cfg: Config, settings: dict[str, Any], where: str = "--set") -> Config:
+    """`cfg` with dotted keys replaced, e.g. {"sim.seed": 3}, checked like a file."""
+    tables: dict[str, dict[str, Any]] = {}
+    for dotted, value in settings.items():
+        table, _, key = dotted.partition(".")
+        tables.setdefault(table, {})[key] = value
+    data = {name: {**dataclasses.asdict(getattr(cfg, name)), **values}
+            for name, values in tables.items()}
+    rebuilt = _build(Config, _as_toml_values(data), where, "")
+    return _checked(dataclasses.replace(cfg, **{n: getattr(rebuilt, n) for n in tables}), where)
+
+
+def dump(cfg: Config) -> str:
+    """`cfg` as a TOML file that `load` reads back to an equal Config."""
+    lines = []
+    for table in dataclasses.fields(cfg):
+        lines.append(f"[{table.name}]")
+        for key, value in dataclasses.asdict(getattr(cfg, table.name)).items():
+            lines.append(f"{key} = {_toml_value(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(value)
+
+
+def _as_toml_values(data: dict[str, Any]) -> dict[str, Any]:
+    """Tuples as lists, as a TOML file would give them."""
+    return {k: _as_toml_values(v) if isinstance(v, dict) else
+            list(v) if isinstance(v, tuple) else v for k, v in data.items()}
 
 
 def _build(cls: type, data: Any, where: str, prefix: str) -> Any:

@@ -20,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,6 +88,16 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--add", metavar="MODULES", default="",
                    help="extra agent modules to run, e.g. mylab.wiggle (comma-separated)")
     p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's values)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override one config value, e.g. --set controller.rotations=4 "
+                   "(repeatable; VALUE is TOML)")
+    p.add_argument("--scenario", help="sim: scenario name in sim/scenarios/ or a TOML path")
+    p.add_argument("--placement", type=int, help="sim: which placement of the scenario")
+    p.add_argument("--seed", type=int, help="sim: random seed (sensor noise)")
+    p.add_argument("--strategy", choices=("off", "constant", "proportional"),
+                   help="antagonist resistance while reaching (default: proportional)")
+    p.add_argument("--realtime", action="store_true",
+                   help="sim: run on the wall clock instead of in lockstep")
     p.add_argument("--arm", help="arm name, the key prefix tendril/<arm>/ (default: arm0)")
     p.add_argument("--out", metavar="DIR", help="run folder (default: runs/<run id>)")
     p.add_argument("--episodes", type=int, default=1,
@@ -123,6 +134,24 @@ def select(mode: str, only: str | None, without: str | None, add: str) -> dict[s
     return chosen
 
 
+def _settings(args: argparse.Namespace) -> dict[str, object]:
+    """The config values the command line sets: --set KEY=VALUE and the shortcut flags."""
+    settings: dict[str, object] = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise LaunchError(f"--set {item}: expected KEY=VALUE, e.g. sim.seed=3")
+        try:
+            settings[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            settings[key.strip()] = value  # a bare word is a string
+    shortcuts = {"sim.scenario": args.scenario, "sim.placement": args.placement,
+                 "sim.seed": args.seed, "controller.strategy": args.strategy,
+                 "sim.lockstep": False if args.realtime else None}
+    settings.update({k: v for k, v in shortcuts.items() if v is not None})
+    return settings
+
+
 def _split(names: str | None) -> list[str]:
     return [n.strip() for n in (names or "").split(",") if n.strip()]
 
@@ -136,15 +165,15 @@ def _die_with_parent() -> None:
 class Launcher:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
-        self.cfg = config.load(args.config)
+        self.cfg = config.override(config.load(args.config), _settings(args))
         self.arm = args.arm or self.cfg.network.arm
         run_id = time.strftime("%Y%m%d-%H%M%S") + f"-{args.mode}"
         self.out = Path(args.out or Path("runs") / run_id)
         self.endpoint = args.connect or _local(args.listen)
         agents = select(args.mode, args.only, args.without, args.add)
-        common = ["--arm", self.arm, "--connect", self.endpoint, "--run-dir", str(self.out)]
-        if args.config:
-            common += ["--config", str(Path(args.config).resolve())]
+        self.config_path = (self.out / "config.toml").resolve()
+        common = ["--arm", self.arm, "--connect", self.endpoint, "--run-dir", str(self.out),
+                  "--config", str(self.config_path)]
         if args.log_level:
             common += ["--log-level", args.log_level]
         self.children = [
@@ -162,8 +191,8 @@ class Launcher:
             print(line, flush=True)
 
     def run(self) -> int:
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "logs").mkdir(exist_ok=True)
+        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        self.config_path.write_text(config.dump(self.cfg))
         router = None if self.args.connect else bus.open_router(self.args.listen)
         session = bus.open_session(self.endpoint, "client")
         where = (f"joined {self.args.connect}" if self.args.connect

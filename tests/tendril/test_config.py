@@ -75,3 +75,21 @@ def test_missing_file_is_named(tmp_path):
 def test_the_counts_the_protocol_carries_are_enforced(tmp_path):
     with pytest.raises(ConfigError, match="protocol carries 3 sections"):
         config.load(write(tmp_path, "[robot]\nsections = 4\n"))
+
+
+def test_dump_reads_back_equal(tmp_path):
+    cfg = config.override(config.load(), {"sim.seed": 7, "controller.strategy": "constant",
+                                          "sim.scenario": 'a "quoted" \\ name'})
+    path = tmp_path / "effective.toml"
+    path.write_text(config.dump(cfg))
+    assert config.load(path) == cfg
+
+
+def test_overrides_are_checked_like_a_file():
+    cfg = config.override(config.load(), {"sim.seed": 3, "robot.tendon_offset_mm": [1, 2, 3]})
+    assert cfg.sim.seed == 3 and cfg.robot.tendon_offset_mm == (1.0, 2.0, 3.0)
+    assert cfg.sim.tick_s == config.Sim().tick_s
+    with pytest.raises(ConfigError, match=r"sim\.sede"):
+        config.override(cfg, {"sim.sede": 3})
+    with pytest.raises(ConfigError, match=r"'sim\.seed' must be int"):
+        config.override(cfg, {"sim.seed": "three"})

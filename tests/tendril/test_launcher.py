@@ -47,3 +47,19 @@ def test_no_episode_result_within_the_timeout_is_an_error(tmp_path):
               free_endpoint(), "--timeout", "2", "--out", str(tmp_path))
     assert out.returncode == 1
     assert "no episode result within 2 s" in out.stdout
+
+
+def test_the_effective_config_is_written_and_handed_to_every_agent(tmp_path):
+    out = run("--sim", "--only", "", "--add", "tests.fixtures.talker", "--listen",
+              free_endpoint(), "--timeout", "1", "--seed", "9", "--set", "controller.rotations=4",
+              "--set", "sim.scenario=paper_100", "--out", str(tmp_path))
+    from tendril import config
+
+    cfg = config.load(tmp_path / "config.toml")
+    assert (cfg.sim.seed, cfg.controller.rotations, cfg.sim.scenario) == (9, 4, "paper_100")
+    assert "no episode result" in out.stdout
+
+
+def test_a_wrong_set_key_is_named(tmp_path):
+    out = run("--sim", "--set", "controller.rotation=4", "--out", str(tmp_path))
+    assert out.returncode == 1 and "controller.rotation" in out.stderr
