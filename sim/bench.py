@@ -38,12 +38,8 @@ def _median_s(call: Callable[[], object], number: int, repeats: int) -> float:
 
 
 def fast_pulls(robot: Robot, rng: np.random.Generator, count: int) -> np.ndarray:
-    """Pull vectors on the all-taut path: shortening of every section with a little bend."""
-    base = rng.uniform(2.0, 6.0, (count, robot.sections, 1))
-    bend = rng.uniform(-0.3, 0.3, (count, robot.sections, 3))
-    short = base * (1.0 + bend)
-    pulls = np.cumsum(short[:, ::-1], axis=1)[:, ::-1]
-    return pulls.reshape(count, -1)
+    """Pull vectors on the all-taut path: those that hold random tendon tensions."""
+    return kinematics.pulls_for_tensions(rng.uniform(0.0, 1.0, (count, 9)), robot)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -97,8 +97,10 @@ def each_tick(*inputs: keys.Key, out: keys.Key | None = None) -> Callable:
     return mark
 
 
-def every(period_s: float, *, out: keys.Key | None = None) -> Callable:
-    """Run the method every `period_s` seconds; publish what it returns on `out`."""
+def every(period_s: float | Callable[[config.Config], float], *,
+          out: keys.Key | None = None) -> Callable:
+    """Run the method every `period_s` seconds (a number, or a function of the config,
+    e.g. `lambda cfg: cfg.sim.tick_s`); publish what it returns on `out`."""
 
     def mark(fn: Callable) -> Callable:
         fn._tendril_timer = (period_s, out)
@@ -144,7 +146,7 @@ class Agent:
         """The tick being handled; -1 outside lockstep."""
         self._tick_t: float | None = None
         self._timers = [
-            _Timer(period_s, attr, out)
+            _Timer(period_s(cfg) if callable(period_s) else period_s, attr, out)
             for attr, (period_s, out) in _marked(type(self), "_tendril_timer")
         ]
         outs = [i.out for i in [*self._inputs, *self._timers] if i.out] + list(self.publishes)

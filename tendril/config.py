@@ -59,6 +59,10 @@ class Robot:
     """EI of a section's spring backbone with its rubber bands."""
     axial_stiffness_n_per_mm: float = 0.5
     """Axial stiffness of a section's spring backbone."""
+    spring_preload_n: float = 10.0
+    """Axial force of the preloaded spring at rest length: it keeps every tendon taut
+    (paper II: "the system always remains in tension"), so the antagonists of a bend
+    hold and the section shortens rather than letting them go slack."""
 
     @property
     def section_length_mm(self) -> float:

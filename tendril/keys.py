@@ -37,6 +37,7 @@ MOTOR_GOAL = Key("motor/goal", m.MotorGoal)
 MOTOR_STATE = Key("motor/state", m.MotorState)
 SENSOR_PROXIMITY = Key("sensor/proximity", m.Proximity)
 SIM_TRUTH = Key("sim/truth", m.SimTruth)
+SIM_DISTURB = Key("sim/disturb", m.SimDisturb)
 BEND_CMD = Key("bend/cmd", m.BendCmd)
 PULL_ANY = Key("pull/*", m.Pull)
 RESIST_MODE = Key("resist/mode", m.ResistMode)
@@ -49,8 +50,8 @@ AGENT_INFO_ANY = Key("agents/*/info", m.AgentInfo)
 AGENTS_ANY = "agents/*"
 """Liveliness tokens of the live agents, one per agent."""
 
-ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, BEND_CMD, PULL_ANY,
-       RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, AGENT_INFO_ANY)
+ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, SIM_DISTURB, BEND_CMD,
+       PULL_ANY, RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, AGENT_INFO_ANY)
 
 
 def pull(behaviour: str) -> Key:

@@ -555,6 +555,24 @@ def pulls_for_shape(length_mm: ArrayLike, curvature_per_mm: ArrayLike, plane_rad
     return pulls_for_segments(shape_segment_lengths(shape, robot), robot)
 
 
+def pulls_for_tensions(tension_n: ArrayLike, robot: Robot) -> FloatArray:
+    """(..., 9) pulls whose all-taut shape holds these tendon tensions (..., 9) in
+    equilibrium: the inverse of the tension map of `shape_from_pulls`. Every tension >= 0
+    (and a shape above solid length) puts the result on the all-taut path."""
+    m = _model(robot)
+    lam = np.asarray(tension_n, float)
+    lam = lam.reshape((*lam.shape[:-1], m.sections, ROUTES))
+    carried = np.cumsum(lam[..., ::-1, :], axis=-2)[..., ::-1, :]
+    d = np.asarray(m.offset)[:, None]
+    dl = -carried.sum(axis=-1) / m.k_axial
+    kb = np.asarray(m.k_bend)
+    tx = (d * carried * np.asarray(m.cos_b)).sum(axis=-1) / kb
+    ty = (d * carried * np.asarray(m.sin_b)).sum(axis=-1) / kb
+    length = dl + np.asarray(m.rest)
+    theta = np.hypot(tx, ty)
+    return pulls_for_shape(length, theta / length, np.arctan2(ty, tx), robot)
+
+
 # ---------------------------------------------------------------- frames and points
 
 

@@ -97,6 +97,16 @@ class SimTruth(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
+class SimDisturb(Message):
+    """A disturbance injected into the simulator, for the robustness experiments."""
+
+    tendon_offset_mm: Floats9
+    """Tendon length lost (+) since calibration, as a slipped spool would."""
+    targets: tuple[Target, ...] | None
+    """Where the targets are now; nil leaves them where they are."""
+
+
+@dataclass(frozen=True, kw_only=True)
 class BendCmd(Message):
     direction_rad: float
     amplitude_mm: float

@@ -1,0 +1,108 @@
+"""The simulator process driven through a real router, in lockstep and in realtime."""
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tendril import keys
+from tendril.messages import Clock, MotorGoal, MotorState, Proximity, SimTruth, decode, encode
+from tests.conftest import wait_for
+
+GOAL = (4.0, 0.0, 0.0, 8.0, 0.0, 0.0, 12.0, 0.0, 0.0)
+
+
+def sensor0_at_rest():
+    """Sensor 0 by hand: azimuth 60 deg, 20 mm out, on the tip plate (z = 252 mm),
+    looking 30 deg outward from the tip axis."""
+    az, tilt = math.radians(60.0), math.radians(30.0)
+    origin = np.array([20.0 * math.cos(az), 20.0 * math.sin(az), 252.0])
+    axis = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
+    return origin, axis
+
+
+@pytest.fixture
+def bench(tmp_path):
+    """A config whose scenario puts a 100 mm sphere 250 mm in front of sensor 0, no noise."""
+    origin, axis = sensor0_at_rest()
+    centre = origin + 300.0 * axis
+    scenario = tmp_path / "front.toml"
+    scenario.write_text(
+        'name = "front"\ndescription = "a target in front of sensor 0"\n[[placements]]\n'
+        f'name = "front"\ntargets = [{{center_mm = {centre.tolist()}, radius_mm = 50.0}}]\n'
+        "reachable = false\nobservable = true\n")
+
+    def write(lockstep: bool):
+        path = tmp_path / f"sim-{lockstep}.toml"
+        path.write_text(f'[sim]\nscenario = "{scenario}"\nlockstep = {str(lockstep).lower()}\n'
+                        "[sensors]\nnoise_mm = 0.0\nnoise_fraction = 0.0\n")
+        return str(path)
+
+    return write
+
+
+class Listen:
+    """Collects the decoded messages of some keys."""
+
+    def __init__(self, session, *pairs):
+        self.got = {k.expr: [] for k, _ in pairs}
+        self.lock = threading.Lock()
+        self.subs = [session.declare_subscriber(k.on("arm0"), self._keep(k)) for k, _ in pairs]
+
+    def _keep(self, key):
+        def keep(sample):
+            with self.lock:
+                self.got[key.expr].append(decode(key.message, sample.payload.to_bytes()))
+        return keep
+
+    def __getitem__(self, key):
+        with self.lock:
+            return list(self.got[key.expr])
+
+
+def test_lockstep_advances_one_tick_per_goal_and_tracks_it(spawn, client, bench):
+    listen = Listen(client, (keys.CLOCK, Clock), (keys.MOTOR_STATE, MotorState),
+                    (keys.SENSOR_PROXIMITY, Proximity), (keys.SIM_TRUTH, SimTruth))
+    spawn("sim", "--config", bench(lockstep=True))
+    wait_for(lambda: listen[keys.CLOCK], 20, "tick 0 of the simulator")
+    reading = listen[keys.SENSOR_PROXIMITY][-1]
+    assert reading.tick == 0
+    assert reading.range_mm[0] == pytest.approx(250.0, abs=1e-6)
+    assert reading.range_mm[1:] == (None, None) and reading.status == (0, 4, 4)
+    truth = listen[keys.SIM_TRUTH][-1]
+    assert truth.tip_mm == pytest.approx((0.0, 0.0, 252.0))
+    # no goal, no tick: only tick 0 is ever sent, however long we wait
+    time.sleep(1.0)
+    assert {c.tick for c in listen[keys.CLOCK]} == {0}
+    goal = client.declare_publisher(keys.MOTOR_GOAL.on("arm0"))
+    for tick in range(60):
+        goal.put(encode(MotorGoal(t=0.0, tick=tick, pull_mm=GOAL)))
+        wait_for(lambda t=tick: any(c.tick == t + 1 for c in listen[keys.CLOCK]), 10,
+                 f"tick {tick + 1}")
+    clocks = [c for c in listen[keys.CLOCK] if c.tick > 0]
+    assert [c.tick for c in clocks] == list(range(1, 61))
+    assert clocks[-1].t == pytest.approx(60 * 0.02)
+    state = next(s for s in listen[keys.MOTOR_STATE] if s.tick == 60)
+    assert state.pull_mm == pytest.approx(GOAL)
+    # pulling route 0 in every section bends the arm toward +x, off the straight line
+    truth = next(s for s in listen[keys.SIM_TRUTH] if s.tick == 60)
+    assert truth.tip_mm[0] > 20.0 and abs(truth.tip_mm[1]) < 1e-6 and truth.tip_mm[2] < 252.0
+    assert not any(truth.slack)
+
+
+def test_realtime_steps_on_the_wall_clock_toward_the_latest_goal(spawn, client, bench):
+    listen = Listen(client, (keys.MOTOR_STATE, MotorState), (keys.CLOCK, Clock))
+    spawn("sim", "--config", bench(lockstep=False))
+    wait_for(lambda: len(listen[keys.MOTOR_STATE]) > 5, 20, "realtime motor states")
+    goal = client.declare_publisher(keys.MOTOR_GOAL.on("arm0"))
+    goal.put(encode(MotorGoal(t=0.0, tick=-1, pull_mm=GOAL)))
+    wait_for(lambda: listen[keys.MOTOR_STATE][-1].pull_mm == pytest.approx(GOAL), 10,
+             "the servos to reach the goal")
+    states = listen[keys.MOTOR_STATE]
+    assert all(s.tick == -1 for s in states) and not listen[keys.CLOCK]
+    start = len(states)
+    time.sleep(1.0)
+    rate = len(listen[keys.MOTOR_STATE]) - start
+    assert 25 <= rate <= 55  # 50 Hz nominal, on a loaded 2-core machine
