@@ -121,15 +121,33 @@ class Controller:
     """Behaviour parameters (paper III and IV.C-D)."""
 
     steps_per_rotation: int = 100
+    """Circular shift: bending directions per full counter-clockwise rotation (IV.C)."""
+    ticks_per_step: int = 3
+    """Ticks each direction is held, so that the servos follow the sweep."""
     rotations: int = 6
+    """Rotations of the exploration; the amplitude rises after each one."""
     amplitude_start_mm: float = 2.0
-    amplitude_max_mm: float = 12.0
+    amplitude_max_mm: float = 10.5
+    """Largest proximal agonist shortening: 1.5 * d_0 * (60 deg / 3 sections) = 10.5 mm."""
     early_stop: bool = False
+    """End exploration once the sensed distance has passed a clear minimum."""
     early_stop_rise_mm: float = 30.0
     strategy: Literal["off", "constant", "proportional"] = "proportional"
+    """Resistance to bending while reaching (IV.D, Table I)."""
     restore_mm: float = 2.0
+    """Restoring length of the constant strategy."""
     approach_steps: int = 50
+    """Ticks to move from the last explored configuration to the best one."""
+    settle_ticks: int = 40
+    """Ticks to wait for the servos to arrive before judging a configuration."""
+    growth_step_mm: float = 0.25
+    """Tropism: amplitude added per growth step while the sensed distance falls."""
+    growth_ticks: int = 5
+    """Ticks each growth step is held before the distance is judged."""
+    growth_rise_mm: float = 3.0
+    """A sensed distance this far above the closest one has risen (beyond sensor noise)."""
     contact_mm: float = 5.0
+    """A target this close (sensed on hardware, true in the simulator) is reached."""
 
 
 @dataclass(frozen=True)

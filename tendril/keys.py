@@ -54,6 +54,14 @@ ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, SIM_DISTURB,
        PULL_ANY, RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, AGENT_INFO_ANY)
 
 
+KNOWLEDGE_BEST = Key("knowledge/best", m.KnowledgeRecord)
+"""Queryable: the record with the least sensed distance (`?phase=P&until=N`, both optional)."""
+KNOWLEDGE_HISTORY = Key("knowledge/history", m.KnowledgeHistory)
+"""Queryable: the stored records (`?from=A&to=B&skip=K`, all optional)."""
+
+ALL = (*ALL, KNOWLEDGE_BEST, KNOWLEDGE_HISTORY)
+
+
 def pull(behaviour: str) -> Key:
     """The key a behaviour publishes its tendon-pull contribution on."""
     return Key(f"pull/{behaviour}", m.Pull)

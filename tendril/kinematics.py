@@ -9,32 +9,35 @@ beta_k) is
     seg_jk = l_j - d_j (theta_x cos beta_k + theta_y sin beta_k)                   (K1)
 
 Tendon m = 3 J + k ends at the top of section J and runs along route k through
-sections 0..J, so its path is sum_{j<=J} seg_jk; the motor allows at most
+sections 0..J, so its path is sum_{j<=J} seg_jk, which the motor bounds by
 
-    sum_{j<=J} seg_jk <= sum_{j<=J} L_j - pull[J, k]                                (K2)
+    sum_{j<=J} seg_jk <= sum_{j<=J} L_j - pull[J, k].                               (K2)
 
-With every tendon taut, (K2) holds with equality: the shortening of section j's
-route-k segment is pull[j, k] - pull[j-1, k] and (K1) inverts in closed form. Tendons
-only pull, so in general the arm takes the shape of least spring energy
+With every tendon taut (K2 holds with equality) section j's route-k segment is
+shortened by pull[j, k] - pull[j-1, k] and (K1) inverts in closed form. Tendons only
+pull, so in general the arm takes the shape of least spring energy
 
     E = sum_j 0.5 EI / L_j |theta_j|^2 + 0.5 k_ax (l_j - L_j)^2                     (K3)
 
-subject to (K2) and solid_j <= l_j <= L_j: a strictly convex QP of 9 variables, solved
-exactly by a dual active-set method. A taut tendon's tension is its KKT multiplier.
+subject to (K2) and solid_j <= l_j <= L_j: a strictly convex QP in 9 variables, solved
+exactly by a dual active-set method (`_qp`). A taut tendon's tension is the KKT
+multiplier of its (K2); the all-taut closed form is the QP's solution exactly when
+those tensions are >= 0 and the springs are within solid..rest, which is checked first.
 
-Frames follow Webster & Jones (2010), section 3: a constant-curvature arc bent by theta
-in the plane phi, with the no-twist rotation Rz(phi) Ry(theta) Rz(-phi). With
-h = |theta| / 2 and sigma_u = sin(u h) / h, the frame at arc fraction u of a section is
+Frames are the constant-curvature arcs of Webster & Jones (2010, section 3) without
+twist: rotation Rz(phi) Ry(theta) Rz(-phi). Written with h = |theta| / 2,
+sigma = sin(u h) / h and c = cos(u h), the frame at arc fraction u of a section is
 
-    R(u) = I + sigma_u cos(u h) [theta]_x - 0.5 sigma_u^2 [theta]_x^2 ...           (K4)
-    p(u) = l (0.5 sigma_u^2 theta_x, 0.5 sigma_u^2 theta_y, sigma_u cos(u h))
+    R(u) = I + sigma c [n]_x - 0.5 sigma^2 (|theta|^2 I - theta theta^T) ...        (K4)
+    p(u) = l (0.5 sigma^2 theta_x, 0.5 sigma^2 theta_y, sigma c)
 
-(`_arc_frame` spells it out): exact and smooth through theta = 0, with no 1 - cos
-cancellation and no division by a vanishing angle.
+(in full in `_arc_frame`), with n = (-theta_y, theta_x, 0) the bending axis times
+|theta|: exact and smooth through theta = 0, with neither a 1 - cos cancellation
+nor a division by a vanishing angle (below 1e-150 rad, sin(u h) / h = u exactly).
 
-Everything is vectorised over leading batch dimensions. A single configuration runs
-the same formulas on Python floats (`forward` with a (9,) pull), which is many times
-faster than numpy on arrays of three.
+Everything is vectorised over leading batch dimensions. The formulas are written once
+on components and run on Python floats for a single configuration (`forward` with one
+pull vector, many times faster than numpy on arrays of three) or on numpy arrays.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from operator import mul
 from types import SimpleNamespace
 from typing import Any, NamedTuple
 
@@ -51,55 +55,57 @@ from numpy.typing import ArrayLike, NDArray
 from tendril.config import ROUTES, Robot, Sensors
 
 TENSION_TOL_N = 1e-9
-"""A tendon tension above -TENSION_TOL_N is no push: the tendon is taut (zero pulls give
-zero tension, physically a preloaded spring holding every tendon just taut)."""
+"""A tendon tension above -TENSION_TOL_N is no push: the tendon is taut. (Zero pulls give
+zero tensions: the preloaded spring holds every tendon just taut.)"""
 LENGTH_TOL_MM = 1e-9
-"""A tendon shorter than its commanded length by more than this is slack; a section
-within this of its solid length is clamped."""
+"""A tendon shorter than its commanded path by more than this is slack; a section within
+this of its solid length is clamped."""
 
 _TINY = 1e-150
-"""Floor of the half bend angle in sigma = sin(u h) / h: below it sin(u h) / h = u exactly."""
-_MAX_QP_STEPS = 500
+"""Floor of the half bend angle h in sin(u h) / h; its square is still a normal float."""
+_MAX_QP_STEPS = 200
 
 _MATH = SimpleNamespace(sin=math.sin, cos=math.cos, hypot=math.hypot, maximum=max)
 _NUMPY = SimpleNamespace(sin=np.sin, cos=np.cos, hypot=np.hypot, maximum=np.maximum)
-"""The formulas below run on floats (`_MATH`) or on arrays (`_NUMPY`)."""
+"""The component formulas run on floats (`_MATH`) or on arrays (`_NUMPY`)."""
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+Frame = tuple[tuple[Any, ...], tuple[Any, ...]]
+"""Row-major rotation (9 components) and position (3), floats or arrays."""
 
 
 @dataclass(frozen=True, eq=False)
 class Shape:
-    """The arm's shape: one entry per section (base to tip) and per tendon (motor order)."""
+    """The arm's shape: per section (base to tip) and per tendon (motor order)."""
 
     length_mm: FloatArray
     """(..., S) arc length l_j."""
     curvature_per_mm: FloatArray
     """(..., S) curvature kappa_j >= 0."""
     plane_rad: FloatArray
-    """(..., S) bending-plane angle phi_j, the direction the section bends toward."""
+    """(..., S) bending-plane angle phi_j: the direction the section bends toward."""
     slack: BoolArray
-    """(..., 9) tendon shorter than its commanded length (it would have to push)."""
+    """(..., 9) tendon shorter than its commanded path (it would have had to push)."""
     clamped: BoolArray
     """(..., S) section pressed to its solid length."""
     tension_n: FloatArray
-    """(..., 9) tendon tension: the KKT multiplier of its length constraint (K2)."""
+    """(..., 9) tendon tension, the KKT multiplier of its (K2); 0 when slack."""
 
     @property
     def bend_rad(self) -> FloatArray:
-        """(..., S) bending angle of each section, kappa_j l_j."""
+        """(..., S) each section's bending angle kappa_j l_j."""
         return self.curvature_per_mm * self.length_mm
 
 
 class Forward(NamedTuple):
-    """Everything `forward` computes for one pull vector or a batch of them."""
+    """What `forward` computes for one pull vector or a batch of them."""
 
     shape: Shape
     backbone_mm: FloatArray
-    """(..., S * points_per_section + 1, 3) base point, then each section's points."""
+    """(..., S * points_per_section + 1, 3): the base, then each section's points."""
     tip_mm: FloatArray
-    """(..., 3)"""
+    """(..., 3) centre of the tip plate."""
     sensor_origin_mm: FloatArray
     """(..., n, 3)"""
     sensor_axis: FloatArray
@@ -110,24 +116,24 @@ class Forward(NamedTuple):
 
 
 class _Model:
-    """Constants of one `Robot`, computed once."""
+    """Constants of one `Robot`, computed once (Python floats for the scalar path)."""
 
     def __init__(self, robot: Robot) -> None:
         s = self.sections = robot.sections
-        self.rest = (robot.section_length_mm,) * s
+        self.rest = (float(robot.section_length_mm),) * s
         self.offset = tuple(float(d) for d in robot.tendon_offset_mm)
         self.cos_b = tuple(math.cos(b) for b in robot.route_angle_rad)
         self.sin_b = tuple(math.sin(b) for b in robot.route_angle_rad)
         if len(self.offset) != s or len(self.cos_b) != ROUTES:
-            raise ValueError("tendon_offset_mm needs one value per section, 3 route angles")
-        # (K1) for one section: seg = A (l, tx, ty), A = A0 diag(1, d, d).
+            raise ValueError("tendon_offset_mm needs one value per section; 3 route angles")
+        # (K1) for one section: seg = A (l, tx, ty) with A = A0 diag(1, d, d).
         a0 = np.array([[1.0, -c, -sn] for c, sn in zip(self.cos_b, self.sin_b, strict=True)])
-        if abs(np.linalg.det(a0)) < 1e-9:
-            raise ValueError("route angles must span the cross-section")
+        if abs(np.linalg.det(a0)) < 1e-6:
+            raise ValueError("the route angles must span the cross-section")
         a0_inv = np.linalg.inv(a0)
-        self.weights = a0_inv[0].copy()
-        """l = w . seg: the arc length from the three segments (1/3 each at 120 degrees)."""
-        if np.any(self.weights <= 0.0):
+        self.weights = tuple(float(w) for w in a0_inv[0])
+        """l = w . seg (1/3 each at 120 degrees): arc length from the segment lengths."""
+        if min(self.weights) <= 0.0:
             raise ValueError("the routes must surround the backbone")
         self.ainv = tuple(
             tuple(float(v) for v in (np.diag([1.0, 1.0 / d, 1.0 / d]) @ a0_inv).ravel())
@@ -137,32 +143,38 @@ class _Model:
         self.k_axial = float(robot.axial_stiffness_n_per_mm)
         self.k_bend = tuple(robot.bending_stiffness_nmm2 / length for length in self.rest)
         self.solid = tuple(robot.solid_length_ratio * length for length in self.rest)
+        self.dl_min = tuple(sd - r - LENGTH_TOL_MM for sd, r in zip(self.solid, self.rest,
+                                                                      strict=True))
         self.kappa_max = np.asarray(robot.kappa_max_per_mm, float)
+        self.route_dc = tuple(tuple(d * c for c in self.cos_b) for d in self.offset)
+        self.route_ds = tuple(tuple(d * sn for sn in self.sin_b) for d in self.offset)
+        self.paths = np.repeat(np.cumsum(self.rest), ROUTES)
+        """(9,) the path of each tendon at rest."""
         # The QP (K3) in y = (l_j - L_j, tx_j, ty_j)_j, scaled to z = sqrt(H) y:
-        # min 0.5 |z|^2 s.t. N z <= b. Rows: 9 tendons (K2), S solid, S rest bounds.
+        # min 0.5 |z|^2 s.t. N z <= b; rows: 9 tendons (K2), S solid, S rest bounds.
         n = 3 * s
         hess = np.array([[self.k_axial, kb, kb] for kb in self.k_bend]).ravel()
-        self.qp_unscale = 1.0 / np.sqrt(hess)
+        unscale = 1.0 / np.sqrt(hess)
         g = np.zeros((n + 2 * s, n))
         for j in range(s):
-            d = self.offset[j]
             for k in range(ROUTES):
-                for tendon_section in range(j, s):
+                for tendon_section in range(j, s):  # every tendon through section j
                     g[3 * tendon_section + k, 3 * j : 3 * j + 3] = (
-                        1.0, -d * self.cos_b[k], -d * self.sin_b[k])
+                        1.0, -self.route_dc[j][k], -self.route_ds[j][k])
             g[n + j, 3 * j] = -1.0
             g[n + s + j, 3 * j] = 1.0
-        self.qp_rows = g * self.qp_unscale
-        self.qp_bound = np.array([r - sd for r, sd in zip(self.rest, self.solid, strict=True)]
-                                 + [0.0] * s)
-        cap = np.cumsum(self.qp_bound[:s])
-        self.capacity = cap - 1e-9 * (1.0 + cap)
-        """Largest w-weighted pull of a section's three tendons the solid springs allow."""
-        # Routing: cumulative sums over sections, per route.
-        self.route_paths = np.cumsum(np.array(self.rest)[:, None] * np.ones(ROUTES), axis=0)
+        rows = g * unscale
+        self.qp_unscale = tuple(unscale.tolist())
+        self.qp_rows = tuple(tuple(r) for r in rows.tolist())
+        self.qp_gram = tuple(tuple(r) for r in (rows @ rows.T).tolist())
+        self.qp_travel = tuple(r - sd for r, sd in zip(self.rest, self.solid, strict=True))
+        cap = np.cumsum(self.qp_travel)
+        self.capacity = tuple((cap - 1e-9 * (1.0 + cap)).tolist())
+        """Largest w-weighted pull of section J's tendons that the solid springs of
+        sections 0..J allow (less a hair, so that the QP stays feasible)."""
 
 
-_LAST_MODEL: tuple[Robot | None, _Model | None] = (None, None)
+_LAST: tuple[Any, Any] = (None, None)
 
 
 @functools.lru_cache(maxsize=32)
@@ -171,29 +183,29 @@ def _build_model(robot: Robot) -> _Model:
 
 
 def _model(robot: Robot) -> _Model:
-    global _LAST_MODEL
-    last = _LAST_MODEL
+    global _LAST
+    last = _LAST
     if last[0] is robot:
-        return last[1]  # type: ignore[return-value]
+        return last[1]
     model = _build_model(robot)
-    _LAST_MODEL = (robot, model)
+    _LAST = (robot, model)
     return model
 
 
 class _SensorModel:
-    """Where each sensor sits in the distal section's local frames."""
+    """The sensors in the local frame of the distal section's ring."""
 
     def __init__(self, robot: Robot, sensors: Sensors) -> None:
         self.fraction = sensors.along_section_mm / robot.section_length_mm
-        """Arc fraction of the distal section: the ring follows its plate as the spring
+        """Arc fraction of the distal section: the ring rides on its plate as the spring
         compresses (along_section_mm is measured at rest)."""
         r = sensors.mount_radius_mm
-        self.offset = []
-        self.axis = []
+        offset, axis = [], []
         for az, tilt in zip(sensors.azimuth_deg, sensors.tilt_deg, strict=True):
             a, t = math.radians(az), math.radians(tilt)
-            self.offset.append((r * math.cos(a), r * math.sin(a)))
-            self.axis.append((math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)))
+            offset.append((r * math.cos(a), r * math.sin(a)))
+            axis.append((math.sin(t) * math.cos(a), math.sin(t) * math.sin(a), math.cos(t)))
+        self.offset, self.axis = tuple(offset), tuple(axis)
 
 
 @functools.lru_cache(maxsize=32)
@@ -214,12 +226,12 @@ def _fractions(points_per_section: int) -> FloatArray:
 def _taut(p: Any, m: _Model) -> tuple[list, list, list, list]:
     """Section states and tendon tensions with every tendon taut (DESIGN 1, K1, K3).
 
-    p: 9 pulls (floats or arrays). Returns per section l - L, theta_x, theta_y and the 9
-    tensions: the multipliers of (K2) from grad E = -sum_m tension_m grad path_m through
-    the triangular routing (the route-k segment of section j carries the tensions of
-    every tendon J >= j on route k).
+    p: the 9 pulls (floats, or arrays of one shape). Returns per section l - L, theta_x,
+    theta_y and the 9 tensions. The route-k segment of section j carries the tension of
+    every tendon J >= j on route k, and at equilibrium grad E = A^T (carried tensions).
     """
     dl, tx, ty, carried = [], [], [], []
+    k_axial = m.k_axial
     for j in range(m.sections):
         b = 3 * j
         if j:
@@ -230,26 +242,27 @@ def _taut(p: Any, m: _Model) -> tuple[list, list, list, list]:
         y0 = -(a00 * s0 + a01 * s1 + a02 * s2)
         y1 = -(a10 * s0 + a11 * s1 + a12 * s2)
         y2 = -(a20 * s0 + a21 * s1 + a22 * s2)
-        g0, g1, g2 = m.k_axial * y0, m.k_bend[j] * y1, m.k_bend[j] * y2
+        kb = m.k_bend[j]
+        g0, g1, g2 = k_axial * y0, kb * y1, kb * y2
         carried.append((-(a00 * g0 + a10 * g1 + a20 * g2), -(a01 * g0 + a11 * g1 + a21 * g2),
                         -(a02 * g0 + a12 * g1 + a22 * g2)))
         dl.append(y0)
         tx.append(y1)
         ty.append(y2)
-    tension = []
-    for j in range(m.sections):
-        if j + 1 < m.sections:
-            tension.extend(c - n for c, n in zip(carried[j], carried[j + 1], strict=True))
-        else:
-            tension.extend(carried[j])
+    tension: list = []
+    for j in range(m.sections - 1):
+        (c0, c1, c2), (n0, n1, n2) = carried[j], carried[j + 1]
+        tension += (c0 - n0, c1 - n1, c2 - n2)
+    tension += carried[-1]
     return dl, tx, ty, tension
 
 
-def _arc_frame(l: Any, tx: Any, ty: Any, sig: Any, cu: Any) -> tuple[tuple, tuple]:
-    """(K4): frame at arc fraction u of a section in its base frame, row-major R and p.
+def _arc_frame(l: Any, tx: Any, ty: Any, sig: Any, cu: Any) -> Frame:
+    """(K4): the frame at arc fraction u of a section in its base frame.
 
-    sig = sin(u h) / h and cu = cos(u h), h = |theta| / 2. Equal to Webster & Jones'
-    Rz(phi) Ry(u theta) Rz(-phi) with p = ((1 - cos)/kappa cos phi, .. sin phi, sin/kappa).
+    sig = sin(u h) / h and cu = cos(u h) with h = |theta| / 2. This is Webster & Jones'
+    Rz(phi) Ry(u theta) Rz(-phi), p = ((1 - cos)/kappa (cos phi, sin phi), sin/kappa)
+    at arc u l, rewritten in theta_x, theta_y with 1 - cos(u theta) = 2 sin^2(u h).
     """
     q = 0.5 * sig * sig
     g = sig * cu
@@ -261,8 +274,8 @@ def _arc_frame(l: Any, tx: Any, ty: Any, sig: Any, cu: Any) -> tuple[tuple, tupl
     )
 
 
-def _compose(ra: tuple, pa: tuple, rb: tuple, pb: tuple) -> tuple[tuple, tuple]:
-    """Frame (ra, pa) followed by (rb, pb), both row-major."""
+def _compose(ra: tuple, pa: tuple, rb: tuple, pb: tuple) -> Frame:
+    """Frame (ra, pa) followed by (rb, pb)."""
     a0, a1, a2, a3, a4, a5, a6, a7, a8 = ra
     b0, b1, b2, b3, b4, b5, b6, b7, b8 = rb
     x, y, z = pb
@@ -275,101 +288,224 @@ def _compose(ra: tuple, pa: tuple, rb: tuple, pb: tuple) -> tuple[tuple, tuple]:
     )
 
 
-def _chain(l: Any, tx: Any, ty: Any, xp: Any) -> tuple[list, list, list]:
-    """World frame of each section's end, and each section's h and floored h."""
-    ends, half, floored = [], [], []
+def _chain(l: Any, tx: Any, ty: Any, xp: Any, count: int) -> tuple[list, list, list]:
+    """World frames of the ends of the first `count` sections; each section's h = |theta|/2
+    and h floored at _TINY."""
+    ends: list[Frame] = []
+    half, floored = [], []
     for j in range(len(l)):
         h = 0.5 * xp.hypot(tx[j], ty[j])
         hs = xp.maximum(h, _TINY)
-        frame = _arc_frame(l[j], tx[j], ty[j], xp.sin(hs) / hs, xp.cos(h))
-        ends.append(_compose(*ends[-1], *frame) if j else frame)
         half.append(h)
         floored.append(hs)
+        if j < count:
+            frame = _arc_frame(l[j], tx[j], ty[j], xp.sin(hs) / hs, xp.cos(h))
+            ends.append(_compose(*ends[-1], *frame) if j else frame)
     return ends, half, floored
 
 
-def _basis(frame: tuple | None, l: Any, tx: Any, ty: Any) -> tuple:
-    """World backbone of a section: p(u) = origin + 0.5 sig^2 E + sig cos(u h) Z (K4).
+def _basis(base: Frame | None, l: Any, tx: Any, ty: Any, hs: Any) -> tuple:
+    """A section's backbone in world coordinates is p(u) = O + t^2 E + t c Z with
+    t = sin(u hs), c = cos(u h) (K4 with sigma = t / hs). Returns E, Z, O (9 components);
+    base is the section's base frame, None for the arm's base."""
+    e = 0.5 * l / (hs * hs)
+    z = l / hs
+    if base is None:
+        zero = 0.0 * l
+        return (e * tx, e * ty, zero, zero, zero, z, zero, zero, zero)
+    r, o = base
+    return (e * (tx * r[0] + ty * r[1]), e * (tx * r[3] + ty * r[4]), e * (tx * r[6] + ty * r[7]),
+            z * r[2], z * r[5], z * r[8], o[0], o[1], o[2])
 
-    frame: the section's base frame (None for the arm's base). Returns E, Z, origin."""
-    if frame is None:
-        return (l * tx, l * ty, 0.0 * l, 0.0 * l, 0.0 * l, l, 0.0 * l, 0.0 * l, 0.0 * l)
-    r, p = frame
-    return (
-        l * (tx * r[0] + ty * r[1]), l * (tx * r[3] + ty * r[4]), l * (tx * r[6] + ty * r[7]),
-        l * r[2], l * r[5], l * r[8], p[0], p[1], p[2],
-    )
 
-
-def _points(half: FloatArray, floored: FloatArray, basis: FloatArray, u: FloatArray) -> FloatArray:
-    """(K4) at fractions u: (..., S) halves, (..., S, 3, 3) bases -> (..., S n + 1, 3)."""
-    sig = np.sin(floored[..., None] * u) / floored[..., None]
-    q = (0.5 * sig * sig)[..., None]
-    g = (sig * np.cos(half[..., None] * u))[..., None]
-    pts = q * basis[..., None, 0, :] + g * basis[..., None, 1, :] + basis[..., None, 2, :]
-    lead = half.shape[:-1]
-    out = np.zeros((*lead, pts.shape[-3] * pts.shape[-2] + 1, 3))
-    out[..., 1:, :] = pts.reshape((*lead, -1, 3))
+def _points(angles: FloatArray, basis: FloatArray, u: FloatArray) -> FloatArray:
+    """Backbone (..., S n + 1, 3) from angles (..., 2S) = (hs_j..., h_j...) and bases
+    (..., S, 3, 3) of `_basis`, at arc fractions u (n,); the base point first."""
+    s = basis.shape[-3]
+    ang = angles[..., None] * u
+    t = np.sin(ang[..., :s, :])
+    w = np.empty((3, *t.shape))
+    np.multiply(t, t, out=w[0])
+    np.multiply(t, np.cos(ang[..., s:, :]), out=w[1])
+    w[2] = 1.0
+    lead = angles.shape[:-1]
+    out = np.zeros((*lead, s * len(u) + 1, 3))
+    np.matmul(w.transpose((*range(1, w.ndim), 0)), basis,
+              out=out[..., 1:, :].reshape((*lead, s, len(u), 3)))
     return out
 
 
-def _sensors(base: tuple, l: Any, tx: Any, ty: Any, h: Any, hs: Any, sm: _SensorModel,
+def _sensors(base: Frame | None, l: Any, tx: Any, ty: Any, h: Any, hs: Any, sm: _SensorModel,
              xp: Any) -> tuple[list, list]:
     """Origins and axes of the sensors on the distal section (base: its base frame)."""
     u = sm.fraction
-    r, p = _compose(*base, *_arc_frame(l, tx, ty, xp.sin(u * hs) / hs, xp.cos(u * h)))
-    origins = [(p[0] + r[0] * x + r[1] * y, p[1] + r[3] * x + r[4] * y, p[2] + r[6] * x + r[7] * y)
+    r, p = _arc_frame(l, tx, ty, xp.sin(u * hs) / hs, xp.cos(u * h))
+    if base is not None:
+        r, p = _compose(*base, r, p)
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
+    origins = [(p[0] + r0 * x + r1 * y, p[1] + r3 * x + r4 * y, p[2] + r6 * x + r7 * y)
                for x, y in sm.offset]
-    axes = [(r[0] * a + r[1] * b + r[2] * c, r[3] * a + r[4] * b + r[5] * c,
-             r[6] * a + r[7] * b + r[8] * c) for a, b, c in sm.axis]
+    axes = [(r0 * a + r1 * b + r2 * c, r3 * a + r4 * b + r5 * c, r6 * a + r7 * b + r8 * c)
+            for a, b, c in sm.axis]
     return origins, axes
 
 
-_IDENTITY = ((1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+# ---------------------------------------------------------------- the slack QP
 
 
-# ---------------------------------------------------------------- eq. (1), routing, alpha
+def _route_violations(y: list[float], p: list[float], m: _Model) -> list[float]:
+    """(K2) and the spring bounds as N z - b, from y = (l_j - L_j, tx_j, ty_j)_j."""
+    s = m.sections
+    out = [0.0] * (5 * s)
+    for k in range(ROUTES):
+        path = 0.0
+        for j in range(s):
+            b = 3 * j
+            path += y[b] - m.route_dc[j][k] * y[b + 1] - m.route_ds[j][k] * y[b + 2]
+            out[b + k] = path + p[b + k]
+    for j in range(s):
+        out[3 * s + j] = -y[3 * j] - m.qp_travel[j]
+        out[4 * s + j] = y[3 * j]
+    return out
 
 
-def curvature_from_lengths(lengths_mm: ArrayLike, offset_mm: ArrayLike) -> FloatArray:
-    """Paper eq. (1) with d the tendons' radial offset (DESIGN 2), for routes 120 deg apart:
+def _qp(p: list[float], m: _Model) -> tuple[list[float], list[float], list[bool], list[bool]]:
+    """Least-energy shape (K3) under (K2) and solid <= l <= L, for one pull vector.
 
-    kappa = 2 sqrt(l1^2 + l2^2 + l3^2 - l1 l2 - l1 l3 - l2 l3) / (d (l1 + l2 + l3)),
+    Goldfarb & Idnani's dual active-set method (Math. Programming 27, 1983) on the scaled
+    problem min 0.5 |z|^2 s.t. N z <= b: start at the unconstrained minimum (the straight
+    rest arm); add the most violated constraint, stepping in primal and dual until it
+    holds and dropping any active constraint whose multiplier reaches zero on the way.
+    Exact in finitely many steps; the inverse Gram matrix of the active normals is kept
+    up to date by bordering. Pulls beyond what the solid springs allow (the w-weighted
+    pull of section J's tendons above the spring travel of sections 0..J) are first
+    reduced to the nearest attainable ones; those tendons stay short of their command.
 
-    the root written as sqrt(((l1-l2)^2 + (l2-l3)^2 + (l3-l1)^2) / 2) (no cancellation).
-    lengths_mm (..., 3); offset_mm broadcasts against (...).
+    Returns y = (l_j - L_j, tx_j, ty_j)_j, the 9 tensions, slack and clamped flags.
     """
-    lengths = np.asarray(lengths_mm, float)
-    l1, l2, l3 = lengths[..., 0], lengths[..., 1], lengths[..., 2]
-    spread = (l1 - l2) ** 2 + (l2 - l3) ** 2 + (l3 - l1) ** 2
-    return np.sqrt(2.0 * spread) / (np.asarray(offset_mm, float) * (l1 + l2 + l3))
-
-
-def segment_lengths(pull_mm: ArrayLike, robot: Robot) -> FloatArray:
-    """(..., S, 3) commanded segment lengths with all tendons taut: along each route the
-    segment of section j is shortened by pull[j, k] - pull[j-1, k] (DESIGN 1)."""
-    pull = np.asarray(pull_mm, float)
-    p = pull.reshape((*pull.shape[:-1], robot.sections, ROUTES))
-    short = np.diff(p, axis=-2, prepend=0.0)
-    return robot.section_length_mm - short
-
-
-def pulls_for_segments(segment_mm: ArrayLike, robot: Robot) -> FloatArray:
-    """(..., 9) pulls that command segment lengths (..., S, 3): inverse of `segment_lengths`."""
-    seg = np.asarray(segment_mm, float)
-    pull = np.cumsum(robot.section_length_mm - seg, axis=-2)
-    return pull.reshape((*seg.shape[:-2], robot.sections * ROUTES))
-
-
-def alpha(pull_mm: ArrayLike, robot: Robot) -> FloatArray:
-    """(..., S) proportional-resistance gain clip(kappa_j / kappa_max_j, 0, 1) (DESIGN 2),
-    kappa_j from eq. (1) of section j's commanded segment lengths."""
-    kappa = curvature_from_lengths(segment_lengths(pull_mm, robot),
-                                   np.asarray(robot.tendon_offset_mm, float))
-    return np.clip(kappa / _model(robot).kappa_max, 0.0, 1.0)
+    s, w = m.sections, m.weights
+    ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    q = list(p)
+    for j in range(s):
+        b = 3 * j
+        excess = w[0] * q[b] + w[1] * q[b + 1] + w[2] * q[b + 2] - m.capacity[j]
+        if excess > 0.0:
+            for k in range(ROUTES):
+                q[b + k] -= excess * w[k] / ww
+    rows, gram, unscale = m.qp_rows, m.qp_gram, m.qp_unscale
+    z = [0.0] * len(unscale)
+    active: list[int] = []
+    mult: list[float] = []
+    inv: list[list[float]] = []
+    for _ in range(_MAX_QP_STEPS):
+        viol = _route_violations([a * b for a, b in zip(z, unscale, strict=True)], q, m)
+        vi = max(viol)
+        if vi <= 1e-12:
+            break
+        i = viol.index(vi)
+        n, gi = rows[i], gram[i]
+        ui = 0.0
+        while True:
+            g = [gi[a] for a in active]
+            r = [sum(map(mul, row, g)) for row in inv]
+            dp = list(n)
+            for ra, a in zip(r, active, strict=True):
+                dp = [x - ra * v for x, v in zip(dp, rows[a], strict=True)]
+            dd = sum(map(mul, dp, dp))
+            t2 = vi / dd if dd > 1e-13 * gi[i] else math.inf
+            t1, drop = math.inf, -1
+            for idx, ra in enumerate(r):
+                if ra > 1e-12 and mult[idx] < t1 * ra:
+                    t1, drop = mult[idx] / ra, idx
+            if t2 <= t1:
+                if t2 == math.inf:
+                    raise RuntimeError("tendril.kinematics: infeasible tendon QP")
+                z = [a - t2 * b for a, b in zip(z, dp, strict=True)]
+                mult = [mu - t2 * ra for mu, ra in zip(mult, r, strict=True)]
+                mult.append(ui + t2)
+                f = 1.0 / dd
+                inv = [[v + ra * rb * f for v, rb in zip(row, r, strict=True)] + [-ra * f]
+                       for row, ra in zip(inv, r, strict=True)]
+                inv.append([-ra * f for ra in r] + [f])
+                active.append(i)
+                break
+            z = [a - t1 * b for a, b in zip(z, dp, strict=True)]
+            mult = [mu - t1 * ra for mu, ra in zip(mult, r, strict=True)]
+            ui += t1
+            vi -= t1 * dd
+            pivot = inv[drop]
+            f = 1.0 / pivot[drop]
+            inv = [[v - row[drop] * pv * f for c, (v, pv) in enumerate(zip(row, pivot))
+                    if c != drop] for a, row in enumerate(inv) if a != drop]
+            del active[drop], mult[drop]
+    else:
+        raise RuntimeError("tendril.kinematics: tendon QP did not converge")
+    y = [a * b for a, b in zip(z, unscale, strict=True)]
+    tension = [0.0] * (3 * s)
+    for a, mu in zip(active, mult, strict=True):
+        if a < 3 * s:
+            tension[a] = mu
+    final = _route_violations(y, p, m)
+    slack = [v < -LENGTH_TOL_MM for v in final[: 3 * s]]
+    clamped = [v > -LENGTH_TOL_MM for v in final[3 * s : 4 * s]]
+    return y, tension, slack, clamped
 
 
 # ---------------------------------------------------------------- shapes
+
+
+def _shape_one(p: list[float], m: _Model) -> tuple[list, list, list, list, list, list]:
+    """One configuration on floats: lengths, theta_x, theta_y, tensions, slack, clamped."""
+    dl, tx, ty, tension = _taut(p, m)
+    if min(tension) >= -TENSION_TOL_N and all(
+        lo <= d <= LENGTH_TOL_MM for lo, d in zip(m.dl_min, dl, strict=True)
+    ):
+        clamped = [d <= lo + 2.0 * LENGTH_TOL_MM for lo, d in zip(m.dl_min, dl, strict=True)]
+        slack = [False] * len(p)
+    else:
+        y, tension, slack, clamped = _qp(p, m)
+        dl, tx, ty = y[0::3], y[1::3], y[2::3]
+    return [r + d for r, d in zip(m.rest, dl, strict=True)], tx, ty, tension, slack, clamped
+
+
+def _shape_many(pull: FloatArray, m: _Model) -> tuple[FloatArray, ...]:
+    """(B, 9) pulls -> (B, S) lengths, theta_x, theta_y; (B, 9) tensions, slack;
+    (B, S) clamped. The closed form for all rows, the QP for the rows that need it."""
+    dl, tx, ty, tension = _taut([pull[:, i] for i in range(pull.shape[1])], m)
+    dl = np.stack(dl, axis=-1)
+    tx, ty = np.stack(tx, axis=-1), np.stack(ty, axis=-1)
+    tension = np.stack(tension, axis=-1)
+    lo = np.asarray(m.dl_min)
+    ok = (tension.min(axis=-1) >= -TENSION_TOL_N) & ((dl >= lo) & (dl <= LENGTH_TOL_MM)).all(-1)
+    clamped = dl <= lo + 2.0 * LENGTH_TOL_MM
+    slack = np.zeros(pull.shape, bool)
+    for b in np.flatnonzero(~ok):
+        y, tension[b], slack[b], clamped[b] = _qp(pull[b].tolist(), m)
+        dl[b], tx[b], ty[b] = y[0::3], y[1::3], y[2::3]
+    return dl + np.asarray(m.rest), tx, ty, tension, slack, clamped
+
+
+def _as_shape(length: Any, tx: Any, ty: Any, tension: Any, slack: Any, clamped: Any) -> Shape:
+    """A Shape from arrays; +0.0 makes the plane of a straight section 0, not -pi."""
+    return Shape(length, np.hypot(tx, ty) / length, np.arctan2(ty + 0.0, tx + 0.0), slack,
+                 clamped, tension)
+
+
+def _batch(pull: ArrayLike) -> tuple[FloatArray, tuple[int, ...]]:
+    pull = np.asarray(pull, float)
+    return pull.reshape(-1, pull.shape[-1]), pull.shape[:-1]
+
+
+def _unbatch(a: np.ndarray, lead: tuple[int, ...]) -> np.ndarray:
+    return a.reshape((*lead, *a.shape[1:]))
+
+
+def shape_from_pulls(pull_mm: ArrayLike, robot: Robot) -> Shape:
+    """The arm's shape under pulls (..., 9): the all-taut closed form where it is the
+    solution (tensions >= 0, solid <= l <= L), else the least-energy QP (K3)."""
+    flat, lead = _batch(pull_mm)
+    parts = _shape_many(flat, _model(robot))
+    return _as_shape(*(_unbatch(a, lead) for a in parts))
 
 
 def _bend_vectors(shape: Shape) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -379,275 +515,183 @@ def _bend_vectors(shape: Shape) -> tuple[FloatArray, FloatArray, FloatArray]:
     return l, theta * np.cos(phi), theta * np.sin(phi)
 
 
+def _segments(l: FloatArray, tx: FloatArray, ty: FloatArray, m: _Model) -> FloatArray:
+    """(K1): (..., S, 3) segment lengths."""
+    dc, ds = np.asarray(m.route_dc), np.asarray(m.route_ds)
+    return l[..., None] - dc * tx[..., None] - ds * ty[..., None]
+
+
 def shape_segment_lengths(shape: Shape, robot: Robot) -> FloatArray:
-    """(..., S, 3) the segment lengths of a shape, (K1)."""
-    l, tx, ty = _bend_vectors(shape)
-    d = np.asarray(robot.tendon_offset_mm, float)
-    cb = np.cos(robot.route_angle_rad)
-    sb = np.sin(robot.route_angle_rad)
-    return l[..., None] - d[:, None] * (tx[..., None] * cb + ty[..., None] * sb)
+    """(..., S, 3) the tendon segment lengths of a shape (K1)."""
+    return _segments(*_bend_vectors(shape), _model(robot))
 
 
 def tendon_paths(shape: Shape, robot: Robot) -> FloatArray:
-    """(..., 9) each tendon's path through its sections (left side of K2)."""
+    """(..., 9) each tendon's path through its sections: the left side of (K2)."""
     seg = np.cumsum(shape_segment_lengths(shape, robot), axis=-2)
-    return seg.reshape((*seg.shape[:-2], robot.sections * ROUTES))
+    return seg.reshape((*seg.shape[:-2], -1))
 
 
 def commanded_paths(pull_mm: ArrayLike, robot: Robot) -> FloatArray:
-    """(..., 9) the longest path each tendon allows (right side of K2)."""
-    return pulls_to_paths(pull_mm, _model(robot))
-
-
-def pulls_to_paths(pull_mm: ArrayLike, m: _Model) -> FloatArray:
-    pull = np.asarray(pull_mm, float)
-    return m.route_paths.ravel() - pull
-
-
-def _qp(pull: FloatArray, m: _Model) -> tuple[FloatArray, FloatArray]:
-    """Least-energy shape (K3) under (K2) and the spring bounds, for one pull vector.
-
-    Goldfarb & Idnani's dual active-set method (Math. Programming 27, 1983) on the
-    scaled problem min 0.5 |z|^2 s.t. N z <= b: start at the unconstrained minimum (the
-    straight rest arm), add the most violated constraint, and step in primal and dual
-    until it holds, dropping an active constraint whose multiplier reaches zero. Exact
-    in finitely many steps. Pulls beyond what the solid springs allow (the w-weighted
-    pull of a section's tendons above the spring travel of the sections below) are
-    first reduced to the nearest attainable ones: the motors would stall there.
-
-    Returns y = (l_j - L_j, tx_j, ty_j) (9,) and the 9 tendon tensions.
-    """
-    s = m.sections
-    p = pull.reshape(s, ROUTES).copy()
-    excess = p @ m.weights - m.capacity
-    over = excess > 0.0
-    if over.any():
-        p[over] -= np.outer(excess[over], m.weights / (m.weights @ m.weights))
-    rows = m.qp_rows
-    bound = np.concatenate((-p.ravel(), m.qp_bound))
-    z = np.zeros(rows.shape[1])
-    active: list[int] = []
-    mult = np.zeros(0)
-    for _ in range(_MAX_QP_STEPS):
-        viol = rows @ z - bound
-        i = int(viol.argmax())
-        vi = float(viol[i])
-        if vi <= 1e-12:
-            break
-        ui = 0.0
-        n = rows[i]
-        while True:
-            if active:
-                na = rows[active]
-                r = np.linalg.solve(na @ na.T, na @ n)
-                dp = n - r @ na
-            else:
-                r = mult
-                dp = n
-            dd = float(dp @ dp)
-            t2 = vi / dd if dd > 1e-13 * float(n @ n) else math.inf
-            t1, drop = math.inf, -1
-            if active:
-                ratio = np.where(r > 1e-13, mult / np.where(r > 1e-13, r, 1.0), math.inf)
-                drop = int(ratio.argmin())
-                t1 = float(ratio[drop])
-            if t2 <= t1:
-                if t2 == math.inf:
-                    raise RuntimeError("tendril.kinematics: infeasible tendon QP")
-                z -= t2 * dp
-                mult = np.append(mult - t2 * r, ui + t2)
-                active.append(i)
-                break
-            z -= t1 * dp
-            mult = np.delete(mult - t1 * r, drop)
-            del active[drop]
-            ui += t1
-            vi -= t1 * dd
-    else:
-        raise RuntimeError("tendril.kinematics: tendon QP did not converge")
-    tension = np.zeros(s * ROUTES)
-    for i, u in zip(active, mult, strict=True):
-        if i < s * ROUTES:
-            tension[i] = u
-    return z * m.qp_unscale, tension
-
-
-def _flags(pull: FloatArray, length: FloatArray, tx: FloatArray, ty: FloatArray, m: _Model
-           ) -> tuple[BoolArray, BoolArray]:
-    """Slack tendons (path shorter than commanded) and clamped (solid) sections."""
-    d = np.asarray(m.offset)
-    seg = length[..., None] - d[:, None] * (tx[..., None] * np.asarray(m.cos_b)
-                                            + ty[..., None] * np.asarray(m.sin_b))
-    path = np.cumsum(seg, axis=-2).reshape((*length.shape[:-1], -1))
-    slack = path < pulls_to_paths(pull, m) - LENGTH_TOL_MM
-    return slack, length <= np.asarray(m.solid) + LENGTH_TOL_MM
-
-
-def _taut_ok(dl: list, tension: list, m: _Model) -> Any:
-    """The all-taut solution is the QP's: no push, spring within solid..rest (floats/arrays)."""
-    ok = None
-    for t in tension:
-        c = t >= -TENSION_TOL_N
-        ok = c if ok is None else ok & c
-    for j in range(m.sections):
-        ok = ok & (dl[j] >= m.solid[j] - m.rest[j] - LENGTH_TOL_MM) & (dl[j] <= LENGTH_TOL_MM)
-    return ok
-
-
-def _shape_one(p: list[float], m: _Model) -> tuple[list, list, list, list, list, list]:
-    """One configuration on floats: lengths, bend vectors, tensions, slack, clamped."""
-    dl, tx, ty, tension = _taut(p, m)
-    if _taut_ok(dl, tension, m):
-        length = [r + y for r, y in zip(m.rest, dl, strict=True)]
-        clamped = [x <= sd + LENGTH_TOL_MM for x, sd in zip(length, m.solid, strict=True)]
-        return length, tx, ty, tension, [False] * len(p), clamped
-    pull = np.array(p, float)
-    y, tens = _qp(pull, m)
-    y = y.reshape(m.sections, 3)
-    length = y[:, 0] + m.rest
-    slack, clamped = _flags(pull, length, y[:, 1], y[:, 2], m)
-    return (length.tolist(), y[:, 1].tolist(), y[:, 2].tolist(), tens.tolist(), slack.tolist(),
-            clamped.tolist())
-
-
-def _shape_many(pull: FloatArray, m: _Model) -> tuple[FloatArray, ...]:
-    """(B, 9) pulls -> (B, S) lengths, bend vectors; (B, 9) tensions, slack; (B, S) clamped."""
-    cols = [pull[:, i] for i in range(pull.shape[1])]
-    dl, tx, ty, tension = _taut(cols, m)
-    ok = _taut_ok(dl, tension, m)
-    length = np.stack(dl, axis=-1) + np.asarray(m.rest)
-    tx, ty = np.stack(tx, axis=-1), np.stack(ty, axis=-1)
-    tension = np.stack(tension, axis=-1)
-    for b in np.flatnonzero(~ok):
-        y, tension[b] = _qp(pull[b], m)
-        y = y.reshape(m.sections, 3)
-        length[b], tx[b], ty[b] = y[:, 0] + m.rest, y[:, 1], y[:, 2]
-    slack, clamped = _flags(pull, length, tx, ty, m)
-    slack[ok] = False
-    return length, tx, ty, tension, slack, clamped
-
-
-def _as_shape(length: FloatArray, tx: FloatArray, ty: FloatArray, tension: FloatArray,
-              slack: BoolArray, clamped: BoolArray) -> Shape:
-    theta = np.hypot(tx, ty)
-    return Shape(length, theta / length, np.arctan2(ty, tx), slack, clamped, tension)
-
-
-def shape_from_pulls(pull_mm: ArrayLike, robot: Robot) -> Shape:
-    """The arm's shape under pulls (..., 9): the all-taut closed form where it is feasible
-    (tensions >= 0, solid <= l <= L), else the least-energy QP (K3) with slack tendons."""
-    pull = np.asarray(pull_mm, float)
-    m = _model(robot)
-    lead = pull.shape[:-1]
-    parts = _shape_many(pull.reshape(-1, pull.shape[-1]), m)
-    length, tx, ty, tension, slack, clamped = (a.reshape((*lead, a.shape[-1])) for a in parts)
-    return _as_shape(length, tx, ty, tension, slack, clamped)
+    """(..., 9) the longest path each tendon allows: the right side of (K2)."""
+    return _model(robot).paths - np.asarray(pull_mm, float)
 
 
 def pulls_for_shape(length_mm: ArrayLike, curvature_per_mm: ArrayLike, plane_rad: ArrayLike,
                     robot: Robot) -> FloatArray:
-    """(..., 9) pulls that give this shape with every tendon taut: (K1) then the routing
-    cumsum. The inverse of `shape_from_pulls` where that is on its all-taut path; a shape
-    whose tensions would be negative gives pulls that make some tendons slack instead."""
-    shape = Shape(np.asarray(length_mm, float), np.asarray(curvature_per_mm, float),
-                  np.asarray(plane_rad, float), np.zeros(0, bool), np.zeros(0, bool),
-                  np.zeros(0))
-    return pulls_for_segments(shape_segment_lengths(shape, robot), robot)
+    """(..., 9) pulls that give this shape with every tendon taut: (K1), then the routing
+    cumsum. The inverse of `shape_from_pulls` on its all-taut path; for a shape whose
+    tensions would be negative, `shape_from_pulls` of the result has slack tendons."""
+    l = np.asarray(length_mm, float)
+    theta = np.asarray(curvature_per_mm, float) * l
+    phi = np.asarray(plane_rad, float)
+    seg = _segments(l, theta * np.cos(phi), theta * np.sin(phi), _model(robot))
+    return pulls_for_segments(seg, robot)
 
 
 def pulls_for_tensions(tension_n: ArrayLike, robot: Robot) -> FloatArray:
-    """(..., 9) pulls whose all-taut shape holds these tendon tensions (..., 9) in
-    equilibrium: the inverse of the tension map of `shape_from_pulls`. Every tension >= 0
-    (and a shape above solid length) puts the result on the all-taut path."""
+    """(..., 9) pulls whose all-taut shape holds tendon tensions (..., 9) in equilibrium,
+    the inverse of the tension map: with every tension >= 0 (and the springs above solid)
+    `shape_from_pulls` of the result is on its all-taut path with these tensions."""
     m = _model(robot)
     lam = np.asarray(tension_n, float)
     lam = lam.reshape((*lam.shape[:-1], m.sections, ROUTES))
     carried = np.cumsum(lam[..., ::-1, :], axis=-2)[..., ::-1, :]
-    d = np.asarray(m.offset)[:, None]
-    dl = -carried.sum(axis=-1) / m.k_axial
     kb = np.asarray(m.k_bend)
-    tx = (d * carried * np.asarray(m.cos_b)).sum(axis=-1) / kb
-    ty = (d * carried * np.asarray(m.sin_b)).sum(axis=-1) / kb
-    length = dl + np.asarray(m.rest)
-    theta = np.hypot(tx, ty)
-    return pulls_for_shape(length, theta / length, np.arctan2(ty, tx), robot)
+    length = np.asarray(m.rest) - carried.sum(axis=-1) / m.k_axial
+    tx = (np.asarray(m.route_dc) * carried).sum(axis=-1) / kb
+    ty = (np.asarray(m.route_ds) * carried).sum(axis=-1) / kb
+    return pulls_for_segments(_segments(length, tx, ty, m), robot)
+
+
+# ---------------------------------------------------------------- eq. (1), routing, alpha
+
+
+def curvature_from_lengths(lengths_mm: ArrayLike, offset_mm: ArrayLike) -> FloatArray:
+    """Paper eq. (1) with d the tendons' radial offset (DESIGN 2), routes 120 deg apart:
+
+        kappa = 2 sqrt(l1^2 + l2^2 + l3^2 - l1 l2 - l1 l3 - l2 l3) / (d (l1 + l2 + l3)),
+
+    with the root's argument written ((l1-l2)^2 + (l2-l3)^2 + (l3-l1)^2) / 2, which
+    cannot cancel below zero. lengths_mm (..., 3); offset_mm broadcasts against (...).
+    """
+    lengths = np.asarray(lengths_mm, float)
+    l1, l2, l3 = lengths[..., 0], lengths[..., 1], lengths[..., 2]
+    spread = (l1 - l2) ** 2 + (l2 - l3) ** 2 + (l3 - l1) ** 2
+    return np.sqrt(2.0 * spread) / (np.asarray(offset_mm, float) * (l1 + l2 + l3))
+
+
+def segment_lengths(pull_mm: ArrayLike, robot: Robot) -> FloatArray:
+    """(..., S, 3) commanded segment lengths with every tendon taut: along route k the
+    segment of section j is shortened by pull[j, k] - pull[j-1, k] (DESIGN 1)."""
+    pull = np.asarray(pull_mm, float)
+    p = pull.reshape((*pull.shape[:-1], robot.sections, ROUTES))
+    return robot.section_length_mm - np.diff(p, axis=-2, prepend=0.0)
+
+
+def pulls_for_segments(segment_mm: ArrayLike, robot: Robot) -> FloatArray:
+    """(..., 9) pulls commanding segment lengths (..., S, 3): inverse of `segment_lengths`."""
+    seg = np.asarray(segment_mm, float)
+    pull = np.cumsum(robot.section_length_mm - seg, axis=-2)
+    return pull.reshape((*seg.shape[:-2], -1))
+
+
+def alpha(pull_mm: ArrayLike, robot: Robot) -> FloatArray:
+    """(..., S) proportional-resistance gain clip(kappa_j / kappa_max_j, 0, 1) (DESIGN 2),
+    kappa_j from eq. (1) on section j's commanded segment lengths."""
+    m = _model(robot)
+    kappa = curvature_from_lengths(segment_lengths(pull_mm, robot), np.asarray(m.offset))
+    return np.clip(kappa / m.kappa_max, 0.0, 1.0)
 
 
 # ---------------------------------------------------------------- frames and points
 
 
-def _frames_of(shape: Shape) -> tuple[list, list, list, FloatArray, FloatArray, FloatArray]:
-    l, tx, ty = _bend_vectors(shape)
-    lc = [l[..., j] for j in range(l.shape[-1])]
-    txc = [tx[..., j] for j in range(l.shape[-1])]
-    tyc = [ty[..., j] for j in range(l.shape[-1])]
-    ends, half, floored = _chain(lc, txc, tyc, _NUMPY)
+def _columns(a: FloatArray) -> list[FloatArray]:
+    return [a[..., j] for j in range(a.shape[-1])]
+
+
+def _geometry(l: FloatArray, tx: FloatArray, ty: FloatArray, count: int
+              ) -> tuple[list, list, list, list, list, list]:
+    """The numpy chain: per-section components and the world ends of `count` sections."""
+    lc, txc, tyc = _columns(l), _columns(tx), _columns(ty)
+    ends, half, floored = _chain(lc, txc, tyc, _NUMPY, count)
     return ends, half, floored, lc, txc, tyc
 
 
-def section_frames(shape: Shape, robot: Robot | None = None) -> FloatArray:
+def _backbone(ends: list, half: list, floored: list, lc: list, txc: list, tyc: list,
+              u: FloatArray) -> FloatArray:
+    s = len(lc)
+    basis = [c for j in range(s)
+             for c in _basis(ends[j - 1] if j else None, lc[j], txc[j], tyc[j], floored[j])]
+    b = np.stack(basis, axis=-1)
+    return _points(np.stack([*floored, *half], axis=-1), b.reshape((*b.shape[:-1], s, 3, 3)), u)
+
+
+def _check(shape: Shape, robot: Robot) -> Shape:
+    if np.shape(shape.length_mm)[-1:] != (robot.sections,):
+        raise ValueError(f"shape has {np.shape(shape.length_mm)[-1:]} sections, the robot "
+                         f"{robot.sections}")
+    return shape
+
+
+def section_frames(shape: Shape, robot: Robot) -> FloatArray:
     """(..., S+1, 4, 4) homogeneous frames: the base, then each section's end (K4)."""
-    ends = _frames_of(shape)[0]
+    ends = _geometry(*_bend_vectors(_check(shape, robot)), robot.sections)[0]
     lead = np.shape(shape.length_mm)[:-1]
     out = np.zeros((*lead, len(ends) + 1, 4, 4))
-    out[..., :, 3, 3] = 1.0
+    out[..., 3, 3] = 1.0
     out[..., 0, :3, :3] = np.eye(3)
     for j, (r, p) in enumerate(ends, start=1):
-        out[..., j, :3, :3] = np.stack(np.broadcast_arrays(*r), axis=-1).reshape((*lead, 3, 3))
-        out[..., j, :3, 3] = np.stack(np.broadcast_arrays(*p), axis=-1)
+        out[..., j, :3, :3] = np.stack(r, axis=-1).reshape((*lead, 3, 3))
+        out[..., j, :3, 3] = np.stack(p, axis=-1)
     return out
 
 
-def _stack(parts: list, lead: tuple) -> FloatArray:
-    """Components (floats or arrays) -> (*lead, len(parts))."""
-    return np.stack(np.broadcast_arrays(*parts, np.zeros(lead)), axis=-1)[..., :-1]
-
-
-def backbone_points(shape: Shape, robot: Robot | None = None, points_per_section: int = 10
-                    ) -> FloatArray:
-    """(..., S * points_per_section + 1, 3) backbone: the base, then points at equal arc
-    fractions 1/n .. 1 of each section (K4)."""
-    ends, half, floored, l, tx, ty = _frames_of(shape)
-    lead = np.shape(shape.length_mm)[:-1]
-    basis = [_basis(ends[j - 1] if j else None, l[j], tx[j], ty[j]) for j in range(len(l))]
-    b = np.stack([_stack(list(c), lead) for c in basis], axis=-2).reshape((*lead, len(l), 3, 3))
-    return _points(_stack(half, lead), _stack(floored, lead), b, _fractions(points_per_section))
+def backbone_points(shape: Shape, robot: Robot, points_per_section: int = 10) -> FloatArray:
+    """(..., S * points_per_section + 1, 3) the backbone: the base, then the points at
+    arc fractions 1/n, 2/n .. 1 of each section (K4)."""
+    geo = _geometry(*_bend_vectors(_check(shape, robot)), robot.sections - 1)
+    return _backbone(*geo, _fractions(points_per_section))
 
 
 def disc_centres(shape: Shape, robot: Robot) -> FloatArray:
-    """(..., S * units_per_section + 1, 3) centres of the plates, base plate first."""
+    """(..., S * units_per_section + 1, 3) the plate centres, base plate first."""
     return backbone_points(shape, robot, robot.units_per_section)
 
 
-def tip_position(shape: Shape, robot: Robot | None = None) -> FloatArray:
+def tip_position(shape: Shape, robot: Robot) -> FloatArray:
     """(..., 3) centre of the tip plate."""
-    p = _frames_of(shape)[0][-1][1]
-    return _stack(list(p), np.shape(shape.length_mm)[:-1])
+    ends = _geometry(*_bend_vectors(_check(shape, robot)), robot.sections)[0]
+    return np.stack(ends[-1][1], axis=-1)
 
 
 def sensor_poses(shape: Shape, robot: Robot, sensors: Sensors) -> tuple[FloatArray, FloatArray]:
     """Origins (..., n, 3) and unit optical axes (..., n, 3) of the sensors.
 
-    Sensor i sits on the distal section at arc position along_section_mm (at rest; it
-    moves with its plate as the spring compresses), at radius mount_radius_mm and
-    azimuth azimuth_deg[i] in the plate frame (measured like the routes); its axis is
-    tilted by tilt_deg[i] from the local tangent toward the outward radial direction.
+    Sensor i sits on the distal section at arc position along_section_mm (measured at
+    rest: it rides on its plate as the spring compresses), at radius mount_radius_mm and
+    azimuth azimuth_deg[i] in the local cross-section (measured like the routes); its
+    axis is tilted by tilt_deg[i] from the local tangent toward the outward radius.
     """
-    ends, half, floored, l, tx, ty = _frames_of(shape)
-    lead = np.shape(shape.length_mm)[:-1]
-    base = ends[-2] if len(ends) > 1 else _IDENTITY
-    origins, axes = _sensors(base, l[-1], tx[-1], ty[-1], half[-1], floored[-1],
-                             _sensor_model(robot, sensors), _NUMPY)
-    return (np.stack([_stack(list(o), lead) for o in origins], axis=-2),
-            np.stack([_stack(list(a), lead) for a in axes], axis=-2))
+    ends, half, floored, lc, txc, tyc = _geometry(*_bend_vectors(_check(shape, robot)),
+                                                  robot.sections - 1)
+    origins, axes = _sensors(ends[-1] if ends else None, lc[-1], txc[-1], tyc[-1], half[-1],
+                             floored[-1], _sensor_model(robot, sensors), _NUMPY)
+    return _stack_vectors(origins), _stack_vectors(axes)
+
+
+def _stack_vectors(vectors: list) -> FloatArray:
+    """[(x, y, z) arrays (...,)] -> (..., n, 3)."""
+    return np.stack([np.stack(v, axis=-1) for v in vectors], axis=-2)
 
 
 def bend_angle(shape: Shape) -> tuple[FloatArray, FloatArray]:
-    """Whole-arm bending angle between the base z and tip z axes (...,), and each
+    """The whole arm's bending angle, between the base z and tip z axes (...,), and each
     section's bending angle kappa_j l_j (..., S)."""
-    r = _frames_of(shape)[0][-1][0]
-    total = np.arctan2(np.hypot(r[2], r[5]), r[8])
-    return np.asarray(total, float), shape.bend_rad
+    l, tx, ty = _bend_vectors(shape)
+    r = _geometry(l, tx, ty, l.shape[-1])[0][-1][0]
+    return np.arctan2(np.hypot(r[2], r[5]), r[8]), shape.bend_rad
 
 
 # ---------------------------------------------------------------- the forward call
@@ -655,10 +699,10 @@ def bend_angle(shape: Shape) -> tuple[FloatArray, FloatArray]:
 
 def forward(pull_mm: ArrayLike, robot: Robot, sensors: Sensors | None = None,
             points_per_section: int = 10) -> Forward:
-    """Pulls (9,) or (..., 9) -> shape, backbone, tip and sensor poses in one pass.
+    """Pulls (9,) or (..., 9) -> shape, backbone, tip and sensor poses, in one pass.
 
-    A single (9,) pull runs the formulas on Python floats (the fast single call); a
-    batch runs them on arrays, with the QP only for the rows that need it.
+    One pull vector runs the formulas on Python floats; a batch runs them on arrays,
+    with the QP only for the rows that need it.
     """
     m = _model(robot)
     sm = _sensor_model(robot, sensors if sensors is not None else Sensors())
@@ -666,51 +710,32 @@ def forward(pull_mm: ArrayLike, robot: Robot, sensors: Sensors | None = None,
     pull = np.asarray(pull_mm, float)
     if pull.ndim == 1:
         return _forward_one(pull.tolist(), m, sm, u)
-    lead = pull.shape[:-1]
-    flat = pull.reshape(-1, pull.shape[-1])
+    flat, lead = _batch(pull)
     length, tx, ty, tension, slack, clamped = _shape_many(flat, m)
-    s = m.sections
-    lc = [length[:, j] for j in range(s)]
-    txc = [tx[:, j] for j in range(s)]
-    tyc = [ty[:, j] for j in range(s)]
-    ends, half, floored = _chain(lc, txc, tyc, _NUMPY)
-    n = len(flat)
-    cols = []
-    for j in range(s):
-        cols.extend(_basis(ends[j - 1] if j else None, lc[j], txc[j], tyc[j]))
-    basis = _stack(cols, (n,)).reshape(n, s, 3, 3)
-    points = _points(np.stack(half, axis=-1), np.stack(floored, axis=-1), basis, u)
-    base = ends[-2] if s > 1 else _IDENTITY
-    origins, axes = _sensors(base, lc[-1], txc[-1], tyc[-1], half[-1], floored[-1], sm, _NUMPY)
-    k = len(origins)
-    origin = _stack([c for o in origins for c in o], (n,)).reshape(n, k, 3)
-    axis = _stack([c for a in axes for c in a], (n,)).reshape(n, k, 3)
-    shape = _as_shape(length, tx, ty, tension, slack, clamped)
-    shape = Shape(*(np.reshape(a, (*lead, a.shape[-1])) for a in (
-        shape.length_mm, shape.curvature_per_mm, shape.plane_rad, shape.slack, shape.clamped,
-        shape.tension_n)))
-    return Forward(shape, points.reshape((*lead, *points.shape[1:])),
-                   points[:, -1].reshape((*lead, 3)), origin.reshape((*lead, k, 3)),
-                   axis.reshape((*lead, k, 3)))
+    ends, half, floored, lc, txc, tyc = _geometry(length, tx, ty, m.sections - 1)
+    points = _backbone(ends, half, floored, lc, txc, tyc, u)
+    origins, axes = _sensors(ends[-1] if ends else None, lc[-1], txc[-1], tyc[-1], half[-1],
+                             floored[-1], sm, _NUMPY)
+    shape = _as_shape(*(_unbatch(a, lead) for a in (length, tx, ty, tension, slack, clamped)))
+    return Forward(shape, _unbatch(points, lead), _unbatch(points[:, -1], lead),
+                   _unbatch(_stack_vectors(origins), lead), _unbatch(_stack_vectors(axes), lead))
 
 
 def _forward_one(p: list[float], m: _Model, sm: _SensorModel, u: FloatArray) -> Forward:
+    """`forward` of one configuration: the same formulas on floats."""
     length, tx, ty, tension, slack, clamped = _shape_one(p, m)
     s = m.sections
-    ends, half, floored = _chain(length, tx, ty, _MATH)
-    rows = []
-    for j in range(s):
-        rows.append((half[j], floored[j],
-                     *_basis(ends[j - 1] if j else None, length[j], tx[j], ty[j])))
-    arr = np.array(rows)
-    points = _points(arr[:, 0], arr[:, 1], arr[:, 2:].reshape(s, 3, 3), u)
-    base = ends[-2] if s > 1 else _IDENTITY
-    origins, axes = _sensors(base, length[-1], tx[-1], ty[-1], half[-1], floored[-1], sm, _MATH)
-    theta = [math.hypot(a, b) for a, b in zip(tx, ty, strict=True)]
-    values = np.array([*length, *(t / x for t, x in zip(theta, length, strict=True)),
-                       *(math.atan2(b, a) for a, b in zip(tx, ty, strict=True)), *tension])
-    flags = np.array([*slack, *clamped])
-    shape = Shape(values[:s], values[s:2 * s], values[2 * s:3 * s], flags[:3 * s],
-                  flags[3 * s:], values[3 * s:])
-    sensor = np.array([origins, axes])
-    return Forward(shape, points, points[-1], sensor[0], sensor[1])
+    ends, half, floored = _chain(length, tx, ty, _MATH, s - 1)
+    basis = [c for j in range(s)
+             for c in _basis(ends[j - 1] if j else None, length[j], tx[j], ty[j], floored[j])]
+    points = _points(np.array(floored + half), np.array(basis).reshape(s, 3, 3), u)
+    origins, axes = _sensors(ends[-1] if ends else None, length[-1], tx[-1], ty[-1], half[-1],
+                             floored[-1], sm, _MATH)
+    values = np.array([*length, *(2.0 * h / x for h, x in zip(half, length, strict=True)),
+                       *(math.atan2(b + 0.0, a + 0.0) for a, b in zip(tx, ty, strict=True)),
+                       *tension])
+    flags = np.array(slack + clamped)
+    poses = np.array([origins, axes])
+    shape = Shape(values[:s], values[s : 2 * s], values[2 * s : 3 * s], flags[: 3 * s],
+                  flags[3 * s :], values[3 * s :])
+    return Forward(shape, points, points[-1], poses[0], poses[1])

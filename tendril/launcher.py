@@ -32,9 +32,10 @@ from tendril.messages import EpisodeResult, as_dict, decode
 
 BEHAVIOURS = ("circumnutation", "bend", "resist", "knowledge", "reach", "arbiter")
 MODES = {
-    "sim": ("sim", *BEHAVIOURS, "rerun_bridge"),
-    "hardware": ("dynamixel", "proximity", *BEHAVIOURS, "rerun_bridge"),
+    "sim": ("sim", *BEHAVIOURS),
+    "hardware": ("dynamixel", "proximity", *BEHAVIOURS),
 }
+"""The Rerun bridge joins both lists when it lands (docs/protocol.md, Launch)."""
 MODULES = {
     "sim": "sim",
     "dynamixel": "drivers.dynamixel",
@@ -181,6 +182,8 @@ class Launcher:
                   self.out / "logs" / f"{name}.log")
             for name, module in agents.items()
         ]
+        lockstep_sim = args.mode == "sim" and self.cfg.sim.lockstep
+        self.clock_agent = "sim" if lockstep_sim and "sim" in agents else None
         self.results: list[EpisodeResult] = []
         self.live: set[str] = set()
         self.stopping = threading.Event()
@@ -207,7 +210,8 @@ class Launcher:
             signal.signal(sig, lambda *_: self.stopping.set())
         try:
             for child in self.children:
-                self._start(child)
+                if child.name != self.clock_agent:
+                    self._start(child)
             return self._supervise()
         except LaunchError as e:
             self.say(f"tendril: {e}")
@@ -264,7 +268,10 @@ class Launcher:
             now = time.monotonic()
             for child in self.children:
                 child.was_live |= child.name in self.live
-                self._check(child, now)
+                if child.proc is None:
+                    self._start_clock_when_all_live(child)
+                else:
+                    self._check(child, now)
             if not all_live_said and all(c.name in self.live for c in self.children):
                 all_live_said = True
                 self.say(f"tendril: all {len(self.children)} agents live")
@@ -277,6 +284,12 @@ class Launcher:
             time.sleep(POLL_S)
         self.say("tendril: stopping")
         return 0
+
+    def _start_clock_when_all_live(self, clock: Child) -> None:
+        """In lockstep the simulator starts last, once every other agent is live, so that
+        tick 0 finds the whole network listening: same seed, same episode."""
+        if all(c.name in self.live for c in self.children if c is not clock):
+            self._start(clock)
 
     def _check(self, child: Child, now: float) -> None:
         if child.restart_at is not None:

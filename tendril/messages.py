@@ -73,6 +73,13 @@ class Proximity(Message):
     range_mm: Ranges
     status: Statuses
 
+    @property
+    def sensed_mm(self) -> float | None:
+        """The least valid range of the sensors; None when none sees a target."""
+        valid = [r for r, s in zip(self.range_mm, self.status, strict=True)
+                 if r is not None and s == 0]
+        return min(valid, default=None)
+
 
 @dataclass(frozen=True)
 class Target:
@@ -162,6 +169,44 @@ class AgentInfo(Message):
     publishes: tuple[str, ...]
     subscribes: tuple[str, ...]
     dropped_payloads: int
+
+
+
+@dataclass(frozen=True, kw_only=True)
+class KnowledgeRecord(Message):
+    """One entry of the knowledge base, paper III.B (iii) "learning from history": the
+    bending configuration, the resistance-to-bending configuration and the sensory data
+    at one proximity reading, whose `t` and `tick` it carries. The reply of `knowledge/best`.
+
+    Text fields are "" and numbers 0 until their first message has been heard."""
+
+    phase: str
+    """The controller's phase (`phase`) when the configuration was commanded."""
+    direction_rad: float
+    """The principal direction of bending (`bend/cmd`)."""
+    amplitude_mm: float
+    bend_source: str
+    """Which behaviour sent the bend command, e.g. circumnutation or reach."""
+    resist_mode: str
+    """Resistance to bending (`resist/mode`): off / constant / proportional."""
+    restore_mm: float
+    pull_names: tuple[str, ...]
+    """The behaviours whose `pull/<name>` contributions were heard, sorted by name..."""
+    pull_mm: tuple[Floats9, ...]
+    """...and their contributions, in the same order."""
+    motor_pull_mm: Floats9
+    """The tendon pulls the motors reported (`motor/state`)."""
+    range_mm: Ranges
+    """The reading's three ranges (`sensor/proximity`), None where a sensor sees nothing."""
+    sensed_mm: float | None
+    """The least valid range of the three; None when no sensor sees a target."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class KnowledgeHistory(Message):
+    """The reply of `knowledge/history`: records in the order they were stored."""
+
+    records: tuple[KnowledgeRecord, ...]
 
 
 M = TypeVar("M", bound=Message)

@@ -1,0 +1,57 @@
+"""The arbiter: every behaviour's tendon pulls composed into one safe motor goal.
+
+Behaviour-based control sums the contributions of its behaviours (pull/bend,
+pull/resist, and any pull/<name> a user adds): the goal is their sum, clipped to
+[0, motors.max_pull_mm] (tendons only pull), and no tendon's goal moves faster
+than `arbiter.max_rate_mm_per_s`. An estop holds the last goal until the arbiter
+restarts. In lockstep the arbiter waits each tick for every live contributor.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tendril import keys
+from tendril.agent import Agent, each_tick, on
+from tendril.messages import MOTORS, Estop, MotorGoal, Pull
+
+
+def composed(previous_mm: np.ndarray, contributions: list[np.ndarray], max_pull_mm: float,
+             step_mm: float) -> np.ndarray:
+    """The next goal: the sum of the contributions in [0, max_pull_mm], reached from
+    `previous_mm` by at most `step_mm` per tendon."""
+    wanted = np.clip(sum(contributions, np.zeros(MOTORS)), 0.0, max_pull_mm)
+    return previous_mm + np.clip(wanted - previous_mm, -step_mm, step_mm)
+
+
+class Arbiter(Agent):
+    """Compose pull/* into motor/goal: sum, clip, rate-limit; estop holds."""
+
+    goal_mm = np.zeros(MOTORS)
+    last_t: float | None = None
+    estop: str | None = None
+
+    @on(keys.ESTOP)
+    def stop_motion(self, msg: Estop) -> None:
+        self.estop = msg.reason
+        self.log.warning("estop: %s; holding the goal", msg.reason)
+
+    @each_tick(keys.PULL_ANY, out=keys.MOTOR_GOAL)
+    def compose(self, pulls: dict[str, Pull]) -> MotorGoal:
+        if self.estop is None:
+            step_mm = self.cfg.arbiter.max_rate_mm_per_s * self.elapsed_s()
+            self.goal_mm = composed(self.goal_mm, [np.asarray(p.pull_mm) for p in pulls.values()],
+                                    self.cfg.motors.max_pull_mm, step_mm)
+        return MotorGoal(pull_mm=self.goal_mm)
+
+    def elapsed_s(self) -> float:
+        """Time since the last goal: one tick in lockstep, the clock's otherwise."""
+        if self.tick >= 0:
+            return self.cfg.sim.tick_s
+        now, last = self.now(), self.last_t
+        self.last_t = now
+        return self.cfg.sim.tick_s if last is None else now - last
+
+
+if __name__ == "__main__":
+    Arbiter.main()

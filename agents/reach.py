@@ -1,0 +1,149 @@
+"""Reaching, after plants' tropism: the reaching phase (paper III.C(ii), IV.D).
+
+"After the exploratory phase has completed, the controller searches through its
+knowledge base to find the configuration that has the least distance with the
+external stimulus. Then it applies the corresponding bending configuration ...
+we also investigate the effect on the curvature by activating the resistance to
+the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
+strategy, move the bend smoothly to the best configuration, then keep growing
+toward the stimulus while the sensed distance falls, stopping at contact or when
+it rises; report the episode.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Generator
+
+from tendril import keys
+from tendril.agent import Agent, each_tick, on
+from tendril.messages import (
+    BadPayload,
+    BendCmd,
+    EpisodeResult,
+    KnowledgeRecord,
+    Phase,
+    Proximity,
+    ResistMode,
+    SimTruth,
+    decode,
+)
+
+SOURCE = "reach"
+Plan = Generator[BendCmd, Proximity, None]
+
+
+def towards(start: BendCmd, goal: BendCmd, fraction: float) -> BendCmd:
+    """The bend `fraction` of the way from `start` to `goal`, turning the short way round."""
+    turn = math.remainder(goal.direction_rad - start.direction_rad, 2.0 * math.pi)
+    return BendCmd(direction_rad=start.direction_rad + fraction * turn,
+                   amplitude_mm=start.amplitude_mm + fraction * (goal.amplitude_mm -
+                                                                  start.amplitude_mm),
+                   source=SOURCE)
+
+
+class Reach(Agent):
+    """Tropism: go to the best known configuration, then grow toward the stimulus."""
+
+    publishes = (keys.BEND_CMD, keys.RESIST_MODE, keys.PHASE, keys.EPISODE_RESULT)
+    plan: Plan | None = None
+    finished = False
+    explored: BendCmd = BendCmd(direction_rad=0.0, amplitude_mm=0.0, source=SOURCE)
+    truth: SimTruth | None = None
+    started_wall: float | None = None
+
+    @on(keys.BEND_CMD)
+    def remember(self, cmd: BendCmd) -> None:
+        if cmd.source != SOURCE:
+            self.explored = cmd
+
+    @on(keys.SIM_TRUTH)
+    def observe_truth(self, truth: SimTruth) -> None:
+        """Only for the report: the controller itself never sees the truth."""
+        self.truth = truth
+
+    @on(keys.PHASE)
+    def begin(self, phase: Phase) -> None:
+        if phase.phase == "reach" and self.plan is None and not self.finished:
+            self.plan = self.reaching(phase.tick)
+            next(self.plan)
+
+    @each_tick(keys.SENSOR_PROXIMITY)
+    def step(self, reading: Proximity) -> None:
+        if self.started_wall is None:
+            self.started_wall = time.monotonic()
+        if self.plan is None:
+            return
+        try:
+            cmd = self.plan.send(reading)
+        except StopIteration:
+            self.plan, self.finished = None, True
+            return
+        self.publish(keys.BEND_CMD, cmd)
+
+    def reaching(self, explored_until: int) -> Plan:
+        """One command per tick; each `yield` returns the next sensor reading."""
+        c = self.cfg.controller
+        reading = yield  # primed by begin()
+        best = self.best_known(explored_until)
+        if best is None:
+            self.log.info("nothing was sensed while exploring: the target is not observable")
+            self.report(None, reading)
+            return
+        goal = BendCmd(direction_rad=best.direction_rad, amplitude_mm=best.amplitude_mm,
+                       source=SOURCE)
+        self.log.info("best known: %.1f mm at direction %.1f deg, amplitude %.2f mm",
+                      best.sensed_mm, math.degrees(goal.direction_rad), goal.amplitude_mm)
+        self.publish(keys.RESIST_MODE, ResistMode(mode=c.strategy, restore_mm=c.restore_mm))
+        start = self.explored
+        for i in range(1, c.approach_steps + 1):
+            reading = yield towards(start, goal, i / c.approach_steps)
+        for _ in range(c.settle_ticks):
+            reading = yield goal
+        closest = reading.sensed_mm if reading.sensed_mm is not None else math.inf
+        amplitude = goal.amplitude_mm
+        while closest > c.contact_mm and amplitude + c.growth_step_mm <= c.amplitude_max_mm:
+            grown = amplitude + c.growth_step_mm
+            for _ in range(c.growth_ticks):
+                reading = yield BendCmd(direction_rad=goal.direction_rad, amplitude_mm=grown,
+                                        source=SOURCE)
+            sensed = reading.sensed_mm
+            if sensed is None or sensed > closest + c.growth_rise_mm:
+                break  # the stimulus recedes: stay where it was closest
+            amplitude, closest = grown, min(closest, sensed)
+        final = BendCmd(direction_rad=goal.direction_rad, amplitude_mm=amplitude, source=SOURCE)
+        for _ in range(c.settle_ticks):
+            reading = yield final
+        self.report(best, reading)
+
+    def best_known(self, until_tick: int) -> KnowledgeRecord | None:
+        """The explored configuration with the least sensed distance (knowledge/best)."""
+        selector = f"{keys.KNOWLEDGE_BEST.on(self.arm)}?phase=explore;until={until_tick}"
+        for reply in self.session.get(selector, timeout=5.0):
+            if reply.ok is None:
+                return None
+            try:
+                return decode(KnowledgeRecord, reply.ok.payload.to_bytes())
+            except BadPayload as e:
+                self.log.error("knowledge/best answered a bad record: %s", e)
+        return None
+
+    def report(self, best: KnowledgeRecord | None, reading: Proximity) -> None:
+        c = self.cfg.controller
+        final = self.truth.distance_mm if self.truth is not None else None
+        sensed = reading.sensed_mm
+        reached = (final if final is not None else (sensed if sensed is not None else math.inf)
+                   ) <= c.contact_mm
+        result = EpisodeResult(
+            strategy=c.strategy, reached=best is not None and reached,
+            best_sensed_mm=None if best is None else best.sensed_mm,
+            final_distance_mm=final, ticks=max(self.tick, 0),
+            wall_s=time.monotonic() - (self.started_wall or time.monotonic()))
+        self.log.info("episode done: %s", result)
+        self.publish(keys.PHASE, Phase(phase="done"))
+        self.publish(keys.EPISODE_RESULT, result)
+
+
+if __name__ == "__main__":
+    Reach.main()

@@ -1,0 +1,74 @@
+"""Primitive behaviour (ii), resistance to bending, and abstract behaviour (ii),
+enabling/disabling it (paper III.A-B, Fig. 2).
+
+"For each configuration in (i), there will always be an antagonistic tendon
+configuration available whose activation will tend to bend the system in a
+direction opposite to (i)." The antagonists of a section are its routes the bend
+leaves unpulled; they are shortened by a restoring length, in one of two modes:
+constant, `restore_mm`, or proportional, `alpha_j * agonist`, with
+`alpha_j = clip(kappa_j / kappa_max_j, 0, 1)` and kappa_j the curvature of section j
+from its own tendon lengths, equation (1) (DESIGN section 2). With alpha = 0 nothing
+is restored; with alpha = 1 the section shortens instead of bending.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tendril import keys, kinematics
+from tendril.agent import Agent, each_tick, on
+from tendril.config import Robot
+from tendril.messages import MotorState, Pull, ResistMode, ResistModeName
+
+AGONIST_MM = 1e-9
+"""A segment shortened by more than this is an agonist of the bend."""
+
+
+def antagonist_shortening(agonist: np.ndarray, mode: ResistModeName, restore_mm: float,
+                          alpha: np.ndarray) -> np.ndarray:
+    """(S, 3) restoring shortenings of the antagonists of the agonist shortenings (S, 3).
+
+    A section that is not bent has no antagonists and is left alone."""
+    is_agonist = agonist > AGONIST_MM
+    bent = is_agonist.any(axis=1, keepdims=True)
+    antagonist = bent & ~is_agonist
+    if mode == "constant":
+        restore = np.full_like(agonist, restore_mm)
+    elif mode == "proportional":
+        restore = alpha[:, None] * agonist.max(axis=1, keepdims=True)
+    else:
+        restore = np.zeros_like(agonist)
+    return np.where(antagonist, restore, 0.0)
+
+
+def antagonist_pulls(agonist_pull_mm: np.ndarray, present_pull_mm: np.ndarray,
+                     mode: ResistModeName, restore_mm: float, robot: Robot) -> np.ndarray:
+    """(9,) antagonist motor pulls for the agonist pulls of pull/bend, alpha from the
+    present pulls (the arm's proprioception)."""
+    length = robot.section_length_mm
+    agonist = length - kinematics.segment_lengths(agonist_pull_mm, robot)
+    alpha = kinematics.alpha(present_pull_mm, robot)
+    restore = antagonist_shortening(agonist, mode, restore_mm, alpha)
+    return kinematics.pulls_for_segments(length - restore, robot)
+
+
+class Resist(Agent):
+    """Primitive + abstract: pull the antagonists of the current bend (pull/resist)."""
+
+    mode: ResistModeName = "off"
+    restore_mm = 0.0
+
+    @on(keys.RESIST_MODE)
+    def switch(self, msg: ResistMode) -> None:
+        self.mode, self.restore_mm = msg.mode, msg.restore_mm
+        self.log.info("resistance %s (restore %.1f mm)", self.mode, self.restore_mm)
+
+    @each_tick(keys.pull("bend"), keys.MOTOR_STATE, out=keys.pull("resist"))
+    def restore(self, bend: Pull, state: MotorState) -> Pull:
+        pulls = antagonist_pulls(np.asarray(bend.pull_mm), np.asarray(state.pull_mm),
+                                 self.mode, self.restore_mm, self.cfg.robot)
+        return Pull(pull_mm=pulls)
+
+
+if __name__ == "__main__":
+    Resist.main()

@@ -1,0 +1,162 @@
+"""The pure rules of the behaviours, against hand-computed values (paper III.A-B)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.arbiter import composed
+from agents.bend import agonist_pulls, agonist_shortening
+from agents.circumnutation import schedule
+from agents.reach import towards
+from agents.resist import antagonist_pulls, antagonist_shortening
+from tendril import config, kinematics
+from tendril.messages import BendCmd
+
+CFG = config.load()
+ROBOT = CFG.robot
+D = np.array(ROBOT.tendon_offset_mm)
+
+
+# ---- bend: primitive (i)
+
+@pytest.mark.parametrize("k", range(6))
+def test_the_six_principal_directions_pull_one_tendon_or_two_adjacent(k):
+    s = agonist_shortening(math.radians(60 * k), 6.0, ROBOT)
+    pulled = np.flatnonzero(s[0] > 1e-9)
+    if k % 2 == 0:  # a route's own angle: that tendon alone
+        assert pulled.tolist() == [k // 2]
+    else:  # the bisector of two routes: those two, equally
+        assert pulled.tolist() == sorted([(k // 2) % 3, (k // 2 + 1) % 3])
+        assert s[0, pulled[0]] == pytest.approx(s[0, pulled[1]])
+    assert s[0].max() == pytest.approx(6.0)
+    # every section alike: shortenings scale with the tendon offset (same bend angle)
+    assert s / D[:, None] == pytest.approx(np.broadcast_to(s[0] / D[0], s.shape))
+
+
+def test_route_zero_pulls_by_hand():
+    pulls = agonist_pulls(0.0, 6.0, ROBOT)
+    seg = 6.0 * D / D[0]  # 6, 5.4, 4.8 mm on route 0 of sections 0, 1, 2
+    expected = np.zeros(9)
+    expected[[0, 3, 6]] = np.cumsum(seg)
+    assert pulls == pytest.approx(expected)
+
+
+def test_between_principal_directions_the_pattern_blends_continuously():
+    s30 = agonist_shortening(math.radians(30), 6.0, ROBOT)[0]
+    assert s30[0] > s30[1] > 0 and s30[2] == 0
+    directions = np.linspace(0, 2 * math.pi, 721)
+    patterns = np.array([agonist_shortening(d, 6.0, ROBOT)[0] for d in directions])
+    assert np.abs(np.diff(patterns, axis=0)).max() < 0.1  # 0.5 deg steps, no jump
+
+
+@pytest.mark.parametrize("direction_deg", [0, 37, 60, 145, 240, 300])
+def test_a_bend_bends_every_section_alike_toward_its_direction(direction_deg):
+    shape = kinematics.shape_from_pulls(agonist_pulls(math.radians(direction_deg), 6.0, ROBOT),
+                                        ROBOT)
+    assert not shape.slack.any()
+    assert shape.bend_rad == pytest.approx(np.full(3, shape.bend_rad[0]), rel=1e-6)
+    for plane in shape.plane_rad:
+        assert math.remainder(plane - math.radians(direction_deg), 2 * math.pi) == (
+            pytest.approx(0.0, abs=1e-9))
+
+
+def test_no_amplitude_no_pull():
+    assert agonist_pulls(1.0, 0.0, ROBOT) == pytest.approx(np.zeros(9))
+    assert agonist_pulls(1.0, -3.0, ROBOT) == pytest.approx(np.zeros(9))
+
+
+# ---- resist: primitive (ii)
+
+AGONIST = np.array([[6.0, 0.0, 0.0], [5.4, 0.0, 0.0], [4.8, 0.0, 0.0]])
+
+
+def test_resistance_off_restores_nothing():
+    assert antagonist_shortening(AGONIST, "off", 2.0, np.ones(3)) == pytest.approx(0.0)
+
+
+def test_constant_resistance_pulls_every_antagonist_by_the_restoring_length():
+    r = antagonist_shortening(AGONIST, "constant", 2.0, np.zeros(3))
+    assert r == pytest.approx(np.array([[0, 2.0, 2.0]] * 3))
+    pulls = antagonist_pulls(agonist_pulls(0.0, 6.0, ROBOT), np.zeros(9), "constant", 2.0, ROBOT)
+    assert pulls == pytest.approx([0, 2, 2, 0, 4, 4, 0, 6, 6])  # routed: 2 mm per section
+
+
+def test_proportional_resistance_is_alpha_times_the_agonist():
+    alpha = np.array([0.5, 0.25, 1.0])
+    r = antagonist_shortening(AGONIST, "proportional", 99.0, alpha)
+    assert r == pytest.approx(np.array([[0, 3.0, 3.0], [0, 1.35, 1.35], [0, 4.8, 4.8]]))
+    # alpha = 1: every segment of the section shortens alike; the section shortens, unbent
+    seg = ROBOT.section_length_mm - (AGONIST + antagonist_shortening(
+        AGONIST, "proportional", 0.0, np.ones(3)))
+    assert kinematics.curvature_from_lengths(seg, D) == pytest.approx(np.zeros(3), abs=1e-12)
+
+
+def test_two_agonists_leave_one_antagonist():
+    agonist = np.array([[3.0, 3.0, 0.0]] * 3)
+    r = antagonist_shortening(agonist, "proportional", 0.0, np.full(3, 0.5))
+    assert r == pytest.approx(np.array([[0, 0, 1.5]] * 3))
+
+
+def test_proportional_alpha_comes_from_the_curvature_of_the_present_pulls():
+    straight = antagonist_pulls(agonist_pulls(0.0, 6.0, ROBOT), np.zeros(9), "proportional",
+                                0.0, ROBOT)
+    assert straight == pytest.approx(np.zeros(9))  # a straight arm has alpha 0
+    present = agonist_pulls(0.0, 6.0, ROBOT)
+    alpha = kinematics.alpha(present, ROBOT)
+    assert (alpha > 0).all() and (alpha <= 1).all()
+    pulls = antagonist_pulls(present, present, "proportional", 0.0, ROBOT)
+    seg = np.cumsum(alpha * 6.0 * D / D[0])
+    assert pulls[[1, 4, 7]] == pytest.approx(seg) and pulls[[2, 5, 8]] == pytest.approx(seg)
+    assert pulls[[0, 3, 6]] == pytest.approx(0.0)
+
+
+# ---- circumnutation: abstract (i)
+
+C = CFG.controller
+
+
+def test_the_circular_shift_turns_counter_clockwise_in_100_steps():
+    n = C.steps_per_rotation
+    assert n == 100
+    directions = [schedule(i, C)[0] for i in range(n)]
+    assert directions == pytest.approx([2 * math.pi * i / n for i in range(n)])
+    assert schedule(n, C)[0] == pytest.approx(0.0)  # the next rotation starts over
+
+
+def test_the_amplitude_rises_once_per_rotation_up_to_the_maximum():
+    n, total = C.steps_per_rotation, C.steps_per_rotation * C.rotations
+    amplitudes = [schedule(i, C)[1] for i in range(total)]
+    per_rotation = [set(amplitudes[r * n:(r + 1) * n]) for r in range(C.rotations)]
+    assert all(len(a) == 1 for a in per_rotation)
+    levels = [a.pop() for a in per_rotation]
+    assert levels[0] == C.amplitude_start_mm and levels[-1] == pytest.approx(C.amplitude_max_mm)
+    assert all(b > a for a, b in zip(levels, levels[1:], strict=False))
+    assert schedule(total, C) is None
+
+
+def test_max_amplitude_bends_the_arm_about_60_degrees():
+    shape = kinematics.shape_from_pulls(agonist_pulls(0.0, C.amplitude_max_mm, ROBOT), ROBOT)
+    total, _ = kinematics.bend_angle(shape)
+    assert math.degrees(float(total)) == pytest.approx(ROBOT.max_bend_deg, abs=1.0)
+
+
+# ---- arbiter and reach
+
+
+def test_the_arbiter_sums_clips_and_rate_limits():
+    a, b = np.full(9, 3.0), np.array([1.0, -5, 0, 0, 0, 0, 0, 0, 50])
+    goal = composed(np.zeros(9), [a, b], max_pull_mm=40.0, step_mm=100.0)
+    assert goal == pytest.approx([4, 0, 3, 3, 3, 3, 3, 3, 40])
+    slow = composed(np.zeros(9), [a, b], max_pull_mm=40.0, step_mm=1.0)
+    assert slow == pytest.approx([1, 0, 1, 1, 1, 1, 1, 1, 1])
+
+
+def test_reach_moves_the_short_way_round():
+    start = BendCmd(direction_rad=math.radians(350), amplitude_mm=2.0, source="c")
+    goal = BendCmd(direction_rad=math.radians(10), amplitude_mm=6.0, source="r")
+    half = towards(start, goal, 0.5)
+    assert math.remainder(half.direction_rad, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+    assert half.amplitude_mm == 4.0
+    assert towards(start, goal, 1.0).direction_rad % (2 * math.pi) == pytest.approx(
+        math.radians(10))
