@@ -40,6 +40,7 @@ class Circumnutation(Agent):
     ticks = 0
     exploring = True
     closest_mm: float | None = None
+    last = BendCmd(direction_rad=0.0, amplitude_mm=0.0, source=SOURCE)
 
     @each_tick(keys.SENSOR_PROXIMITY)
     def circular_shift(self, reading: Proximity) -> None:
@@ -56,10 +57,11 @@ class Circumnutation(Agent):
             self.exploring = False
             self.log.info("exploration done after %d ticks", self.ticks - 1)
             self.publish(keys.PHASE, Phase(phase="reach"))
+            self.publish(keys.BEND_CMD, self.last)  # hold it: the reaching starts next tick
             return
         direction, amplitude = step
-        self.publish(keys.BEND_CMD, BendCmd(direction_rad=direction, amplitude_mm=amplitude,
-                                            source=SOURCE))
+        self.last = BendCmd(direction_rad=direction, amplitude_mm=amplitude, source=SOURCE)
+        self.publish(keys.BEND_CMD, self.last)
 
     def passed_minimum(self, sensed: float | None) -> bool:
         """Early stop: the sensed distance rose `early_stop_rise_mm` above its minimum."""

@@ -254,11 +254,12 @@ class Agent:
             )
         self._queryable = s.declare_queryable(keys.agent_info(self.name).on(arm), self._answer_info)
 
-    def _enqueue(self, index: int) -> Callable[[zenoh.Sample], None]:
+    def _enqueue(self, index: int) -> zenoh.handlers.Callback:
         put = self._inbox.put
-        return lambda sample: put((index, str(sample.key_expr), sample.payload.to_bytes()))
+        return _direct(lambda sample: put((index, str(sample.key_expr),
+                                           sample.payload.to_bytes())))
 
-    def _track(self, key: keys.Key) -> Callable[[zenoh.Sample], None]:
+    def _track(self, key: keys.Key) -> zenoh.handlers.Callback:
         def update(sample: zenoh.Sample) -> None:
             published = str(sample.key_expr).split("/pub/", 1)[1]
             with self._live_lock:
@@ -268,7 +269,7 @@ class Agent:
                 else:
                     live.discard(published)
 
-        return update
+        return _direct(update)
 
     def _loop(self) -> None:
         start = time.monotonic()
@@ -365,6 +366,7 @@ class _TickJoin:
         self.latest: list[dict[str, Message]] = [{} for _ in inputs]
         self.pending: dict[int, list[dict[str, Message]]] = {}
         self.first_seen: dict[int, float] = {}
+        self.warned: set[int] = set()
         self.done = -1
 
     def _args(self, per_input: list[dict[str, Message]]) -> list[Any] | None:
@@ -402,10 +404,12 @@ class _TickJoin:
         def late(n: int) -> bool:
             if now - self.first_seen[n] < self.timeout_s:
                 return False
-            missing = [k.expr for k, got in zip(self.inputs, self.pending[n], strict=True)
-                       if not self.agent.live_publishers(k) <= got.keys()]
-            self.agent.log.warning("tick %d: ran without %s after %.1f s", n,
-                                   ", ".join(missing), self.timeout_s)
+            if n not in self.warned:
+                self.warned.add(n)
+                missing = [k.expr for k, got in zip(self.inputs, self.pending[n], strict=True)
+                           if not self.agent.live_publishers(k) <= got.keys()]
+                self.agent.log.warning("tick %d: nothing on %s after %.1f s; going on without",
+                                       n, ", ".join(missing), self.timeout_s)
             return self._args(self.pending[n]) is not None
 
         return self._release(late)
@@ -421,6 +425,7 @@ class _TickJoin:
                 for old in [m for m in self.pending if m <= n]:
                     del self.pending[old]
                     del self.first_seen[old]
+                    self.warned.discard(old)
                 self.done = n
                 return [(n, args)]
         return []
@@ -455,6 +460,13 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", help="agent name, when running a second instance")
     parser.add_argument("--run-dir", default="runs/standalone", metavar="DIR",
                         help="folder for the files this agent writes (default: %(default)s)")
+
+
+def _direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """Run `fn` on zenoh's receiving thread: samples reach the inbox in the order each
+    link delivered them (zenoh's default runs every subscriber on a thread of its own,
+    which reorders messages of different keys, even from one sender)."""
+    return zenoh.handlers.Callback(fn, indirect=False)
 
 
 def _marked(cls: type, mark: str) -> list[tuple[str, Any]]:

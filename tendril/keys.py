@@ -55,9 +55,9 @@ ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, SIM_DISTURB,
 
 
 KNOWLEDGE_BEST = Key("knowledge/best", m.KnowledgeRecord)
-"""Queryable: the record with the least sensed distance (`?phase=P&until=N`, both optional)."""
+"""Queryable: the record of least sensed distance (`?phase=P;until=N`, both optional)."""
 KNOWLEDGE_HISTORY = Key("knowledge/history", m.KnowledgeHistory)
-"""Queryable: the stored records (`?from=A&to=B&skip=K`, all optional)."""
+"""Queryable: the stored records (`?from=A;to=B;skip=K`, all optional)."""
 
 ALL = (*ALL, KNOWLEDGE_BEST, KNOWLEDGE_HISTORY)
 

@@ -171,7 +171,6 @@ class AgentInfo(Message):
     dropped_payloads: int
 
 
-
 @dataclass(frozen=True, kw_only=True)
 class KnowledgeRecord(Message):
     """One entry of the knowledge base, paper III.B (iii) "learning from history": the

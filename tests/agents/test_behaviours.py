@@ -1,5 +1,6 @@
 """The pure rules of the behaviours, against hand-computed values (paper III.A-B)."""
 
+import itertools
 import math
 
 import numpy as np
@@ -131,7 +132,7 @@ def test_the_amplitude_rises_once_per_rotation_up_to_the_maximum():
     assert all(len(a) == 1 for a in per_rotation)
     levels = [a.pop() for a in per_rotation]
     assert levels[0] == C.amplitude_start_mm and levels[-1] == pytest.approx(C.amplitude_max_mm)
-    assert all(b > a for a, b in zip(levels, levels[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(levels))
     assert schedule(total, C) is None
 
 

@@ -1,0 +1,320 @@
+"""The knowledge base: the paper's abstract behaviour III.B (iii), "learning from history".
+
+    "as the system moves, its bending configuration, resistance to bending
+    configuration, and sensory data is stored over time, forming a knowledge base"
+
+and what the Control Architecture (III.C) does with it: in the exploration phase "the
+traversed configurations and respective distance to the target are saved in a
+knowledge base"; in the reaching phase "the controller searches through its knowledge
+base to find the configuration that has the least distance with the external stimulus".
+
+Every `sensor/proximity` reading becomes one KnowledgeRecord: the reading's ranges and
+their least valid one (`Proximity.sensed_mm`), with the bend command (`bend/cmd`), the
+resistance mode (`resist/mode`), each behaviour's pull (`pull/*`), the motors' pulls
+(`motor/state`) and the phase (`phase`) in effect when it was taken (`in_effect`). The
+messages of different keys can reach the agent in either order, a few milliseconds
+apart (they come from different processes, and each subscriber delivers on a thread of
+its own), so a lockstep reading is stored 0.2 s after it came, when everything behind
+it has been heard; a tick the simulator sends again is stored once. A realtime reading
+(tick -1) is stored at once, with the newest of everything. The agent only listens and
+answers: it publishes nothing in the control loop and takes no part in the lockstep join.
+
+Queryables (replies on the concrete key; a caller's time-out should exceed 2 s; Zenoh 1.x
+separates selector parameters with `;`):
+
+- `knowledge/best?phase=P;until=N` (both optional): the record of least `sensed_mm`, the
+  earliest of equals, among the records of phase P and of tick <= N. Until the newest
+  record has reached tick N the reply waits for it, up to 2 s, so that a caller asking
+  as exploration ends gets every record up to that tick. With no sensed record it
+  replies an error starting "no target sensed yet"; a bad parameter is an error too.
+- `knowledge/history?from=A;to=B;skip=K` (all optional): KnowledgeHistory of the
+  records of ticks A to B inclusive, in the order stored, without the first K of them,
+  at most 5000. To page: ask again with skip increased by the records received, until
+  a reply holds fewer than 5000. Its `t` and `tick` are those of the newest record.
+
+The records go, one msgpack frame each (the wire encoding of a KnowledgeRecord), to
+`<run dir>/knowledge.<arm>.msgpack` as they come, flushed every time, so a restarted
+agent loads what its predecessor stored; a frame torn by a kill is cut off with a
+warning.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import threading
+import time
+from collections import defaultdict, deque
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import TypeVar
+
+import msgpack
+import zenoh
+
+from tendril import keys
+from tendril.agent import Agent, every, on
+from tendril.messages import (
+    MOTORS,
+    BadPayload,
+    BendCmd,
+    KnowledgeHistory,
+    KnowledgeRecord,
+    Message,
+    MotorState,
+    Phase,
+    Proximity,
+    Pull,
+    ResistMode,
+    decode,
+    encode,
+)
+
+UNTIL_WAIT_S = 2.0
+"""How long `knowledge/best?until=N` waits for tick N to be recorded."""
+HISTORY_PAGE = 5000
+"""The most records one `knowledge/history` reply holds."""
+SETTLE_S = 0.2
+"""How long a lockstep reading waits for the messages behind it before it is stored."""
+HEARD = 2048
+"""Messages kept per input key to pair with the readings: more ticks than pass in SETTLE_S."""
+"""Messages kept per input key to pair with the readings (a few ticks' worth)."""
+NO_TARGET = "no target sensed yet"
+
+M = TypeVar("M", bound=Message)
+
+
+# -- the rule, as plain functions ----------------------------------------------------------
+
+def best(records: Iterable[KnowledgeRecord], phase: str | None = None,
+         until: int | None = None) -> KnowledgeRecord | None:
+    """The configuration "that has the least distance with the external stimulus" (III.C
+    (ii)): the record of least `sensed_mm`, the earliest of equals, among those of `phase`
+    and of tick <= `until` when given; None if none sensed anything."""
+    candidates = (r for r in records
+                  if r.sensed_mm is not None
+                  and (phase is None or r.phase == phase)
+                  and (until is None or r.tick <= until))
+    return min(candidates, key=lambda r: r.sensed_mm, default=None)
+
+
+def in_effect(heard: Sequence[M], tick: int, *, same_tick: bool = False) -> M | None:
+    """The newest of `heard` (oldest first) in effect when the reading of `tick` was taken.
+
+    In lockstep the simulator publishes tick n after stepping with the goal of tick n-1
+    (DESIGN section 5), so the commands behind reading n are those of ticks before n;
+    one of tick n, sent in answer to that very reading, is not. The motors' state of
+    reading n is that of tick n itself (`same_tick`). A message of tick -1 counts as
+    before any tick; outside lockstep (`tick` -1) the newest is in effect.
+    """
+    for msg in reversed(heard):
+        if tick < 0 or msg.tick < tick or (same_tick and msg.tick == tick):
+            return msg
+    return None
+
+
+def window(records: Sequence[KnowledgeRecord], start: int | None, end: int | None,
+           skip: int = 0, limit: int = HISTORY_PAGE) -> list[KnowledgeRecord]:
+    """The records of ticks `start` to `end` inclusive (either open when None), in order,
+    without the first `skip` of them, at most `limit`."""
+    chosen = [r for r in records
+              if (start is None or r.tick >= start) and (end is None or r.tick <= end)]
+    return chosen[skip:skip + limit]
+
+
+def load(path: Path, log: logging.Logger) -> list[KnowledgeRecord]:
+    """The records stored at `path` (none if it does not exist).
+
+    A torn last frame (the agent was killed mid-write) or unreadable bytes are cut off
+    the file with a warning, so that new frames follow whole ones; a whole frame that is
+    not a valid record is skipped with a warning.
+    """
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    unpacker = msgpack.Unpacker(io.BytesIO(data))
+    records: list[KnowledgeRecord] = []
+    start = 0
+    while start < len(data):
+        try:
+            unpacker.skip()
+        except msgpack.OutOfData:
+            break
+        except Exception as e:  # msgpack raises several unrelated types on garbage
+            log.warning("%s: unreadable bytes at %d (%s: %s)", path, start, type(e).__name__, e)
+            break
+        end = unpacker.tell()
+        try:
+            records.append(decode(KnowledgeRecord, data[start:end]))
+        except BadPayload as e:
+            log.warning("%s: skipped the frame at byte %d: %s", path, start, e)
+        start = end
+    if start < len(data):
+        log.warning("%s: cut off %d bytes of a torn last frame", path, len(data) - start)
+        os.truncate(path, start)
+    return records
+
+
+# -- the agent ----------------------------------------------------------------------------
+
+class Knowledge(Agent):
+    """Learning from history (paper III.B (iii)): store every reading with the bending and
+    resistance configuration behind it; answer knowledge/best and knowledge/history."""
+
+    def setup(self) -> None:
+        self.heard: defaultdict[str, deque[Message]] = defaultdict(lambda: deque(maxlen=HEARD))
+        self.pending: deque[tuple[float, Proximity]] = deque()
+        """Lockstep readings, with when they came, waiting for what was behind them."""
+        self.path = Path(self.args.run_dir) / f"knowledge.{self.arm}.msgpack"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.records = load(self.path, self.log)
+        """Appended on the main thread; read by the queryables' threads under `changed`."""
+        self.changed = threading.Condition()
+        self.file = self.path.open("ab")
+        self.log.info("%d records loaded from %s", len(self.records), self.path)
+        self.queryables = [
+            self.session.declare_queryable(keys.KNOWLEDGE_BEST.on(self.arm),
+                                           self._serve(self.answer_best)),
+            self.session.declare_queryable(keys.KNOWLEDGE_HISTORY.on(self.arm),
+                                           self._serve(self.answer_history)),
+        ]
+
+    def teardown(self) -> None:
+        self.settle(everything=True)
+        self.file.close()
+
+    # what the arm does, heard as it happens
+
+    @on(keys.BEND_CMD)
+    def bend(self, cmd: BendCmd) -> None:
+        self.heard[keys.BEND_CMD.expr].append(cmd)
+
+    @on(keys.PULL_ANY)
+    def pull(self, pull: Pull, key: str) -> None:
+        self.heard[key].append(pull)
+
+    @on(keys.MOTOR_STATE)
+    def motors(self, state: MotorState) -> None:
+        self.heard[keys.MOTOR_STATE.expr].append(state)
+
+    @on(keys.RESIST_MODE)
+    def resist(self, mode: ResistMode) -> None:
+        self.heard[keys.RESIST_MODE.expr].append(mode)
+
+    @on(keys.PHASE)
+    def phase(self, phase: Phase) -> None:
+        self.heard[keys.PHASE.expr].append(phase)
+
+    @on(keys.SENSOR_PROXIMITY)
+    def sense(self, reading: Proximity) -> None:
+        """Store the reading with the configuration behind it, once that has been heard."""
+        if reading.tick >= 0 and reading.tick == self.newest_tick():
+            return  # the simulator sends tick n again until its goal arrives
+        if reading.tick >= 0:
+            self.pending.append((time.monotonic(), reading))
+        else:
+            self.settle(everything=True)
+            self.store(self.record_of(reading))
+
+    @every(SETTLE_S / 4)
+    def settle(self, everything: bool = False) -> None:
+        """Store the pending readings that came SETTLE_S ago (all of them if `everything`)."""
+        now = time.monotonic()
+        while self.pending and (everything or now - self.pending[0][0] >= SETTLE_S):
+            self.store(self.record_of(self.pending.popleft()[1]))
+
+    def newest_tick(self) -> int | None:
+        """The tick of the newest reading, pending or stored."""
+        if self.pending:
+            return self.pending[-1][1].tick
+        return self.records[-1].tick if self.records else None
+
+    def store(self, record: KnowledgeRecord) -> None:
+        with self.changed:
+            self.records.append(record)
+            self.changed.notify_all()
+        self.file.write(encode(record))
+        self.file.flush()
+
+    def record_of(self, reading: Proximity) -> KnowledgeRecord:
+        """The record of `reading`: it, and what was in effect when it was taken."""
+
+        def heard(key: str, same_tick: bool = False):
+            return in_effect(self.heard.get(key, ()), reading.tick, same_tick=same_tick)
+
+        bend, mode = heard(keys.BEND_CMD.expr), heard(keys.RESIST_MODE.expr)
+        phase, motors = heard(keys.PHASE.expr), heard(keys.MOTOR_STATE.expr, same_tick=True)
+        pulls = {k: p for k in sorted(self.heard) if k.startswith("pull/") and (p := heard(k))}
+        return KnowledgeRecord(
+            t=reading.t,
+            tick=reading.tick,
+            phase=phase.phase if phase else "",
+            direction_rad=bend.direction_rad if bend else 0.0,
+            amplitude_mm=bend.amplitude_mm if bend else 0.0,
+            bend_source=bend.source if bend else "",
+            resist_mode=mode.mode if mode else "",
+            restore_mm=mode.restore_mm if mode else 0.0,
+            pull_names=tuple(k.removeprefix("pull/") for k in pulls),
+            pull_mm=tuple(p.pull_mm for p in pulls.values()),
+            motor_pull_mm=motors.pull_mm if motors else (0.0,) * MOTORS,
+            range_mm=reading.range_mm,
+            sensed_mm=reading.sensed_mm,
+        )
+
+    # the queryables, each query answered on a thread of its own
+
+    def _serve(self, answer: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
+        def run(query: zenoh.Query) -> None:
+            try:
+                answer(query)
+            except ValueError as e:
+                query.reply_err(str(e))
+            except Exception as e:  # e.g. the session closed while waiting
+                self.log.warning("query %s not answered: %s", query.selector, e)
+            finally:
+                query.drop()
+
+        return lambda query: threading.Thread(target=run, args=(query,), daemon=True).start()
+
+    def answer_best(self, query: zenoh.Query) -> None:
+        phase = query.parameters.get("phase")
+        until = _int_parameter(query, "until")
+        with self.changed:
+            if until is not None and not self.changed.wait_for(
+                    lambda: self.records and self.records[-1].tick >= until, UNTIL_WAIT_S):
+                self.log.warning("knowledge/best: tick %d not recorded after %.0f s; "
+                                 "answering with what there is", until, UNTIL_WAIT_S)
+            found = best(self.records, phase, until)
+        if found is None:
+            asked = "".join(f", {n}={v}" for n, v in (("phase", phase), ("until", until))
+                            if v is not None)
+            query.reply_err(f"{NO_TARGET} ({len(self.records)} records{asked})")
+            return
+        query.reply(keys.KNOWLEDGE_BEST.on(self.arm), encode(found))
+
+    def answer_history(self, query: zenoh.Query) -> None:
+        start, end = _int_parameter(query, "from"), _int_parameter(query, "to")
+        skip = _int_parameter(query, "skip") or 0
+        if skip < 0:
+            raise ValueError(f"skip={skip}: must be 0 or more")
+        with self.changed:
+            chosen = window(self.records, start, end, skip)
+            newest = self.records[-1] if self.records else None
+        history = KnowledgeHistory(t=newest.t if newest else 0.0,
+                                   tick=newest.tick if newest else -1, records=tuple(chosen))
+        query.reply(keys.KNOWLEDGE_HISTORY.on(self.arm), encode(history))
+
+
+def _int_parameter(query: zenoh.Query, name: str) -> int | None:
+    value = query.parameters.get(name)
+    if value is None:
+        return None
+    try:
+        return int(value)
+    except ValueError:
+        raise ValueError(f"{name}={value!r}: must be an integer tick") from None
+
+
+if __name__ == "__main__":
+    Knowledge.main()
