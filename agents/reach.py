@@ -49,6 +49,7 @@ class Reach(Agent):
     publishes = (keys.BEND_CMD, keys.RESIST_MODE, keys.PHASE, keys.EPISODE_RESULT)
     plan: Plan | None = None
     finished = False
+    explored_until = -1
     explored: BendCmd = BendCmd(direction_rad=0.0, amplitude_mm=0.0, source=SOURCE)
     truth: SimTruth | None = None
     started_wall: float | None = None
@@ -67,14 +68,15 @@ class Reach(Agent):
     def begin(self, phase: Phase) -> None:
         if phase.phase == "reach" and self.plan is None and not self.finished:
             self.plan = self.reaching(phase.tick)
+            self.explored_until = phase.tick
             next(self.plan)
 
     @each_tick(keys.SENSOR_PROXIMITY)
     def step(self, reading: Proximity) -> None:
         if self.started_wall is None:
             self.started_wall = time.monotonic()
-        if self.plan is None:
-            return
+        if self.plan is None or 0 <= reading.tick <= self.explored_until:
+            return  # in lockstep, the tick that ended exploration is circumnutation's
         try:
             cmd = self.plan.send(reading)
         except StopIteration:

@@ -15,6 +15,7 @@ import contextlib
 import ctypes
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -101,6 +102,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="sim: run on the wall clock instead of in lockstep")
     p.add_argument("--arm", help="arm name, the key prefix tendril/<arm>/ (default: arm0)")
     p.add_argument("--out", metavar="DIR", help="run folder (default: runs/<run id>)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="empty the run folder first if it holds a previous run")
     p.add_argument("--episodes", type=int, default=1,
                    help="stop after this many episode results; 0 runs until Ctrl-C "
                    "(default: %(default)s)")
@@ -194,6 +197,11 @@ class Launcher:
             print(line, flush=True)
 
     def run(self) -> int:
+        if self.out.exists() and any(self.out.iterdir()):
+            if not self.args.overwrite:
+                raise LaunchError(f"the run folder {self.out} holds a previous run (its knowledge "
+                                  f"base would carry over); pass another --out, or --overwrite")
+            shutil.rmtree(self.out)
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
         self.config_path.write_text(config.dump(self.cfg))
         router = None if self.args.connect else bus.open_router(self.args.listen)

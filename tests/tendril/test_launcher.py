@@ -63,3 +63,14 @@ def test_the_effective_config_is_written_and_handed_to_every_agent(tmp_path):
 def test_a_wrong_set_key_is_named(tmp_path):
     out = run("--sim", "--set", "controller.rotation=4", "--out", str(tmp_path))
     assert out.returncode == 1 and "controller.rotation" in out.stderr
+
+
+def test_a_used_run_folder_is_refused_unless_overwritten(tmp_path):
+    (tmp_path / "knowledge.arm0.msgpack").write_bytes(b"old")
+    out = run("--sim", "--only", "", "--add", "tests.fixtures.talker", "--listen",
+              free_endpoint(), "--timeout", "1", "--out", str(tmp_path))
+    assert out.returncode == 1 and "holds a previous run" in out.stderr
+    out = run("--sim", "--only", "", "--add", "tests.fixtures.talker", "--listen",
+              free_endpoint(), "--timeout", "1", "--out", str(tmp_path), "--overwrite")
+    assert "no episode result" in out.stdout
+    assert not (tmp_path / "knowledge.arm0.msgpack").exists()
