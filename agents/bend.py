@@ -43,6 +43,17 @@ def agonist_pulls(direction_rad: float, amplitude_mm: float, robot: Robot) -> np
     return kinematics.pulls_for_segments(robot.section_length_mm - shortening, robot)
 
 
+def bend_of(pull_mm: np.ndarray, robot: Robot) -> tuple[float, float]:
+    """(direction_rad, amplitude_mm) of the bend whose agonist pulls are `pull_mm`: the
+    inverse of `agonist_pulls`, read off the proximal section, where the shortenings
+    s_k sum, along their routes, to the amplitude in the bend's direction:
+    sum_k s_k (cos beta_k, sin beta_k) = amplitude (cos phi, sin phi)."""
+    shortening = robot.section_length_mm - kinematics.segment_lengths(pull_mm, robot)[0]
+    beta = np.asarray(robot.route_angle_rad)
+    x, y = shortening @ np.cos(beta), shortening @ np.sin(beta)
+    return float(np.arctan2(y, x)) % (2.0 * np.pi), float(np.hypot(x, y))
+
+
 class Bend(Agent):
     """Primitive: turn each bend/cmd into the agonist pulls of that bend (pull/bend)."""
 

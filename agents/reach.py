@@ -7,7 +7,9 @@ we also investigate the effect on the curvature by activating the resistance to
 the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
 strategy, move the bend smoothly to the best configuration, then keep growing
 toward the stimulus while the sensed distance falls, stopping at contact or when
-it rises; report the episode.
+it rises; report the episode. The best configuration is the one the arm was in
+when it sensed best (its motor pulls, read back as a bend), not the command of
+that moment, which the servos were still following.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ import math
 import time
 from collections.abc import Generator
 
+import numpy as np
+
+from agents.bend import bend_of
 from tendril import keys
 from tendril.agent import Agent, each_tick, on
 from tendril.messages import (
@@ -93,8 +98,8 @@ class Reach(Agent):
             self.log.info("nothing was sensed while exploring: the target is not observable")
             self.report(None, reading)
             return
-        goal = BendCmd(direction_rad=best.direction_rad, amplitude_mm=best.amplitude_mm,
-                       source=SOURCE)
+        direction, amplitude = bend_of(np.asarray(best.motor_pull_mm), self.cfg.robot)
+        goal = BendCmd(direction_rad=direction, amplitude_mm=amplitude, source=SOURCE)
         self.log.info("best known: %.1f mm at direction %.1f deg, amplitude %.2f mm",
                       best.sensed_mm, math.degrees(goal.direction_rad), goal.amplitude_mm)
         self.publish(keys.RESIST_MODE, ResistMode(mode=c.strategy, restore_mm=c.restore_mm))

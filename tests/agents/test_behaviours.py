@@ -161,3 +161,13 @@ def test_reach_moves_the_short_way_round():
     assert half.amplitude_mm == 4.0
     assert towards(start, goal, 1.0).direction_rad % (2 * math.pi) == pytest.approx(
         math.radians(10))
+
+
+@pytest.mark.parametrize("direction_deg", [0, 23, 60, 100, 180, 299])
+def test_bend_of_reads_a_bend_back_from_its_pulls(direction_deg):
+    from agents.bend import bend_of
+
+    direction, amplitude = bend_of(agonist_pulls(math.radians(direction_deg), 7.5, ROBOT), ROBOT)
+    assert math.remainder(direction - math.radians(direction_deg), 2 * math.pi) == (
+        pytest.approx(0.0, abs=1e-12))
+    assert amplitude == pytest.approx(7.5)

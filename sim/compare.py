@@ -1,0 +1,131 @@
+"""Compare the reaching strategies like the paper's Table I: `python -m sim.compare`.
+
+Runs one simulated episode (`launch.py --sim`) per strategy and placement of the
+scenarios, then writes a report of the final arm-to-target distance, grouped by
+whether the placement is reachable: mean and spread per strategy, and the paired
+differences between strategies as in Table I ("how much one strategy outperforms
+the other"; negative: the first is closer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from sim.scenarios import load_scenario
+
+STRATEGIES = ("off", "constant", "proportional")
+PAIRS = (("off", "constant"), ("off", "proportional"), ("constant", "proportional"))
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class Trial:
+    scenario: str
+    placement: int
+    name: str
+    reachable: bool
+    observable: bool
+    strategy: str
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def run_trial(trial: Trial, out: Path, seed: int) -> dict:
+    folder = out / f"{trial.scenario}-{trial.placement:02d}-{trial.strategy}"
+    cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--quiet", "--overwrite",
+           "--listen", _free_endpoint(), "--out", str(folder), "--timeout", "600",
+           "--scenario", trial.scenario, "--placement", str(trial.placement),
+           "--strategy", trial.strategy, "--seed", str(seed)]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{folder.name} failed:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
+    return json.loads((folder / "summary.json").read_text())
+
+
+def _stats(values: list[float]) -> str:
+    if not values:
+        return "-"
+    spread = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.mean(values):.2f} ± {spread:.2f} mm"
+
+
+def report(rows: list[tuple[Trial, dict]]) -> str:
+    """The markdown report of the trials."""
+    final = {(t.scenario, t.placement, t.strategy): r["final_distance_mm"] for t, r in rows}
+    places = sorted({(t.scenario, t.placement, t.name, t.reachable, t.observable)
+                     for t, _ in rows})
+    lines = ["# Reaching strategies compared (simulation)", "",
+             "Final arm-to-target distance (sim truth) after one episode per placement and "
+             "strategy; regenerate with `python -m sim.compare`.", "",
+             "| target | " + " | ".join(STRATEGIES) + " | "
+             + " | ".join(f"{a} vs {b}" for a, b in PAIRS) + " |",
+             "|---" * (1 + len(STRATEGIES) + len(PAIRS)) + "|"]
+    for reachable in (False, True):
+        group = [p for p in places if p[3] == reachable]
+        per = [_stats([final[(p[0], p[1], s)] for p in group]) for s in STRATEGIES]
+        diffs = [_stats([final[(p[0], p[1], a)] - final[(p[0], p[1], b)] for p in group])
+                 for a, b in PAIRS]
+        label = f"{'reachable' if reachable else 'not reachable'} ({len(group)})"
+        lines.append(f"| {label} | " + " | ".join(per + diffs) + " |")
+    lines += ["", "## Every trial", "",
+              "| scenario | placement | reachable | observable | "
+              + " | ".join(STRATEGIES) + " |", "|---" * (4 + len(STRATEGIES)) + "|"]
+    for scenario, index, name, reachable, observable in places:
+        cells = [f"{final[(scenario, index, s)]:.1f}" for s in STRATEGIES]
+        lines.append(f"| {scenario} | {name} | {reachable} | {observable} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim.compare", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenarios", default="paper_100,paper_160",
+                   help="comma-separated scenario names (default: %(default)s)")
+    p.add_argument("--out", default="runs/compare", help="folder of the episodes' run folders")
+    p.add_argument("--report", default="docs/strategies.md", help="markdown report to write")
+    p.add_argument("--jobs", type=int, default=2, help="episodes at once (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--observable-only", action="store_true",
+                   help="skip placements no sensor can see (they only measure exploration)")
+    args = p.parse_args(argv)
+    trials = []
+    for name in args.scenarios.split(","):
+        scenario = load_scenario(name)
+        for i, place in enumerate(scenario.placements):
+            if args.observable_only and not place.observable:
+                continue
+            trials += [Trial(name, i, place.name, place.reachable, place.observable, s)
+                       for s in STRATEGIES]
+    out = Path(args.out)
+    rows, start = [], time.monotonic()
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = [(t, pool.submit(run_trial, t, out, args.seed)) for t in trials]
+        for n, (trial, future) in enumerate(futures, 1):
+            rows.append((trial, future.result()))
+            print(f"[{n}/{len(trials)}] {trial.scenario} {trial.name} {trial.strategy}: "
+                  f"{rows[-1][1]['final_distance_mm']:.1f} mm "
+                  f"({time.monotonic() - start:.0f} s)", flush=True)
+    text = report(rows)
+    Path(args.report).write_text(text)
+    (out / "trials.json").write_text(json.dumps(
+        [{**t.__dict__, **r} for t, r in rows], indent=1))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
