@@ -108,17 +108,23 @@ class Reach(Agent):
             reading = yield towards(start, goal, i / c.approach_steps)
         for _ in range(c.settle_ticks):
             reading = yield goal
-        closest = reading.sensed_mm if reading.sensed_mm is not None else math.inf
         amplitude = goal.amplitude_mm
-        while closest > c.contact_mm and amplitude + c.growth_step_mm <= c.amplitude_max_mm:
-            grown = amplitude + c.growth_step_mm
+        closest = reading.sensed_mm if reading.sensed_mm is not None else math.inf
+        grown = amplitude
+        while closest > c.contact_mm and grown + c.growth_step_mm <= c.reach_amplitude_max_mm:
+            grown += c.growth_step_mm
             for _ in range(c.growth_ticks):
                 reading = yield BendCmd(direction_rad=goal.direction_rad, amplitude_mm=grown,
                                         source=SOURCE)
             sensed = reading.sensed_mm
-            if sensed is None or sensed > closest + c.growth_rise_mm:
-                break  # the stimulus recedes: stay where it was closest
-            amplitude, closest = grown, min(closest, sensed)
+            if sensed is None:
+                if math.isinf(closest):
+                    continue  # resistance took the stimulus out of view: grow to find it
+                break
+            if sensed > closest + c.growth_rise_mm:
+                break  # the stimulus recedes: go back to where it was closest
+            if sensed < closest:
+                amplitude, closest = grown, sensed
         final = BendCmd(direction_rad=goal.direction_rad, amplitude_mm=amplitude, source=SOURCE)
         for _ in range(c.settle_ticks):
             reading = yield final

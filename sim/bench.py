@@ -1,10 +1,13 @@
-"""Benchmark of the arm model (`tendril.kinematics.forward`): shape, backbone and sensors.
+"""Benchmark of the arm model, `tendril.kinematics.forward`: pulls to shape, backbone and
+sensor poses.
 
-    python -m sim.bench [--repeats N] [--batch N] [--points N]
+    python -m sim.bench [--repeats N] [--batch N] [--points N] [--seed N]
 
-Prints the single-call time on the all-taut fast path and on the slack (QP) path, and
-the batch throughput, each next to its target. Times are medians over repeats after a
-warm-up, measured with time.perf_counter. A report, not a test: it never fails.
+Prints the time of a single call on the all-taut fast path and on the slack (QP) path,
+and the throughput of a batch on the fast path, each next to its target. Each figure is
+the median over repeats (the best in brackets) after a warm-up, timed with
+time.perf_counter. A report, not a test: it always exits 0 (other load on the machine
+shows in the figures).
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -24,68 +27,81 @@ SINGLE_SLACK_US = 150.0
 BATCH_CONFIGS_PER_S = 500_000.0
 
 
-def _median_s(call: Callable[[], object], number: int, repeats: int) -> float:
-    """Median seconds per call over `repeats` runs of `number` calls, after a warm-up."""
-    for _ in range(max(1, number // 10)):
-        call()
+def timings_s(call: Callable[[np.ndarray], object], inputs: Sequence[np.ndarray], rounds: int,
+              repeats: int) -> list[float]:
+    """Seconds per call of each repeat: `rounds` passes over `inputs`, after a warm-up."""
+    for x in inputs:
+        call(x)
     runs = []
     for _ in range(repeats):
         start = time.perf_counter()
-        for _ in range(number):
-            call()
-        runs.append((time.perf_counter() - start) / number)
-    return statistics.median(runs)
+        for _ in range(rounds):
+            for x in inputs:
+                call(x)
+        runs.append((time.perf_counter() - start) / (rounds * len(inputs)))
+    return runs
 
 
-def fast_pulls(robot: Robot, rng: np.random.Generator, count: int) -> np.ndarray:
-    """Pull vectors on the all-taut path: those that hold random tendon tensions."""
-    return kinematics.pulls_for_tensions(rng.uniform(0.0, 1.0, (count, 9)), robot)
+def taut_pulls(robot: Robot, rng: np.random.Generator, count: int) -> np.ndarray:
+    """Pull vectors on the all-taut path: those that hold random tendon tensions (the tip
+    tendons' at least their share of the spring preload)."""
+    tension = rng.uniform(0.0, 1.0, (count, robot.motor_count))
+    tension[:, -3:] += robot.spring_preload_n / 3
+    return kinematics.pulls_for_tensions(tension, robot)
+
+
+def slack_pulls(robot: Robot, rng: np.random.Generator, count: int) -> np.ndarray:
+    """Principal bends (one route pulled, more toward the tip) with antagonists pulled by
+    alpha = 0..0.5 of it: the slack path with one to six slack tendons."""
+    pull = np.zeros((count, robot.sections, 3))
+    route = rng.integers(0, 3, count)
+    agonist = rng.uniform(2.0, 12.0, (count, 1)) * np.arange(1, robot.sections + 1)
+    pull[:, :, :] = rng.uniform(0.0, 0.5, (count, 1, 1)) * agonist[:, :, None]
+    pull[np.arange(count), :, route] = agonist
+    return pull.reshape(count, -1)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sim.bench", description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=7, help="timed repeats (median)")
-    parser.add_argument("--batch", type=int, default=10_000, help="configurations per batch")
-    parser.add_argument("--points", type=int, default=10, help="backbone points per section")
-    parser.add_argument("--seed", type=int, default=0)
+    parser = argparse.ArgumentParser(prog="python -m sim.bench",
+                                     description=__doc__.split("\n\n")[0].replace("\n", " "))
+    parser.add_argument("--repeats", type=int, default=9, help="timed repeats (default 9)")
+    parser.add_argument("--batch", type=int, default=10_000,
+                        help="configurations per batch (default 10000)")
+    parser.add_argument("--points", type=int, default=10,
+                        help="backbone points per section (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random pulls")
     args = parser.parse_args(argv)
 
     robot, sensors = Robot(), Sensors()
     rng = np.random.default_rng(args.seed)
-    fast = fast_pulls(robot, rng, 64)
-    assert not kinematics.shape_from_pulls(fast, robot).slack.any(), "fast set must be taut"
-    slack = np.zeros((64, 9))
-    slack[:, 0::3] = rng.uniform(5.0, 40.0, (64, 3))  # one route pulled: antagonists slack
-    assert kinematics.shape_from_pulls(slack, robot).slack.any(axis=-1).all()
-    batch = fast_pulls(robot, rng, args.batch)
+    fast, slack = taut_pulls(robot, rng, 64), slack_pulls(robot, rng, 64)
+    if kinematics.shape_from_pulls(fast, robot).slack.any():
+        raise SystemExit("sim.bench: the fast-path pulls are not all taut")
+    if not kinematics.shape_from_pulls(slack, robot).slack.any(axis=-1).all():
+        raise SystemExit("sim.bench: the slack-path pulls do not all need the QP")
+    batch = taut_pulls(robot, rng, args.batch)
 
-    def cycle(pulls: np.ndarray) -> Callable[[], object]:
-        rows = [row for row in pulls]
-        state = {"i": 0}
+    def one(pull: np.ndarray) -> object:
+        return kinematics.forward(pull, robot, sensors, args.points)
 
-        def call() -> object:
-            state["i"] = (state["i"] + 1) % len(rows)
-            return kinematics.forward(rows[state["i"]], robot, sensors, args.points)
+    single_fast = [t * 1e6 for t in timings_s(one, list(fast), 30, args.repeats)]
+    single_slack = [t * 1e6 for t in timings_s(one, list(slack), 10, args.repeats)]
+    rates = [args.batch / t for t in timings_s(one, [batch], 3, args.repeats)]
 
-        return call
-
-    single_fast = _median_s(cycle(fast), 2000, args.repeats) * 1e6
-    single_slack = _median_s(cycle(slack), 500, args.repeats) * 1e6
-    per_batch = _median_s(lambda: kinematics.forward(batch, robot, sensors, args.points), 3,
-                          args.repeats)
-    rate = args.batch / per_batch
-
-    def line(name: str, value: str, target: str, ok: bool) -> None:
-        print(f"{name:44s} {value:>16s}   target {target:>14s}   {'ok' if ok else 'MISSED'}")
-
-    print(f"tendril.kinematics.forward: shape + {args.points} backbone points/section + "
-          f"{len(sensors.azimuth_deg)} sensor poses")
-    line("single call, all-taut fast path", f"{single_fast:.1f} us", f"<= {SINGLE_FAST_US:.0f} us",
-         single_fast <= SINGLE_FAST_US)
-    line("single call, slack path (QP)", f"{single_slack:.1f} us", f"<= {SINGLE_SLACK_US:.0f} us",
-         single_slack <= SINGLE_SLACK_US)
-    line(f"batch of {args.batch}, fast path", f"{rate:,.0f} cfg/s",
-         f">= {BATCH_CONFIGS_PER_S:,.0f}", rate >= BATCH_CONFIGS_PER_S)
+    print(f"tendril.kinematics.forward: shape, {args.points} backbone points per section, "
+          f"{len(sensors.azimuth_deg)} sensor poses; median (best) of {args.repeats}")
+    rows = [
+        ("single call, all-taut fast path", single_fast, "{:.1f} us", SINGLE_FAST_US, min),
+        ("single call, slack path (QP)", single_slack, "{:.1f} us", SINGLE_SLACK_US, min),
+        (f"batch of {args.batch}, fast path", rates, "{:,.0f} configs/s", BATCH_CONFIGS_PER_S,
+         max),
+    ]
+    for name, values, unit, target, best in rows:
+        median = statistics.median(values)
+        ok = median <= target if best is min else median >= target
+        figure = f"{unit.format(median)} ({unit.format(best(values)).split()[0]})"
+        goal = f"{'<=' if best is min else '>='} {unit.format(target)}"
+        print(f"  {name:34s} {figure:>30s}   target {goal:20s} {'ok' if ok else 'MISSED'}")
     return 0
 
 

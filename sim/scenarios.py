@@ -103,9 +103,20 @@ def target_arrays(targets: Sequence[Target]) -> tuple[NDArray[np.float64], NDArr
     return centres, radii
 
 
+def surface_gap_mm(points_mm: ArrayLike, body_radius_mm: ArrayLike, centres: ArrayLike,
+                   radii: ArrayLike) -> NDArray[np.float64]:
+    """(...,) gap between the arm's surface and the nearest target surface, 0 where they
+    meet: the arm is a tube of `body_radius_mm` (P,) around its backbone points (..., P, 3)."""
+    points = np.asarray(points_mm, float)[..., :, None, :]
+    gaps = (np.linalg.norm(points - np.asarray(centres, float), axis=-1)
+            - np.asarray(radii, float) - np.asarray(body_radius_mm, float)[:, None])
+    return np.maximum(gaps.min(axis=(-2, -1)), 0.0)
+
+
 def tag_placement(
     targets: Sequence[Target],
-    tip_points: ArrayLike,
+    body_points: ArrayLike,
+    body_radius_mm: ArrayLike,
     sensor_origins: ArrayLike,
     sensor_axes: ArrayLike,
     half_angle_rad: float,
@@ -114,14 +125,14 @@ def tag_placement(
 ) -> Tags:
     """What the arm can do about `targets`, over a sampled workspace of N configurations.
 
-    `tip_points` (N, 3) are the tip positions; `sensor_origins` and `sensor_axes`
-    (N, n, 3) the sensor poses in the same configurations. Reachable: some tip point
-    lies within `contact_mm` of a target's surface (or inside it). Observable: some
-    sensor's cone meets a target within `max_range_mm`.
+    `body_points` (N, P, 3) are the arm's backbone points, `body_radius_mm` (P,) its
+    radius there; `sensor_origins` and `sensor_axes` (N, n, 3) the sensor poses in the
+    same configurations. Reachable: in some configuration the arm's surface comes within
+    `contact_mm` of a target's. Observable: some sensor's cone meets a target within
+    `max_range_mm`.
     """
     centres, radii = target_arrays(targets)
-    tips = np.asarray(tip_points, float).reshape(-1, 1, 3)
-    gaps = np.linalg.norm(tips - centres, axis=-1) - radii
+    gaps = surface_gap_mm(body_points, body_radius_mm, centres, radii)
     ranges = cone_sphere_range(sensor_origins, sensor_axes, half_angle_rad, centres, radii)
     return Tags(
         reachable=bool(np.any(gaps <= contact_mm)),

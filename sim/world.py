@@ -12,8 +12,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.proximity_model import ProximityModel
-from sim.scenarios import Placement, ScenarioError, load_scenario, target_arrays
+from sim.scenarios import (
+    Placement,
+    ScenarioError,
+    load_scenario,
+    surface_gap_mm,
+    target_arrays,
+)
 from sim.servo_model import ServoBank
+from sim.workspace import POINTS_PER_SECTION, body_radius_mm
 from tendril import kinematics
 from tendril.config import Config
 from tendril.messages import MOTORS, MotorState, Proximity, SimTruth, Target
@@ -45,6 +52,7 @@ class World:
         self.tendon_offset_mm = np.zeros(MOTORS)
         """A disturbance: tendon length lost (+) or gained (-) since calibration."""
         self.t_s = 0.0
+        self._body_radius_mm = body_radius_mm(cfg.robot)
         self.move_targets(targets)
 
     def move_targets(self, targets: tuple[Target, ...]) -> None:
@@ -55,12 +63,14 @@ class World:
         """Advance `dt_s` toward the goal; `dt_s = 0` reads the bench as it is."""
         robot = self.cfg.robot
         effective = self.servos.pull_mm + self.tendon_offset_mm
-        arm = kinematics.forward(np.maximum(effective, 0.0), robot, self.cfg.sensors)
+        arm = kinematics.forward(np.maximum(effective, 0.0), robot, self.cfg.sensors,
+                                 POINTS_PER_SECTION)
         if dt_s > 0:
             self.servos.step(goal_pull_mm, dt_s, arm.shape.tension_n)
             self.t_s += dt_s
             effective = self.servos.pull_mm + self.tendon_offset_mm
-            arm = kinematics.forward(np.maximum(effective, 0.0), robot, self.cfg.sensors)
+            arm = kinematics.forward(np.maximum(effective, 0.0), robot, self.cfg.sensors,
+                                     POINTS_PER_SECTION)
         t, s = self.t_s, self.servos
         ranges, status = self.sensors.read(arm.sensor_origin_mm, arm.sensor_axis, self._centres,
                                            self._radii, t)
@@ -76,9 +86,9 @@ class World:
         )
 
     def distance_mm(self, backbone_mm: np.ndarray) -> float:
-        """Distance from the arm's backbone to the nearest target surface; 0 in contact.
-        With no targets, the sensors' maximum range stands for 'far'."""
+        """Gap between the arm's surface and the nearest target's; 0 in contact. With no
+        targets, the sensors' maximum range stands for 'far'."""
         if not len(self._radii):
             return self.cfg.sensors.max_range_mm
-        gaps = np.linalg.norm(backbone_mm[:, None, :] - self._centres, axis=-1) - self._radii
-        return float(max(gaps.min(), 0.0))
+        return float(surface_gap_mm(backbone_mm, self._body_radius_mm, self._centres,
+                                    self._radii))

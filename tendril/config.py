@@ -51,12 +51,18 @@ class Robot:
     """Angle beta_k of actuation route k around the arm, from +x toward +y."""
     max_bend_deg: float = 60.0
     """Bending angle of the whole arm at its largest bend (paper IV.A)."""
-    kappa_max_per_mm: tuple[float, ...] = (math.radians(60.0) / 252.0,) * 3
-    """Curvature of each section at the maximum bend; normalises alpha (DESIGN section 2)."""
+    kappa_max_per_mm: tuple[float, ...] = (0.45 / 20.0, 0.45 / 18.0, 0.45 / 16.0)
+    """Curvature of each section at its maximum bend, which normalises alpha (DESIGN
+    section 2): the bend that presses its inner side to the solid length,
+    (1 - solid_length_ratio) / d_j. (Not the 60 degrees of the whole arm seen in the
+    paper: alpha would then reach 1 at the explored bend and straighten the arm.)"""
     solid_length_ratio: float = 0.55
     """A section cannot compress below this fraction of its rest length (spring solid)."""
-    bending_stiffness_nmm2: float = 2.0e4
-    """EI of a section's spring backbone with its rubber bands."""
+    bending_stiffness_nmm2: tuple[float, ...] = (3.125e4, 2.53e4, 2.0e4)
+    """EI per section of the spring backbone with its rubber bands, base to tip. The bands
+    sit at the rim, so EI grows with the square of the diameter (50, 45, 40 mm); that
+    makes EI_j / d_j fall from base to tip, which a uniform bend needs to keep every
+    tendon of a route taut (a distal tendon's moment d_j * T is largest proximally)."""
     axial_stiffness_n_per_mm: float = 0.5
     """Axial stiffness of a section's spring backbone."""
     spring_preload_n: float = 10.0
@@ -129,6 +135,9 @@ class Controller:
     amplitude_start_mm: float = 2.0
     amplitude_max_mm: float = 10.5
     """Largest proximal agonist shortening: 1.5 * d_0 * (60 deg / 3 sections) = 10.5 mm."""
+    reach_amplitude_max_mm: float = 14.0
+    """Tropism may grow the bend past the explored one, as resistance takes some back
+    (the distal tendon then pulls 2.7 * 14 = 38 mm, within motors.max_pull_mm)."""
     early_stop: bool = False
     """End exploration once the sensed distance has passed a clear minimum."""
     early_stop_rise_mm: float = 30.0
@@ -307,6 +316,7 @@ def _checked(cfg: Config, where: str) -> Config:
         "robot.outer_diameter_mm": (robot.outer_diameter_mm, robot.sections),
         "robot.tendon_offset_mm": (robot.tendon_offset_mm, robot.sections),
         "robot.kappa_max_per_mm": (robot.kappa_max_per_mm, robot.sections),
+        "robot.bending_stiffness_nmm2": (robot.bending_stiffness_nmm2, robot.sections),
         "robot.route_angle_deg": (robot.route_angle_deg, ROUTES),
         "motors.ids": (cfg.motors.ids, n_motors),
         "motors.direction": (cfg.motors.direction, n_motors),

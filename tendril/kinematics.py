@@ -17,7 +17,10 @@ With every tendon taut (K2 holds with equality) section j's route-k segment is
 shortened by pull[j, k] - pull[j-1, k] and (K1) inverts in closed form. Tendons only
 pull, so in general the arm takes the shape of least spring energy
 
-    E = sum_j 0.5 EI / L_j |theta_j|^2 + 0.5 k_ax (l_j - L_j)^2                     (K3)
+    E = sum_j 0.5 EI / L_j |theta_j|^2 + 0.5 k_ax (l_j - L_j)^2 - F0 (l_j - L_j)    (K3)
+
+(F0 = robot.spring_preload_n: the spring pushes with F0 at rest length, so the tip
+tendons hold F0 / 3 each at rest and an antagonist keeps its hold while it can)
 
 subject to (K2) and solid_j <= l_j <= L_j: a strictly convex QP in 9 variables, solved
 exactly by a dual active-set method (`_qp`). A taut tendon's tension is the KKT
@@ -25,15 +28,16 @@ multiplier of its (K2); the all-taut closed form is the QP's solution exactly wh
 those tensions are >= 0 and the springs are within solid..rest, which is checked first.
 
 Frames are the constant-curvature arcs of Webster & Jones (2010, section 3) without
-twist: rotation Rz(phi) Ry(theta) Rz(-phi). Written with h = |theta| / 2,
-sigma = sin(u h) / h and c = cos(u h), the frame at arc fraction u of a section is
+twist, rotation Rz(phi) Ry(theta) Rz(-phi). With n = (-theta_y, theta_x, 0) (the
+bending axis times |theta|), h = |theta| / 2, sigma = sin(u h) / h and c = cos(u h),
+the frame at arc fraction u of a section is, by Rodrigues' formula,
 
-    R(u) = I + sigma c [n]_x - 0.5 sigma^2 (|theta|^2 I - theta theta^T) ...        (K4)
+    R(u) = I + sigma c [n]_x + 0.5 sigma^2 [n]_x^2                                  (K4)
     p(u) = l (0.5 sigma^2 theta_x, 0.5 sigma^2 theta_y, sigma c)
 
-(in full in `_arc_frame`), with n = (-theta_y, theta_x, 0) the bending axis times
-|theta|: exact and smooth through theta = 0, with neither a 1 - cos cancellation
-nor a division by a vanishing angle (below 1e-150 rad, sin(u h) / h = u exactly).
+(`_arc_frame`): sin(u |theta|) / |theta| = sigma c and (1 - cos(u |theta|)) / |theta|^2
+= sigma^2 / 2, exact and smooth through theta = 0, with neither a 1 - cos cancellation
+nor a division by a vanishing angle (below h = 1e-150, sin(u h) / h is u exactly).
 
 Everything is vectorised over leading batch dimensions. The formulas are written once
 on components and run on Python floats for a single configuration (`forward` with one
@@ -42,10 +46,11 @@ pull vector, many times faster than numpy on arrays of three) or on numpy arrays
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
-from operator import mul
+from operator import le, mul
 from types import SimpleNamespace
 from typing import Any, NamedTuple
 
@@ -55,8 +60,8 @@ from numpy.typing import ArrayLike, NDArray
 from tendril.config import ROUTES, Robot, Sensors
 
 TENSION_TOL_N = 1e-9
-"""A tendon tension above -TENSION_TOL_N is no push: the tendon is taut. (Zero pulls give
-zero tensions: the preloaded spring holds every tendon just taut.)"""
+"""A tendon tension above -TENSION_TOL_N is no push: the tendon is taut. (At zero pulls
+the proximal tendons are taut with zero tension: the preload is on the tip tendons.)"""
 LENGTH_TOL_MM = 1e-9
 """A tendon shorter than its commanded path by more than this is slack; a section within
 this of its solid length is clamped."""
@@ -64,6 +69,11 @@ this of its solid length is clamped."""
 _TINY = 1e-150
 """Floor of the half bend angle h in sin(u h) / h; its square is still a normal float."""
 _MAX_QP_STEPS = 200
+_BLOCK = 2048
+_CHUNK = 1024
+# Batch rows per pass of `forward` and of the backbone (`_points`): temporaries stay small
+# enough for malloc to reuse. Large ones go back to the OS when freed, and touching fresh
+# pages again costs more than the arithmetic on them.
 
 _MATH = SimpleNamespace(sin=math.sin, cos=math.cos, hypot=math.hypot, maximum=max)
 _NUMPY = SimpleNamespace(sin=np.sin, cos=np.cos, hypot=np.hypot, maximum=np.maximum)
@@ -90,12 +100,25 @@ class Shape:
     clamped: BoolArray
     """(..., S) section pressed to its solid length."""
     tension_n: FloatArray
-    """(..., 9) tendon tension, the KKT multiplier of its (K2); 0 when slack."""
+    """(..., 9) tendon tension, the KKT multiplier of its (K2); 0 when slack. Unique
+    unless a spring is at a stop (solid or rest length) with taut tendons through it:
+    then the stop and the tendons share the load in any proportion, and this is one."""
+    # Treat the arrays as read-only: a single configuration's may share memory.
 
     @property
     def bend_rad(self) -> FloatArray:
         """(..., S) each section's bending angle kappa_j l_j."""
         return self.curvature_per_mm * self.length_mm
+
+
+_SHAPE_FIELDS = tuple(f.name for f in dataclasses.fields(Shape))
+
+
+def _new_shape(*values: np.ndarray) -> Shape:
+    """Shape(*values) without the frozen dataclass's per-field object.__setattr__."""
+    shape = object.__new__(Shape)
+    object.__setattr__(shape, "__dict__", dict(zip(_SHAPE_FIELDS, values, strict=True)))
+    return shape
 
 
 class Forward(NamedTuple):
@@ -140,18 +163,30 @@ class _Model:
             for d in self.offset
         )
         """Per section, row-major A^-1: (l - L, tx, ty) = -A^-1 (segment shortenings)."""
+        self.k_bend = tuple(ei / length for ei, length in
+                            zip(robot.bending_stiffness_nmm2, self.rest, strict=True))
+        self.taut_rows = tuple((3 * j, *a, kb) for j, (a, kb) in
+                               enumerate(zip(self.ainv, self.k_bend, strict=True)))
+        """Per section: its first motor, A^-1 and EI / L, for `_taut`."""
         self.k_axial = float(robot.axial_stiffness_n_per_mm)
-        self.k_bend = tuple(robot.bending_stiffness_nmm2 / length for length in self.rest)
+        self.preload = float(robot.spring_preload_n)
         self.solid = tuple(robot.solid_length_ratio * length for length in self.rest)
         self.dl_min = tuple(sd - r - LENGTH_TOL_MM for sd, r in zip(self.solid, self.rest,
                                                                       strict=True))
         self.kappa_max = np.asarray(robot.kappa_max_per_mm, float)
         self.route_dc = tuple(tuple(d * c for c in self.cos_b) for d in self.offset)
         self.route_ds = tuple(tuple(d * sn for sn in self.sin_b) for d in self.offset)
+        self.route_rows = tuple((3 * j, *dc, *ds) for j, (dc, ds) in
+                                enumerate(zip(self.route_dc, self.route_ds, strict=True)))
+        """Per section: its first motor, d_j cos beta_k and d_j sin beta_k, for the QP."""
+        self.no_slack, self.no_clamp = np.zeros(s * ROUTES, bool), np.zeros(s, bool)
+        self.no_slack.flags.writeable = self.no_clamp.flags.writeable = False
+        """Shared read-only flags of the common case: every tendon taut, no spring solid."""
         self.paths = np.repeat(np.cumsum(self.rest), ROUTES)
         """(9,) the path of each tendon at rest."""
-        # The QP (K3) in y = (l_j - L_j, tx_j, ty_j)_j, scaled to z = sqrt(H) y:
-        # min 0.5 |z|^2 s.t. N z <= b; rows: 9 tendons (K2), S solid, S rest bounds.
+        # The QP (K3) in y = (l_j - L_j, tx_j, ty_j)_j, shifted and scaled to
+        # z = sqrt(H) (y - y_free): min 0.5 |z|^2 s.t. N z <= b; rows: 9 tendons (K2),
+        # S solid, S rest bounds.
         n = 3 * s
         hess = np.array([[self.k_axial, kb, kb] for kb in self.k_bend]).ravel()
         unscale = 1.0 / np.sqrt(hess)
@@ -165,13 +200,22 @@ class _Model:
             g[n + s + j, 3 * j] = 1.0
         rows = g * unscale
         self.qp_unscale = tuple(unscale.tolist())
+        self.qp_free = (self.preload / self.k_axial, 0.0, 0.0) * s
+        """y of the unconstrained minimum of (K3): each spring at its free length."""
+        self.qp_taut_inverse = tuple(tuple(r) for r in np.linalg.inv(rows[:n] @ rows[:n].T)
+                                     .tolist())
+        self.qp_free_path = tuple((j + 1) * self.preload / self.k_axial
+                                  for j in range(s) for _ in range(ROUTES))
+        """The all-taut active set's inverse Gram matrix, and how much longer than at rest
+        each tendon's path is with every spring at its free length."""
         self.qp_rows = tuple(tuple(r) for r in rows.tolist())
         self.qp_gram = tuple(tuple(r) for r in (rows @ rows.T).tolist())
+
         self.qp_travel = tuple(r - sd for r, sd in zip(self.rest, self.solid, strict=True))
         cap = np.cumsum(self.qp_travel)
-        self.capacity = tuple((cap - 1e-9 * (1.0 + cap)).tolist())
+        self.capacity = tuple((cap - 0.1 * LENGTH_TOL_MM).tolist())
         """Largest w-weighted pull of section J's tendons that the solid springs of
-        sections 0..J allow (less a hair, so that the QP stays feasible)."""
+        sections 0..J allow (less a hair, so that the QP stays strictly feasible)."""
 
 
 _LAST: tuple[Any, Any] = (None, None)
@@ -209,8 +253,22 @@ class _SensorModel:
 
 
 @functools.lru_cache(maxsize=32)
-def _sensor_model(robot: Robot, sensors: Sensors) -> _SensorModel:
+def _build_sensor_model(robot: Robot, sensors: Sensors) -> _SensorModel:
     return _SensorModel(robot, sensors)
+
+
+_LAST_SENSORS: tuple[Any, Any, Any] = (None, None, None)
+_DEFAULT_SENSORS = Sensors()
+
+
+def _sensor_model(robot: Robot, sensors: Sensors | None) -> _SensorModel:
+    global _LAST_SENSORS
+    last = _LAST_SENSORS
+    if last[0] is robot and last[1] is sensors:
+        return last[2]
+    model = _build_sensor_model(robot, _DEFAULT_SENSORS if sensors is None else sensors)
+    _LAST_SENSORS = (robot, sensors, model)
+    return model
 
 
 @functools.lru_cache(maxsize=16)
@@ -218,6 +276,11 @@ def _fractions(points_per_section: int) -> FloatArray:
     if points_per_section < 1:
         raise ValueError("points_per_section must be at least 1")
     return np.arange(1, points_per_section + 1) / points_per_section
+
+
+@functools.lru_cache(maxsize=16)
+def _tiled(points_per_section: int, sections: int) -> FloatArray:
+    return np.tile(_fractions(points_per_section), sections)
 
 
 # ---------------------------------------------------------------- formulas (floats or arrays)
@@ -230,34 +293,32 @@ def _taut(p: Any, m: _Model) -> tuple[list, list, list, list]:
     theta_y and the 9 tensions. The route-k segment of section j carries the tension of
     every tendon J >= j on route k, and at equilibrium grad E = A^T (carried tensions).
     """
-    dl, tx, ty, carried = [], [], [], []
-    k_axial = m.k_axial
-    for j in range(m.sections):
-        b = 3 * j
-        if j:
-            s0, s1, s2 = p[b] - p[b - 3], p[b + 1] - p[b - 2], p[b + 2] - p[b - 1]
-        else:
-            s0, s1, s2 = p[0], p[1], p[2]
-        a00, a01, a02, a10, a11, a12, a20, a21, a22 = m.ainv[j]
+    dl, tx, ty, tension = [], [], [], []
+    k_axial, preload = m.k_axial, m.preload
+    q0 = q1 = q2 = 0.0  # the previous section's pulls
+    c = None  # the previous section's carried tensions
+    for b, a00, a01, a02, a10, a11, a12, a20, a21, a22, kb in m.taut_rows:
+        p0, p1, p2 = p[b], p[b + 1], p[b + 2]
+        s0, s1, s2 = p0 - q0, p1 - q1, p2 - q2
+        q0, q1, q2 = p0, p1, p2
         y0 = -(a00 * s0 + a01 * s1 + a02 * s2)
         y1 = -(a10 * s0 + a11 * s1 + a12 * s2)
         y2 = -(a20 * s0 + a21 * s1 + a22 * s2)
-        kb = m.k_bend[j]
-        g0, g1, g2 = k_axial * y0, kb * y1, kb * y2
-        carried.append((-(a00 * g0 + a10 * g1 + a20 * g2), -(a01 * g0 + a11 * g1 + a21 * g2),
-                        -(a02 * g0 + a12 * g1 + a22 * g2)))
+        g0, g1, g2 = k_axial * y0 - preload, kb * y1, kb * y2
+        c0 = -(a00 * g0 + a10 * g1 + a20 * g2)
+        c1 = -(a01 * g0 + a11 * g1 + a21 * g2)
+        c2 = -(a02 * g0 + a12 * g1 + a22 * g2)
+        if c is not None:
+            tension += (c[0] - c0, c[1] - c1, c[2] - c2)
+        c = (c0, c1, c2)
         dl.append(y0)
         tx.append(y1)
         ty.append(y2)
-    tension: list = []
-    for j in range(m.sections - 1):
-        (c0, c1, c2), (n0, n1, n2) = carried[j], carried[j + 1]
-        tension += (c0 - n0, c1 - n1, c2 - n2)
-    tension += carried[-1]
+    tension += c
     return dl, tx, ty, tension
 
 
-def _arc_frame(l: Any, tx: Any, ty: Any, sig: Any, cu: Any) -> Frame:
+def _arc_frame(arc: Any, tx: Any, ty: Any, sig: Any, cu: Any) -> Frame:
     """(K4): the frame at arc fraction u of a section in its base frame.
 
     sig = sin(u h) / h and cu = cos(u h) with h = |theta| / 2. This is Webster & Jones'
@@ -270,7 +331,7 @@ def _arc_frame(l: Any, tx: Any, ty: Any, sig: Any, cu: Any) -> Frame:
     return (
         (1.0 - tx * tx * q, xy, tx * g, xy, 1.0 - ty * ty * q, ty * g, -tx * g, -ty * g,
          1.0 - (tx * tx + ty * ty) * q),
-        (l * tx * q, l * ty * q, l * g),
+        (arc * tx * q, arc * ty * q, arc * g),
     )
 
 
@@ -288,65 +349,110 @@ def _compose(ra: tuple, pa: tuple, rb: tuple, pb: tuple) -> Frame:
     )
 
 
-def _chain(l: Any, tx: Any, ty: Any, xp: Any, count: int) -> tuple[list, list, list]:
-    """World frames of the ends of the first `count` sections; each section's h = |theta|/2
-    and h floored at _TINY."""
+def _chain(arc: Any, tx: Any, ty: Any, xp: Any, count: int) -> tuple[list, list, list, list]:
+    """World frames of the ends of the first `count` sections; each section's h = |theta|/2,
+    h floored at _TINY, and backbone basis (`_basis`, 9 components per section)."""
     ends: list[Frame] = []
-    half, floored = [], []
-    for j in range(len(l)):
-        h = 0.5 * xp.hypot(tx[j], ty[j])
+    half, floored, basis = [], [], []
+    base = None
+    for j in range(len(arc)):
+        lj, xj, yj = arc[j], tx[j], ty[j]
+        h = 0.5 * xp.hypot(xj, yj)
         hs = xp.maximum(h, _TINY)
         half.append(h)
         floored.append(hs)
+        basis += _basis(base, lj, xj, yj, hs)
         if j < count:
-            frame = _arc_frame(l[j], tx[j], ty[j], xp.sin(hs) / hs, xp.cos(h))
-            ends.append(_compose(*ends[-1], *frame) if j else frame)
-    return ends, half, floored
+            frame = _arc_frame(lj, xj, yj, xp.sin(hs) / hs, xp.cos(h))
+            base = frame if base is None else _compose(*base, *frame)
+            ends.append(base)
+    return ends, half, floored, basis
 
 
-def _basis(base: Frame | None, l: Any, tx: Any, ty: Any, hs: Any) -> tuple:
+def _basis(base: Frame | None, arc: Any, tx: Any, ty: Any, hs: Any) -> tuple:
     """A section's backbone in world coordinates is p(u) = O + t^2 E + t c Z with
     t = sin(u hs), c = cos(u h) (K4 with sigma = t / hs). Returns E, Z, O (9 components);
     base is the section's base frame, None for the arm's base."""
-    e = 0.5 * l / (hs * hs)
-    z = l / hs
+    e = 0.5 * arc / (hs * hs)
+    z = arc / hs
     if base is None:
-        zero = 0.0 * l
+        zero = 0.0 * arc
         return (e * tx, e * ty, zero, zero, zero, z, zero, zero, zero)
     r, o = base
     return (e * (tx * r[0] + ty * r[1]), e * (tx * r[3] + ty * r[4]), e * (tx * r[6] + ty * r[7]),
             z * r[2], z * r[5], z * r[8], o[0], o[1], o[2])
 
 
-def _points(angles: FloatArray, basis: FloatArray, u: FloatArray) -> FloatArray:
-    """Backbone (..., S n + 1, 3) from angles (..., 2S) = (hs_j..., h_j...) and bases
-    (..., S, 3, 3) of `_basis`, at arc fractions u (n,); the base point first."""
-    s = basis.shape[-3]
-    ang = angles[..., None] * u
-    t = np.sin(ang[..., :s, :])
-    w = np.empty((3, *t.shape))
-    np.multiply(t, t, out=w[0])
-    np.multiply(t, np.cos(ang[..., s:, :]), out=w[1])
-    w[2] = 1.0
-    lead = angles.shape[:-1]
-    out = np.zeros((*lead, s * len(u) + 1, 3))
-    np.matmul(w.transpose((*range(1, w.ndim), 0)), basis,
-              out=out[..., 1:, :].reshape((*lead, s, len(u), 3)))
+def _points(floored: FloatArray, basis: FloatArray, u: FloatArray,
+            out: FloatArray | None = None) -> FloatArray:
+    """The backbone p(u) = O + t^2 E + t c Z (`_basis`) of every section at fractions u.
+
+    floored (S, *lead): the floored half angles hs; basis (S, 3, 3, *lead): rows E, Z, O.
+    Returns (*lead, S n + 1, 3) (into `out`, if given), the base point first. The
+    t = sin(u hs) and c = cos(u hs) (which is cos(u h) exactly: they differ only below
+    h = 1e-150) of one configuration are evaluated directly; a batch's by angle
+    addition, e^{i (k+1) hs/n} = e^{i k hs/n} e^{i hs/n}, with the batch in the last axis
+    so that numpy's loops run long.
+    """
+    n, s, lead = len(u), floored.shape[0], floored.shape[1:]
+    if not lead:
+        return _points_one(floored, basis, _tiled(n, s), n, s)
+    flat_floored = floored.reshape(s, -1)
+    flat_basis = basis.reshape(s, 3, 3, -1)
+    count = flat_floored.shape[1]
+    if out is None:
+        out = np.empty((*lead, s * n + 1, 3))
+    flat = out.reshape((count, s * n + 1, 3))  # (a view: out comes whole or in row blocks)
+    flat[:, 0, :] = 0.0
+    for a in range(0, count, _CHUNK):
+        hs, b = flat_floored[:, a : a + _CHUNK], flat_basis[..., a : a + _CHUNK]
+        z = np.empty((s, n, hs.shape[1]), complex)
+        np.exp((1j / n) * hs, out=z[:, 0])
+        for k in range(1, n):
+            np.multiply(z[:, k - 1], z[:, 0], out=z[:, k])
+        t = z.imag
+        q, g = t * t, t * z.real
+        part, tmp = np.empty_like(q), np.empty_like(q)
+        for c in range(3):
+            np.multiply(q, b[:, None, 0, c], out=part)
+            np.multiply(g, b[:, None, 1, c], out=tmp)
+            part += tmp
+            part += b[:, None, 2, c]
+            flat[a : a + _CHUNK, 1:, c] = part.reshape(s * n, -1).T
     return out
 
 
-def _sensors(base: Frame | None, l: Any, tx: Any, ty: Any, h: Any, hs: Any, sm: _SensorModel,
+def _points_one(floored: FloatArray, basis: FloatArray, tiled: FloatArray, n: int, s: int
+                ) -> FloatArray:
+    """`_points` of one configuration, tiled = the fractions repeated for each section.
+    (numpy ufuncs get positional outputs: faster on tiny arrays.)"""
+    a = floored.repeat(n) * tiled
+    w = np.empty((3, s * n))
+    t = np.sin(a, w[0])
+    c = np.cos(a, w[1])
+    np.multiply(c, t, c)
+    np.multiply(t, t, t)
+    w[2] = 1.0
+    out = np.zeros((s * n + 1, 3))
+    np.matmul(w.reshape(3, s, n).transpose(1, 2, 0), basis, out[1:].reshape(s, n, 3))
+    return out
+
+
+def _sensors(base: Frame | None, arc: Any, tx: Any, ty: Any, h: Any, hs: Any, sm: _SensorModel,
              xp: Any) -> tuple[list, list]:
-    """Origins and axes of the sensors on the distal section (base: its base frame)."""
+    """Origins and axes of the sensors on the distal section (base: its base frame), as
+    flat component lists [x0, y0, z0, x1, ...]."""
     u = sm.fraction
-    r, p = _arc_frame(l, tx, ty, xp.sin(u * hs) / hs, xp.cos(u * h))
+    r, p = _arc_frame(arc, tx, ty, xp.sin(u * hs) / hs, xp.cos(u * h))
     if base is not None:
         r, p = _compose(*base, r, p)
     r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
-    origins = [(p[0] + r0 * x + r1 * y, p[1] + r3 * x + r4 * y, p[2] + r6 * x + r7 * y)
-               for x, y in sm.offset]
-    axes = [(r0 * a + r1 * b + r2 * c, r3 * a + r4 * b + r5 * c, r6 * a + r7 * b + r8 * c)
-            for a, b, c in sm.axis]
+    px, py, pz = p
+    origins, axes = [], []
+    for x, y in sm.offset:
+        origins += (px + r0 * x + r1 * y, py + r3 * x + r4 * y, pz + r6 * x + r7 * y)
+    for a, b, c in sm.axis:
+        axes += (r0 * a + r1 * b + r2 * c, r3 * a + r4 * b + r5 * c, r6 * a + r7 * b + r8 * c)
     return origins, axes
 
 
@@ -354,18 +460,36 @@ def _sensors(base: Frame | None, l: Any, tx: Any, ty: Any, h: Any, hs: Any, sm: 
 
 
 def _route_violations(y: list[float], p: list[float], m: _Model) -> list[float]:
-    """(K2) and the spring bounds as N z - b, from y = (l_j - L_j, tx_j, ty_j)_j."""
-    s = m.sections
-    out = [0.0] * (5 * s)
-    for k in range(ROUTES):
-        path = 0.0
-        for j in range(s):
-            b = 3 * j
-            path += y[b] - m.route_dc[j][k] * y[b + 1] - m.route_ds[j][k] * y[b + 2]
-            out[b + k] = path + p[b + k]
-    for j in range(s):
-        out[3 * s + j] = -y[3 * j] - m.qp_travel[j]
-        out[4 * s + j] = y[3 * j]
+    """(K2) and the spring bounds as N z - b, from y = (l_j - L_j, tx_j, ty_j)_j: how
+    much longer than commanded each tendon is, how far below solid and above rest each
+    section is."""
+    c0 = c1 = c2 = 0.0  # path changes along each route
+    out = []
+    for b, d0, d1, d2, e0, e1, e2 in m.route_rows:
+        dl, x, z = y[b], y[b + 1], y[b + 2]
+        c0 += dl - d0 * x - e0 * z
+        c1 += dl - d1 * x - e1 * z
+        c2 += dl - d2 * x - e2 * z
+        out += (c0 + p[b], c1 + p[b + 1], c2 + p[b + 2])
+    dls = y[0::3]
+    out += [-dl - t for dl, t in zip(dls, m.qp_travel, strict=True)]
+    return out + dls
+
+
+def _without(inv: list[list[float]], mult: list[float], drop: int) -> list[list[float]]:
+    """Deflation: the inverse of a Gram matrix without row and column `drop`, from its
+    inverse. `mult` (in place), the multipliers of an equality-constrained minimum with
+    that active set, become those without constraint `drop`: u - u_q inv[:, q] / inv[q, q]."""
+    pivot = inv.pop(drop)
+    f = 1.0 / pivot[drop]
+    del pivot[drop]
+    out = []
+    for row in inv:
+        g = row.pop(drop) * f
+        out.append([v - g * pv for v, pv in zip(row, pivot, strict=True)])
+    if mult:
+        g = mult.pop(drop) * f
+        mult[:] = [mu - g * pv for mu, pv in zip(mult, pivot, strict=True)]
     return out
 
 
@@ -373,13 +497,14 @@ def _qp(p: list[float], m: _Model) -> tuple[list[float], list[float], list[bool]
     """Least-energy shape (K3) under (K2) and solid <= l <= L, for one pull vector.
 
     Goldfarb & Idnani's dual active-set method (Math. Programming 27, 1983) on the scaled
-    problem min 0.5 |z|^2 s.t. N z <= b: start at the unconstrained minimum (the straight
-    rest arm); add the most violated constraint, stepping in primal and dual until it
-    holds and dropping any active constraint whose multiplier reaches zero on the way.
-    Exact in finitely many steps; the inverse Gram matrix of the active normals is kept
-    up to date by bordering. Pulls beyond what the solid springs allow (the w-weighted
-    pull of section J's tendons above the spring travel of sections 0..J) are first
-    reduced to the nearest attainable ones; those tendons stay short of their command.
+    problem min 0.5 |z|^2 s.t. N z <= b: start from a dual-feasible active set (the
+    tendons that pull when all are taut), add the most violated constraint, stepping in
+    primal and dual until it holds and dropping any active constraint whose multiplier
+    reaches zero on the way. Exact in finitely many steps; the inverse Gram matrix of the
+    active normals is kept up to date by bordering and deflation. Pulls beyond what the
+    solid springs allow (the w-weighted pull of section J's tendons above the spring
+    travel of sections 0..J) are first reduced to the nearest attainable ones; those
+    tendons stay short of their command.
 
     Returns y = (l_j - L_j, tx_j, ty_j)_j, the 9 tensions, slack and clamped flags.
     """
@@ -393,14 +518,28 @@ def _qp(p: list[float], m: _Model) -> tuple[list[float], list[float], list[bool]
             for k in range(ROUTES):
                 q[b + k] -= excess * w[k] / ww
     rows, gram, unscale = m.qp_rows, m.qp_gram, m.qp_unscale
+    tol = 1e-12 * (1.0 + max(map(abs, q)))  # mm: (K2) holds to rounding
+    # Start from every tendon taut, letting go of the one that pushes most until none
+    # does: a dual-feasible active set near the solution (the springs at free length, the
+    # unconstrained minimum, would do too, but are far).
+    active = list(range(3 * s))
+    inv = [list(row) for row in m.qp_taut_inverse]
+    held = [a + b for a, b in zip(q, m.qp_free_path, strict=True)]  # b - N z_free
+    mult = [sum(map(mul, row, held)) for row in inv]  # the all-taut tensions
+    while active:
+        drop = min(range(len(mult)), key=mult.__getitem__)
+        if mult[drop] >= 0.0:
+            break
+        inv = _without(inv, mult, drop)
+        del active[drop]
     z = [0.0] * len(unscale)
-    active: list[int] = []
-    mult: list[float] = []
-    inv: list[list[float]] = []
+    for a, mu in zip(active, mult, strict=True):
+        z = [x - mu * v for x, v in zip(z, rows[a], strict=True)]
     for _ in range(_MAX_QP_STEPS):
-        viol = _route_violations([a * b for a, b in zip(z, unscale, strict=True)], q, m)
+        y = [a * b + c for a, b, c in zip(z, unscale, m.qp_free, strict=True)]
+        viol = _route_violations(y, q, m)
         vi = max(viol)
-        if vi <= 1e-12:
+        if vi <= tol:
             break
         i = viol.index(vi)
         n, gi = rows[i], gram[i]
@@ -433,14 +572,12 @@ def _qp(p: list[float], m: _Model) -> tuple[list[float], list[float], list[bool]
             mult = [mu - t1 * ra for mu, ra in zip(mult, r, strict=True)]
             ui += t1
             vi -= t1 * dd
-            pivot = inv[drop]
-            f = 1.0 / pivot[drop]
-            inv = [[v - row[drop] * pv * f for c, (v, pv) in enumerate(zip(row, pivot))
-                    if c != drop] for a, row in enumerate(inv) if a != drop]
-            del active[drop], mult[drop]
+            mult.pop(drop)
+            inv = _without(inv, [], drop)
+            del active[drop]
     else:
         raise RuntimeError("tendril.kinematics: tendon QP did not converge")
-    y = [a * b for a, b in zip(z, unscale, strict=True)]
+    y = [a * b + c for a, b, c in zip(z, unscale, m.qp_free, strict=True)]
     tension = [0.0] * (3 * s)
     for a, mu in zip(active, mult, strict=True):
         if a < 3 * s:
@@ -457,10 +594,9 @@ def _qp(p: list[float], m: _Model) -> tuple[list[float], list[float], list[bool]
 def _shape_one(p: list[float], m: _Model) -> tuple[list, list, list, list, list, list]:
     """One configuration on floats: lengths, theta_x, theta_y, tensions, slack, clamped."""
     dl, tx, ty, tension = _taut(p, m)
-    if min(tension) >= -TENSION_TOL_N and all(
-        lo <= d <= LENGTH_TOL_MM for lo, d in zip(m.dl_min, dl, strict=True)
-    ):
-        clamped = [d <= lo + 2.0 * LENGTH_TOL_MM for lo, d in zip(m.dl_min, dl, strict=True)]
+    if (min(tension) >= -TENSION_TOL_N and max(dl) <= LENGTH_TOL_MM
+            and all(map(le, m.dl_min, dl))):
+        clamped = [d <= lo + 2.0 * LENGTH_TOL_MM for d, lo in zip(dl, m.dl_min, strict=True)]
         slack = [False] * len(p)
     else:
         y, tension, slack, clamped = _qp(p, m)
@@ -469,26 +605,31 @@ def _shape_one(p: list[float], m: _Model) -> tuple[list, list, list, list, list,
 
 
 def _shape_many(pull: FloatArray, m: _Model) -> tuple[FloatArray, ...]:
-    """(B, 9) pulls -> (B, S) lengths, theta_x, theta_y; (B, 9) tensions, slack;
-    (B, S) clamped. The closed form for all rows, the QP for the rows that need it."""
-    dl, tx, ty, tension = _taut([pull[:, i] for i in range(pull.shape[1])], m)
-    dl = np.stack(dl, axis=-1)
-    tx, ty = np.stack(tx, axis=-1), np.stack(ty, axis=-1)
-    tension = np.stack(tension, axis=-1)
-    lo = np.asarray(m.dl_min)
-    ok = (tension.min(axis=-1) >= -TENSION_TOL_N) & ((dl >= lo) & (dl <= LENGTH_TOL_MM)).all(-1)
+    """(B, 9) pulls -> batch-last (S, B) lengths, theta_x, theta_y, (9, B) tensions,
+    slack, (S, B) clamped: the closed form for every row, the QP for those that need it."""
+    dl, tx, ty, tension = (np.stack(c) for c in _taut(pull.T, m))
+    lo = np.asarray(m.dl_min)[:, None]
+    ok = (tension.min(axis=0) >= -TENSION_TOL_N) & ((dl >= lo) & (dl <= LENGTH_TOL_MM)).all(0)
     clamped = dl <= lo + 2.0 * LENGTH_TOL_MM
-    slack = np.zeros(pull.shape, bool)
+    slack = np.zeros(tension.shape, bool)
     for b in np.flatnonzero(~ok):
-        y, tension[b], slack[b], clamped[b] = _qp(pull[b].tolist(), m)
-        dl[b], tx[b], ty[b] = y[0::3], y[1::3], y[2::3]
-    return dl + np.asarray(m.rest), tx, ty, tension, slack, clamped
+        y, tension[:, b], slack[:, b], clamped[:, b] = _qp(pull[b].tolist(), m)
+        dl[:, b], tx[:, b], ty[:, b] = y[0::3], y[1::3], y[2::3]
+    return dl + np.asarray(m.rest)[:, None], tx, ty, tension, slack, clamped
 
 
-def _as_shape(length: Any, tx: Any, ty: Any, tension: Any, slack: Any, clamped: Any) -> Shape:
-    """A Shape from arrays; +0.0 makes the plane of a straight section 0, not -pi."""
-    return Shape(length, np.hypot(tx, ty) / length, np.arctan2(ty + 0.0, tx + 0.0), slack,
-                 clamped, tension)
+def _shape_fields(length: Any, tx: Any, ty: Any, tension: Any, slack: Any, clamped: Any
+                  ) -> list[np.ndarray]:
+    """The Shape fields, batch-last; +0.0 makes the plane of a straight section 0, not -pi."""
+    return [length, np.hypot(tx, ty) / length, np.arctan2(ty + 0.0, tx + 0.0), slack, clamped,
+            tension]
+
+
+def _as_shape(length: Any, tx: Any, ty: Any, tension: Any, slack: Any, clamped: Any,
+              lead: tuple[int, ...]) -> Shape:
+    """A Shape of (*lead, k) arrays from batch-last (k, B) ones."""
+    return Shape(*(np.ascontiguousarray(a.T).reshape((*lead, a.shape[0]))
+                   for a in _shape_fields(length, tx, ty, tension, slack, clamped)))
 
 
 def _batch(pull: ArrayLike) -> tuple[FloatArray, tuple[int, ...]]:
@@ -496,29 +637,24 @@ def _batch(pull: ArrayLike) -> tuple[FloatArray, tuple[int, ...]]:
     return pull.reshape(-1, pull.shape[-1]), pull.shape[:-1]
 
 
-def _unbatch(a: np.ndarray, lead: tuple[int, ...]) -> np.ndarray:
-    return a.reshape((*lead, *a.shape[1:]))
-
-
 def shape_from_pulls(pull_mm: ArrayLike, robot: Robot) -> Shape:
     """The arm's shape under pulls (..., 9): the all-taut closed form where it is the
     solution (tensions >= 0, solid <= l <= L), else the least-energy QP (K3)."""
     flat, lead = _batch(pull_mm)
-    parts = _shape_many(flat, _model(robot))
-    return _as_shape(*(_unbatch(a, lead) for a in parts))
+    return _as_shape(*_shape_many(flat, _model(robot)), lead)
 
 
 def _bend_vectors(shape: Shape) -> tuple[FloatArray, FloatArray, FloatArray]:
-    l = np.asarray(shape.length_mm, float)
-    theta = np.asarray(shape.curvature_per_mm, float) * l
+    arc = np.asarray(shape.length_mm, float)
+    theta = np.asarray(shape.curvature_per_mm, float) * arc
     phi = np.asarray(shape.plane_rad, float)
-    return l, theta * np.cos(phi), theta * np.sin(phi)
+    return arc, theta * np.cos(phi), theta * np.sin(phi)
 
 
-def _segments(l: FloatArray, tx: FloatArray, ty: FloatArray, m: _Model) -> FloatArray:
+def _segments(arc: FloatArray, tx: FloatArray, ty: FloatArray, m: _Model) -> FloatArray:
     """(K1): (..., S, 3) segment lengths."""
     dc, ds = np.asarray(m.route_dc), np.asarray(m.route_ds)
-    return l[..., None] - dc * tx[..., None] - ds * ty[..., None]
+    return arc[..., None] - dc * tx[..., None] - ds * ty[..., None]
 
 
 def shape_segment_lengths(shape: Shape, robot: Robot) -> FloatArray:
@@ -542,23 +678,24 @@ def pulls_for_shape(length_mm: ArrayLike, curvature_per_mm: ArrayLike, plane_rad
     """(..., 9) pulls that give this shape with every tendon taut: (K1), then the routing
     cumsum. The inverse of `shape_from_pulls` on its all-taut path; for a shape whose
     tensions would be negative, `shape_from_pulls` of the result has slack tendons."""
-    l = np.asarray(length_mm, float)
-    theta = np.asarray(curvature_per_mm, float) * l
+    arc = np.asarray(length_mm, float)
+    theta = np.asarray(curvature_per_mm, float) * arc
     phi = np.asarray(plane_rad, float)
-    seg = _segments(l, theta * np.cos(phi), theta * np.sin(phi), _model(robot))
+    seg = _segments(arc, theta * np.cos(phi), theta * np.sin(phi), _model(robot))
     return pulls_for_segments(seg, robot)
 
 
 def pulls_for_tensions(tension_n: ArrayLike, robot: Robot) -> FloatArray:
     """(..., 9) pulls whose all-taut shape holds tendon tensions (..., 9) in equilibrium,
-    the inverse of the tension map: with every tension >= 0 (and the springs above solid)
+    the inverse of the tension map: with every tension >= 0 and each section's springs
+    between solid and rest length (its carried tensions sum to at least the preload),
     `shape_from_pulls` of the result is on its all-taut path with these tensions."""
     m = _model(robot)
     lam = np.asarray(tension_n, float)
     lam = lam.reshape((*lam.shape[:-1], m.sections, ROUTES))
     carried = np.cumsum(lam[..., ::-1, :], axis=-2)[..., ::-1, :]
     kb = np.asarray(m.k_bend)
-    length = np.asarray(m.rest) - carried.sum(axis=-1) / m.k_axial
+    length = np.asarray(m.rest) + (m.preload - carried.sum(axis=-1)) / m.k_axial
     tx = (np.asarray(m.route_dc) * carried).sum(axis=-1) / kb
     ty = (np.asarray(m.route_ds) * carried).sum(axis=-1) / kb
     return pulls_for_segments(_segments(length, tx, ty, m), robot)
@@ -607,25 +744,24 @@ def alpha(pull_mm: ArrayLike, robot: Robot) -> FloatArray:
 # ---------------------------------------------------------------- frames and points
 
 
-def _columns(a: FloatArray) -> list[FloatArray]:
-    return [a[..., j] for j in range(a.shape[-1])]
+def _geometry(arc: FloatArray, tx: FloatArray, ty: FloatArray, count: int
+              ) -> tuple[list, list, list, list]:
+    """`_chain` on batch-last (S, ...) arrays."""
+    return _chain(arc, tx, ty, _NUMPY, count)
 
 
-def _geometry(l: FloatArray, tx: FloatArray, ty: FloatArray, count: int
-              ) -> tuple[list, list, list, list, list, list]:
-    """The numpy chain: per-section components and the world ends of `count` sections."""
-    lc, txc, tyc = _columns(l), _columns(tx), _columns(ty)
-    ends, half, floored = _chain(lc, txc, tyc, _NUMPY, count)
-    return ends, half, floored, lc, txc, tyc
+def _shape_states(shape: Shape) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Batch-last (S, ...) l, theta_x, theta_y of a Shape."""
+    arc, tx, ty = _bend_vectors(shape)
+    return (np.ascontiguousarray(np.moveaxis(arc, -1, 0)),
+            np.ascontiguousarray(np.moveaxis(tx, -1, 0)),
+            np.ascontiguousarray(np.moveaxis(ty, -1, 0)))
 
 
-def _backbone(ends: list, half: list, floored: list, lc: list, txc: list, tyc: list,
-              u: FloatArray) -> FloatArray:
-    s = len(lc)
-    basis = [c for j in range(s)
-             for c in _basis(ends[j - 1] if j else None, lc[j], txc[j], tyc[j], floored[j])]
-    b = np.stack(basis, axis=-1)
-    return _points(np.stack([*floored, *half], axis=-1), b.reshape((*b.shape[:-1], s, 3, 3)), u)
+def _backbone(floored: list, basis: list, u: FloatArray, out: FloatArray | None = None
+              ) -> FloatArray:
+    b = np.stack(basis)
+    return _points(np.stack(floored), b.reshape((len(floored), 3, 3, *b.shape[1:])), u, out)
 
 
 def _check(shape: Shape, robot: Robot) -> Shape:
@@ -637,7 +773,7 @@ def _check(shape: Shape, robot: Robot) -> Shape:
 
 def section_frames(shape: Shape, robot: Robot) -> FloatArray:
     """(..., S+1, 4, 4) homogeneous frames: the base, then each section's end (K4)."""
-    ends = _geometry(*_bend_vectors(_check(shape, robot)), robot.sections)[0]
+    ends = _geometry(*_shape_states(_check(shape, robot)), robot.sections)[0]
     lead = np.shape(shape.length_mm)[:-1]
     out = np.zeros((*lead, len(ends) + 1, 4, 4))
     out[..., 3, 3] = 1.0
@@ -651,8 +787,8 @@ def section_frames(shape: Shape, robot: Robot) -> FloatArray:
 def backbone_points(shape: Shape, robot: Robot, points_per_section: int = 10) -> FloatArray:
     """(..., S * points_per_section + 1, 3) the backbone: the base, then the points at
     arc fractions 1/n, 2/n .. 1 of each section (K4)."""
-    geo = _geometry(*_bend_vectors(_check(shape, robot)), robot.sections - 1)
-    return _backbone(*geo, _fractions(points_per_section))
+    _, _, floored, basis = _geometry(*_shape_states(_check(shape, robot)), robot.sections - 1)
+    return _backbone(floored, basis, _fractions(points_per_section))
 
 
 def disc_centres(shape: Shape, robot: Robot) -> FloatArray:
@@ -662,7 +798,7 @@ def disc_centres(shape: Shape, robot: Robot) -> FloatArray:
 
 def tip_position(shape: Shape, robot: Robot) -> FloatArray:
     """(..., 3) centre of the tip plate."""
-    ends = _geometry(*_bend_vectors(_check(shape, robot)), robot.sections)[0]
+    ends = _geometry(*_shape_states(_check(shape, robot)), robot.sections)[0]
     return np.stack(ends[-1][1], axis=-1)
 
 
@@ -674,23 +810,24 @@ def sensor_poses(shape: Shape, robot: Robot, sensors: Sensors) -> tuple[FloatArr
     azimuth azimuth_deg[i] in the local cross-section (measured like the routes); its
     axis is tilted by tilt_deg[i] from the local tangent toward the outward radius.
     """
-    ends, half, floored, lc, txc, tyc = _geometry(*_bend_vectors(_check(shape, robot)),
-                                                  robot.sections - 1)
-    origins, axes = _sensors(ends[-1] if ends else None, lc[-1], txc[-1], tyc[-1], half[-1],
+    arc, tx, ty = _shape_states(_check(shape, robot))
+    ends, half, floored, _ = _geometry(arc, tx, ty, robot.sections - 1)
+    origins, axes = _sensors(ends[-1] if ends else None, arc[-1], tx[-1], ty[-1], half[-1],
                              floored[-1], _sensor_model(robot, sensors), _NUMPY)
     return _stack_vectors(origins), _stack_vectors(axes)
 
 
-def _stack_vectors(vectors: list) -> FloatArray:
-    """[(x, y, z) arrays (...,)] -> (..., n, 3)."""
-    return np.stack([np.stack(v, axis=-1) for v in vectors], axis=-2)
+def _stack_vectors(components: list) -> FloatArray:
+    """[x0, y0, z0, x1, ...] arrays (...,) -> (..., n, 3)."""
+    out = np.stack(components, axis=-1)
+    return out.reshape((*out.shape[:-1], len(components) // 3, 3))
 
 
 def bend_angle(shape: Shape) -> tuple[FloatArray, FloatArray]:
     """The whole arm's bending angle, between the base z and tip z axes (...,), and each
     section's bending angle kappa_j l_j (..., S)."""
-    l, tx, ty = _bend_vectors(shape)
-    r = _geometry(l, tx, ty, l.shape[-1])[0][-1][0]
+    arc, tx, ty = _shape_states(shape)
+    r = _geometry(arc, tx, ty, len(arc))[0][-1][0]
     return np.arctan2(np.hypot(r[2], r[5]), r[8]), shape.bend_rad
 
 
@@ -705,37 +842,53 @@ def forward(pull_mm: ArrayLike, robot: Robot, sensors: Sensors | None = None,
     with the QP only for the rows that need it.
     """
     m = _model(robot)
-    sm = _sensor_model(robot, sensors if sensors is not None else Sensors())
+    sm = _sensor_model(robot, sensors)
     u = _fractions(points_per_section)
     pull = np.asarray(pull_mm, float)
     if pull.ndim == 1:
         return _forward_one(pull.tolist(), m, sm, u)
     flat, lead = _batch(pull)
-    length, tx, ty, tension, slack, clamped = _shape_many(flat, m)
-    ends, half, floored, lc, txc, tyc = _geometry(length, tx, ty, m.sections - 1)
-    points = _backbone(ends, half, floored, lc, txc, tyc, u)
-    origins, axes = _sensors(ends[-1] if ends else None, lc[-1], txc[-1], tyc[-1], half[-1],
-                             floored[-1], sm, _NUMPY)
-    shape = _as_shape(*(_unbatch(a, lead) for a in (length, tx, ty, tension, slack, clamped)))
-    return Forward(shape, _unbatch(points, lead), _unbatch(points[:, -1], lead),
-                   _unbatch(_stack_vectors(origins), lead), _unbatch(_stack_vectors(axes), lead))
+    count, s = len(flat), m.sections
+    for a in range(0, max(count, 1), _BLOCK):  # in blocks: temporaries malloc reuses
+        length, tx, ty, tension, slack, clamped = _shape_many(flat[a : a + _BLOCK], m)
+        ends, half, floored, basis = _geometry(length, tx, ty, s - 1)
+        origins, axes = _sensors(ends[-1] if ends else None, length[-1], tx[-1], ty[-1],
+                                 half[-1], floored[-1], sm, _NUMPY)
+        fields = _shape_fields(length, tx, ty, tension, slack, clamped)
+        if not a:
+            shape = [np.empty((count, f.shape[0]), f.dtype) for f in fields]
+            points = np.empty((count, s * len(u) + 1, 3))
+            origin = np.empty((count, len(sm.offset), 3))
+            axis = np.empty_like(origin)
+        block = slice(a, a + _BLOCK)
+        for whole, part in zip(shape, fields, strict=True):
+            whole[block] = part.T
+        _backbone(floored, basis, u, points[block])
+        origin[block] = _stack_vectors(origins)
+        axis[block] = _stack_vectors(axes)
+    points = points.reshape((*lead, *points.shape[1:]))
+    k = len(sm.offset)
+    return Forward(Shape(*(f.reshape((*lead, f.shape[-1])) for f in shape)), points,
+                   points[..., -1, :], origin.reshape((*lead, k, 3)), axis.reshape((*lead, k, 3)))
 
 
 def _forward_one(p: list[float], m: _Model, sm: _SensorModel, u: FloatArray) -> Forward:
     """`forward` of one configuration: the same formulas on floats."""
     length, tx, ty, tension, slack, clamped = _shape_one(p, m)
     s = m.sections
-    ends, half, floored = _chain(length, tx, ty, _MATH, s - 1)
-    basis = [c for j in range(s)
-             for c in _basis(ends[j - 1] if j else None, length[j], tx[j], ty[j], floored[j])]
-    points = _points(np.array(floored + half), np.array(basis).reshape(s, 3, 3), u)
+    ends, half, floored, basis = _chain(length, tx, ty, _MATH, s - 1)
     origins, axes = _sensors(ends[-1] if ends else None, length[-1], tx[-1], ty[-1], half[-1],
                              floored[-1], sm, _MATH)
-    values = np.array([*length, *(2.0 * h / x for h, x in zip(half, length, strict=True)),
-                       *(math.atan2(b + 0.0, a + 0.0) for a, b in zip(tx, ty, strict=True)),
-                       *tension])
-    flags = np.array(slack + clamped)
-    poses = np.array([origins, axes])
-    shape = Shape(values[:s], values[s : 2 * s], values[2 * s : 3 * s], flags[: 3 * s],
-                  flags[3 * s :], values[3 * s :])
+    kappa = [2.0 * h / x for h, x in zip(half, length, strict=True)]
+    plane = [math.atan2(b + 0.0, a + 0.0) for a, b in zip(tx, ty, strict=True)]
+    values = floored + basis + length + kappa + plane + tension + origins + axes
+    values = np.fromiter(values, float, len(values))  # (np.array of a list: 3 times slower)
+    n = 10 * s
+    points = _points_one(values[:s], values[s:n].reshape(s, 3, 3), _tiled(len(u), s), len(u), s)
+    fields = values[n : n + 3 * s].reshape(3, s)
+    shape = _new_shape(fields[0], fields[1], fields[2],
+                       np.array(slack) if True in slack else m.no_slack,
+                       np.array(clamped) if True in clamped else m.no_clamp,
+                       values[n + 3 * s : n + 6 * s])
+    poses = values[n + 6 * s :].reshape(2, -1, 3)
     return Forward(shape, points, points[-1], poses[0], poses[1])

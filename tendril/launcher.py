@@ -33,10 +33,9 @@ from tendril.messages import EpisodeResult, as_dict, decode
 
 BEHAVIOURS = ("circumnutation", "bend", "resist", "knowledge", "reach", "arbiter")
 MODES = {
-    "sim": ("sim", *BEHAVIOURS),
-    "hardware": ("dynamixel", "proximity", *BEHAVIOURS),
+    "sim": ("sim", *BEHAVIOURS, "rerun_bridge"),
+    "hardware": ("dynamixel", "proximity", *BEHAVIOURS, "rerun_bridge"),
 }
-"""The Rerun bridge joins both lists when it lands (docs/protocol.md, Launch)."""
 MODULES = {
     "sim": "sim",
     "dynamixel": "drivers.dynamixel",
@@ -116,6 +115,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    "(default: %(default)s)")
     p.add_argument("--restart-window", type=float, default=60.0, metavar="S",
                    help="(default: %(default)s)")
+    p.add_argument("--rerun", choices=("save", "spawn", "serve", "connect", "off"),
+                   help="the Rerun bridge: save <out>/recording.rrd only (default), also spawn "
+                   "a native viewer, serve a web viewer, connect to a running viewer, or off")
+    p.add_argument("--rerun-url", metavar="URL",
+                   help="the viewer's gRPC URL for --rerun connect, its port for spawn and serve "
+                   "(default: rerun+http://127.0.0.1:9876/proxy)")
     p.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--quiet", action="store_true", help="do not echo the agents' log lines")
     return p.parse_args(argv)
@@ -180,8 +185,14 @@ class Launcher:
                   "--config", str(self.config_path)]
         if args.log_level:
             common += ["--log-level", args.log_level]
+        bridge = []  # flags for the Rerun bridge only
+        if args.rerun:
+            bridge += ["--rerun", args.rerun]
+        if args.rerun_url:
+            bridge += ["--rerun-url", args.rerun_url]
         self.children = [
-            Child(name, module, [sys.executable, "-m", module, *common],
+            Child(name, module, [sys.executable, "-m", module, *common,
+                                 *(bridge if name == "rerun_bridge" else [])],
                   self.out / "logs" / f"{name}.log")
             for name, module in agents.items()
         ]

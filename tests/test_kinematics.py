@@ -25,7 +25,7 @@ SETTINGS = settings(deadline=None, max_examples=150,
 def robot_of(sections: int, section_mm: float = L) -> Robot:
     return Robot(sections=sections, units_per_section=2, unit_length_mm=section_mm / 2,
                  outer_diameter_mm=(50.0,) * sections, tendon_offset_mm=(20.0,) * sections,
-                 kappa_max_per_mm=(0.004,) * sections)
+                 kappa_max_per_mm=(0.004,) * sections, bending_stiffness_nmm2=(2.0e4,) * sections)
 
 
 def make_shape(length, curvature, plane) -> kinematics.Shape:
@@ -59,8 +59,16 @@ def feasible(pull: np.ndarray, robot: Robot = ROBOT) -> bool:
     return bool(np.all(p.mean(axis=1) <= travel * np.arange(1, robot.sections + 1) - 1e-6))
 
 
+def taut_tensions(extra: np.ndarray, robot: Robot = ROBOT) -> np.ndarray:
+    """Tendon tensions of an all-taut shape: any >= 0, plus the tip tendons' share of the
+    spring preload so that no spring is pushed past its rest length."""
+    tension = np.array(extra, float)
+    tension[..., -3:] += robot.spring_preload_n / 3
+    return tension
+
+
 pulls = arrays(np.float64, 9, elements=st.floats(0.0, 40.0))
-tensions = arrays(np.float64, 9, elements=st.floats(0.0, 1.5))
+tensions = arrays(np.float64, 9, elements=st.floats(0.0, 1.5)).map(taut_tensions)
 shapes = st.tuples(
     arrays(np.float64, S, elements=st.floats(50.0, L)),
     arrays(np.float64, S, elements=st.floats(0.0, 0.03)),
@@ -237,7 +245,7 @@ def test_alpha_is_normalised_curvature():
     # Equal pulls on a section's three tendons only shorten it: no curvature.
     np.testing.assert_allclose(kinematics.alpha([5, 5, 5, 5, 5, 5, 5, 5, 5], ROBOT), 0.0,
                                atol=1e-15)
-    assert np.all(kinematics.alpha([40, 0, 0, 80, 0, 0, 120, 0, 0], ROBOT) == 1.0)
+    assert np.all(kinematics.alpha([100, 0, 0, 200, 0, 0, 300, 0, 0], ROBOT) == 1.0)
     pull = np.array([2.0, 0, 0, 4.0, 0, 0, 6.0, 0, 0])
     seg = kinematics.segment_lengths(pull, ROBOT)
     kappa = kinematics.curvature_from_lengths(seg, np.asarray(ROBOT.tendon_offset_mm))
@@ -255,12 +263,14 @@ def test_alpha_is_within_0_and_1(pull):
 # ---------------------------------------------------------------- shapes from pulls
 
 
-def test_zero_pulls_leave_the_arm_straight_and_just_taut():
-    shape = kinematics.shape_from_pulls(np.zeros(9), ROBOT)
+@pytest.mark.parametrize("preload", [0.0, ROBOT.spring_preload_n])
+def test_zero_pulls_leave_the_arm_straight_and_just_taut(preload):
+    shape = kinematics.shape_from_pulls(np.zeros(9), Robot(spring_preload_n=preload))
     np.testing.assert_allclose(shape.length_mm, L)
     assert np.all(shape.curvature_per_mm == 0.0) and np.all(shape.plane_rad == 0.0)
     assert not shape.slack.any() and not shape.clamped.any()
-    np.testing.assert_allclose(shape.tension_n, 0.0, atol=1e-12)
+    # The tip tendons hold the stack of preloaded springs; the others are just taut.
+    np.testing.assert_allclose(shape.tension_n, [0.0] * 6 + [preload / 3] * 3, atol=1e-12)
     np.testing.assert_allclose(kinematics.forward(np.zeros(9), ROBOT).tip_mm, (0, 0, 3 * L))
 
 
@@ -328,34 +338,47 @@ def test_rotating_the_pull_pattern_by_one_route_rotates_the_arm_by_120_degrees(p
     a, b = kinematics.forward(pull, ROBOT), kinematics.forward(rotated, ROBOT)
     turn = rot_z(2 * math.pi / 3)
     np.testing.assert_allclose(b.backbone_mm, a.backbone_mm @ turn.T, atol=1e-7)
-    np.testing.assert_array_equal(b.shape.slack.reshape(S, 3),
-                                  np.roll(a.shape.slack.reshape(S, 3), 1, axis=1))
-    np.testing.assert_allclose(b.shape.tension_n.reshape(S, 3),
-                               np.roll(a.shape.tension_n.reshape(S, 3), 1, axis=1), atol=1e-7)
+    # (slack: command - path > 1e-9 mm; a tendon slack by about that may go either way)
+    gap = kinematics.commanded_paths(pull, ROBOT) - kinematics.tendon_paths(a.shape, ROBOT)
+    clear = np.roll((np.abs(gap - 1e-9) > 1e-7).reshape(S, 3), 1, axis=1)
+    np.testing.assert_array_equal(b.shape.slack.reshape(S, 3)[clear],
+                                  np.roll(a.shape.slack.reshape(S, 3), 1, axis=1)[clear])
+    at_stop = a.shape.clamped | (a.shape.length_mm >= L - 1e-9)
+    if not at_stop.any():  # (a stop and taut tendons may share a load in any proportion)
+        np.testing.assert_allclose(b.shape.tension_n.reshape(S, 3),
+                                   np.roll(a.shape.tension_n.reshape(S, 3), 1, axis=1),
+                                   atol=1e-7)
     mirrored = pull.reshape(S, 3)[:, [0, 2, 1]].ravel()  # route 1 <-> route 2: y -> -y
     c = kinematics.forward(mirrored, ROBOT)
     np.testing.assert_allclose(c.backbone_mm, a.backbone_mm * (1, -1, 1), atol=1e-7)
 
 
-def test_a_pull_that_needs_a_push_leaves_tendons_slack():
+@pytest.mark.parametrize(("preload", "slack"), [
+    (0.0, [1, 2, 3, 4, 5, 6, 7, 8]),  # nothing holds the antagonists: they go slack
+    (ROBOT.spring_preload_n, [3, 6]),  # the preload holds them; the route-0 tendons through
+])                                     # section 0, shortened by its bend, go slack
+def test_a_pull_that_needs_a_push_leaves_tendons_slack(preload, slack):
+    robot = Robot(spring_preload_n=preload)
     pull = np.zeros(9)
     pull[0] = 10.0
-    # All taut, the route-1 and route-2 tendons would have to push:
-    dl, tx, ty, tension = kinematics._taut(pull, kinematics._model(ROBOT))
-    assert min(tension) < 0
-    shape = kinematics.shape_from_pulls(pull, ROBOT)
-    assert shape.slack[1] and shape.slack[2] and not shape.slack[0]
+    tension = kinematics._taut(pull, kinematics._model(robot))[3]
+    assert min(tension) < 0  # all taut, some tendon would have to push
+    shape = kinematics.shape_from_pulls(pull, robot)
+    np.testing.assert_array_equal(np.flatnonzero(shape.slack), slack)
     assert shape.tension_n[0] > 0 and np.all(shape.tension_n[shape.slack] == 0.0)
-    paths = kinematics.tendon_paths(shape, ROBOT)
-    command = kinematics.commanded_paths(pull, ROBOT)
+    paths = kinematics.tendon_paths(shape, robot)
+    command = kinematics.commanded_paths(pull, robot)
     assert np.all(paths <= command + 1e-9)
     assert paths[0] == pytest.approx(command[0], abs=1e-9)
-    solid = ROBOT.solid_length_ratio * L
+    solid = robot.solid_length_ratio * L
     assert np.all((shape.length_mm <= L + 1e-9) & (shape.length_mm >= solid - 1e-9))
+    assert wrap(shape.plane_rad[0]) == pytest.approx(0.0, abs=1e-12)
+    assert_least_energy(pull, shape, robot)
 
 
 def assert_least_energy(pull: np.ndarray, shape: kinematics.Shape, robot: Robot = ROBOT):
     """KKT of (K3): feasible, tensions >= 0 and complementary, stationary."""
+    beta = np.asarray(robot.route_angle_rad)
     length = shape.length_mm
     theta = shape.curvature_per_mm * length
     tx, ty = theta * np.cos(shape.plane_rad), theta * np.sin(shape.plane_rad)
@@ -372,12 +395,18 @@ def assert_least_energy(pull: np.ndarray, shape: kinematics.Shape, robot: Robot 
     np.testing.assert_array_equal(shape.clamped, length <= solid + 1e-7)
     carried = np.cumsum(lam.reshape(robot.sections, 3)[::-1], axis=0)[::-1]  # per section, route
     d = np.asarray(robot.tendon_offset_mm)
-    ei = robot.bending_stiffness_nmm2 / rest
-    np.testing.assert_allclose(ei * tx, d * (carried * np.cos(BETA)).sum(-1), atol=1e-6)
-    np.testing.assert_allclose(ei * ty, d * (carried * np.sin(BETA)).sum(-1), atol=1e-6)
-    solid_push = robot.axial_stiffness_n_per_mm * (length - rest) + carried.sum(-1)
-    np.testing.assert_allclose(solid_push[~shape.clamped], 0.0, atol=1e-6)
-    assert np.all(solid_push[shape.clamped] >= -1e-6)
+    ei = np.asarray(robot.bending_stiffness_nmm2) / rest
+    np.testing.assert_allclose(ei * tx, d * (carried * np.cos(beta)).sum(-1), atol=1e-6)
+    np.testing.assert_allclose(ei * ty, d * (carried * np.sin(beta)).sum(-1), atol=1e-6)
+    # Axially, the spring (with its preload) and the tendons leave a force that only the
+    # solid stop (pushing, >= 0) or the rest stop (pulling, <= 0) may take.
+    stop = (robot.axial_stiffness_n_per_mm * (length - rest) - robot.spring_preload_n
+            + carried.sum(-1))
+    at_rest = length >= rest - 1e-9
+    free = ~shape.clamped & ~at_rest
+    np.testing.assert_allclose(stop[free], 0.0, atol=1e-6)
+    assert np.all(stop[shape.clamped] >= -1e-6)
+    assert np.all(stop[at_rest] <= 1e-6)
 
 
 @SETTINGS
@@ -425,6 +454,46 @@ def test_any_pull_at_all_gives_a_finite_shape_within_the_springs(pull):
 
 
 # ---------------------------------------------------------------- batches and paths
+
+
+OTHER_ARMS = [
+    robot_of(1),
+    robot_of(2),
+    Robot(route_angle_deg=(90.0, 210.0, 330.0)),
+    Robot(route_angle_deg=(0.0, 100.0, 250.0), tendon_offset_mm=(22.0, 18.0, 15.0),
+          axial_stiffness_n_per_mm=3.0, solid_length_ratio=0.7, spring_preload_n=0.0),
+    Robot(spring_preload_n=0.0),
+]
+
+
+@pytest.mark.parametrize("robot", OTHER_ARMS)
+def test_other_arms(robot):
+    rng = np.random.default_rng(7)
+    n = 3 * robot.sections
+    batch = rng.uniform(0.0, 30.0, (40, n))
+    batch[:10] = kinematics.pulls_for_tensions(
+        taut_tensions(rng.uniform(0.0, 1.0, (10, n)), robot), robot)
+    many = kinematics.forward(batch, robot)
+    for i, row in enumerate(batch):
+        one = kinematics.forward(row, robot)
+        for a, b in zip(one[1:], many[1:], strict=True):
+            np.testing.assert_allclose(a, b[i], atol=1e-9)
+        np.testing.assert_array_equal(one.shape.slack, many.shape.slack[i])
+        np.testing.assert_allclose(kinematics.backbone_points(one.shape, robot), one.backbone_mm,
+                                   atol=1e-9)
+        if feasible(row, robot):
+            assert_least_energy(row, one.shape, robot)
+    assert not many.shape.slack[:10].any()
+    for k, beta in enumerate(robot.route_angle_rad):
+        pull = np.zeros(n)
+        pull[k] = 5.0
+        shape = kinematics.shape_from_pulls(pull, robot)
+        others = [i for i in range(3) if i != k]
+        # Toward the route: by symmetry, or as the one taut tendon of the section. (Taut
+        # antagonists of uneven routes pull it off the route.)
+        gaps = np.diff(np.sort(np.mod(robot.route_angle_deg, 360.0)))
+        if np.allclose(gaps, 120.0) or shape.slack[others].all():
+            assert wrap(shape.plane_rad[0] - beta) == pytest.approx(0.0, abs=1e-12)
 
 
 @SETTINGS

@@ -9,59 +9,23 @@ import numpy as np
 import pytest
 
 from sim import scenarios as sc
-from tendril.config import Robot, Sensors
+from sim.workspace import body_radius_mm, sample
+from tendril.config import Config, Sensors
 from tendril.messages import Target
 
-ROBOT, SENSORS = Robot(), Sensors()
+CFG = Config()
+SENSORS = Sensors()
 HALF_ANGLE = math.radians(SENSORS.cone_deg) / 2
 
 
-def standin_workspace(
-    robot: Robot = ROBOT, sensors: Sensors = SENSORS, bends: int = 61, azimuths: int = 180
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Tip points (N, 3), sensor origins and axes (N, 3, 3) of the whole arm bent uniformly.
-
-    A stand-in for the arm's kinematics: one constant-curvature arc of the full length,
-    bend angle theta in [0, max_bend], bending toward any azimuth phi, the tip frame
-    Rz(phi) Ry(theta) Rz(-phi), the sensor ring at the tip."""
-    length = robot.section_length_mm * robot.sections
-    theta, phi = (g.ravel() for g in np.meshgrid(
-        np.radians(np.linspace(0.0, robot.max_bend_deg, bends)),
-        np.radians(np.arange(azimuths) * 360.0 / azimuths),
-    ))
-    arc = length / np.where(theta > 0, theta, 1.0)
-    radial = np.where(theta > 0, arc * (1 - np.cos(theta)), 0.0)
-    height = np.where(theta > 0, arc * np.sin(theta), length)
-    tips = np.stack([radial * np.cos(phi), radial * np.sin(phi), height], -1)
-    c, s, ct, st = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
-    frames = np.stack([
-        np.stack([c * c * ct + s * s, c * s * (ct - 1), c * st], -1),
-        np.stack([c * s * (ct - 1), s * s * ct + c * c, s * st], -1),
-        np.stack([-c * st, -s * st, ct], -1),
-    ], -2)
-    az, tilt = np.radians(sensors.azimuth_deg), np.radians(sensors.tilt_deg)
-    mounts = sensors.mount_radius_mm * np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], -1)
-    looks = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
-    origins = tips[:, None, :] + np.einsum("nij,kj->nki", frames, mounts)
-    axes = np.einsum("nij,kj->nki", frames, looks)
-    return tips, origins, axes
-
-
-WORKSPACE = standin_workspace()
-
-
-def test_standin_workspace_matches_the_arm_geometry() -> None:
-    tips, origins, axes = standin_workspace(bends=3, azimuths=4)  # theta 0, 30, 60 deg
-    np.testing.assert_allclose(tips[0], [0, 0, 252])
-    full, half = tips[2], tips[1]
-    assert math.hypot(full[0], full[1]) == pytest.approx(120.3, abs=0.1)
-    assert full[2] == pytest.approx(208.4, abs=0.1)
-    assert math.hypot(half[0], half[1]) == pytest.approx(64.5, abs=0.1)
-    assert half[2] == pytest.approx(240.7, abs=0.1)
-    np.testing.assert_allclose(np.linalg.norm(axes, axis=-1), 1.0)
-    tip_axis = np.array([0.0, 0.0, 1.0])
-    np.testing.assert_allclose(np.degrees(np.arccos(axes[0] @ tip_axis)), 30.0)
-    np.testing.assert_allclose(np.linalg.norm(origins[0] - tips[0], axis=-1), 20.0)
+def test_the_workspace_is_the_arm_of_the_paper() -> None:
+    """Bent to its largest explored amplitude the arm leans about 60 degrees (paper IV.A)."""
+    ws = sample(CFG)
+    tips = ws.body_points[:, -1]
+    lean = np.degrees(np.arctan2(np.hypot(tips[:, 0], tips[:, 1]), tips[:, 2]))
+    assert tips[0] == pytest.approx([0.0, 0.0, 252.0])
+    assert 25.0 < lean.max() < 60.0  # the tip's direction from the base, not the bend angle
+    assert ws.sensor_origins.shape == (len(tips), 3, 3)
 
 
 def test_every_scenario_loads() -> None:
@@ -75,9 +39,9 @@ def test_every_scenario_loads() -> None:
 
 @pytest.mark.parametrize("name", sc.available_scenarios())
 def test_tags_follow_from_the_workspace(name: str) -> None:
-    """Re-derive every tag; swap `standin_workspace` for the arm's kinematics to retag."""
+    """Re-derive every tag from the model's workspace (`python -m sim.workspace --retag`)."""
     for placement in sc.load_scenario(name).placements:
-        derived = sc.tag_placement(placement.targets, *WORKSPACE, HALF_ANGLE)
+        derived = sample(CFG).tags(placement.targets, CFG)
         assert derived == (placement.reachable, placement.observable), placement.name
 
 
@@ -110,16 +74,36 @@ def test_paper_placements_cover_the_workspace(name: str, count: int, radius: flo
 
 
 def test_tag_placement_reach_and_sight() -> None:
-    tips, origins, axes = standin_workspace(bends=2, azimuths=1)  # straight, and 60 deg to +x
-    touching = [Target((0.0, 0.0, 252.0 + 50.0 + 4.0), 50.0)]  # 4 mm above the straight tip
-    assert sc.tag_placement(touching, tips, origins, axes, HALF_ANGLE) == (True, True)
-    assert sc.tag_placement(touching, tips, origins, axes, HALF_ANGLE, contact_mm=3.0) == (
-        False, True)
+    # one straight arm: a thin tube of radius 2 mm up the z axis to the tip at 252 mm,
+    # one sensor on the tip looking straight up
+    body = np.array([[[0.0, 0.0, z] for z in (0.0, 126.0, 252.0)]])
+    radius = np.full(3, 2.0)
+    origins, axes = np.array([[[0.0, 0.0, 252.0]]]), np.array([[[0.0, 0.0, 1.0]]])
+
+    def tags(targets, **kw):
+        return sc.tag_placement(targets, body, radius, origins, axes, HALF_ANGLE, **kw)
+
+    touching = [Target((0.0, 0.0, 252.0 + 2.0 + 50.0 + 4.0), 50.0)]  # 4 mm above the tube
+    assert tags(touching) == (True, True)
+    assert tags(touching, contact_mm=3.0) == (False, True)
+    beside = [Target((2.0 + 50.0 + 1.0, 0.0, 126.0), 50.0)]  # 1 mm beside the tube, unseen
+    assert tags(beside) == (True, False)
     behind = [Target((0.0, 0.0, -500.0), 50.0)]
-    assert sc.tag_placement(behind, tips, origins, axes, HALF_ANGLE) == (False, False)
-    far = [Target((0.0, 0.0, 252.0 + 3000.0), 1500.0)]  # 1661 mm along a cone edge
-    assert sc.tag_placement(far, tips, origins, axes, HALF_ANGLE).observable
-    assert not sc.tag_placement(far, tips, origins, axes, HALF_ANGLE, max_range_mm=1000.0)[1]
+    assert tags(behind) == (False, False)
+    far = [Target((0.0, 0.0, 252.0 + 3000.0), 1500.0)]  # 1500 mm up the axis
+    assert tags(far).observable
+    assert not tags(far, max_range_mm=1000.0).observable
+
+
+def test_surface_gap_is_between_the_tube_and_the_sphere() -> None:
+    body = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 100.0]])
+    gap = sc.surface_gap_mm(body, np.array([10.0, 5.0]), np.array([[0.0, 80.0, 100.0]]),
+                            np.array([50.0]))
+    assert gap == pytest.approx(80.0 - 50.0 - 5.0)
+    inside = sc.surface_gap_mm(body, np.array([10.0, 5.0]), np.array([[0.0, 0.0, 50.0]]),
+                               np.array([60.0]))
+    assert inside == 0.0
+    assert body_radius_mm(CFG.robot).tolist() == [25.0] * 11 + [22.5] * 10 + [20.0] * 10
 
 
 def test_load_by_path_and_find_a_placement(tmp_path: Path) -> None:

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from tendril import keys
+from tendril import config, keys, kinematics
 from tendril.messages import Clock, MotorGoal, MotorState, Proximity, SimTruth, decode, encode
 from tests.conftest import wait_for
 
@@ -89,7 +89,9 @@ def test_lockstep_advances_one_tick_per_goal_and_tracks_it(spawn, client, bench)
     # pulling route 0 in every section bends the arm toward +x, off the straight line
     truth = next(s for s in listen[keys.SIM_TRUTH] if s.tick == 60)
     assert truth.tip_mm[0] > 20.0 and abs(truth.tip_mm[1]) < 1e-6 and truth.tip_mm[2] < 252.0
-    assert not any(truth.slack)
+    model = kinematics.forward(np.asarray(state.pull_mm), config.load().robot)
+    assert truth.tip_mm == pytest.approx(tuple(model.tip_mm))
+    assert truth.slack == tuple(model.shape.slack) and not truth.slack[6]
 
 
 def test_realtime_steps_on_the_wall_clock_toward_the_latest_goal(spawn, client, bench):

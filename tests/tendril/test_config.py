@@ -24,7 +24,11 @@ def test_defaults_are_the_paper_arm():
     assert cfg.sensors.cone_deg == 25.0 and cfg.sensors.max_range_mm == 2000.0
     assert cfg.sensors.no_target_mm == 8190.0
     assert cfg.controller.steps_per_rotation == 100
-    assert math.isclose(cfg.robot.kappa_max_per_mm[0] * 252.0, math.radians(60.0))
+    assert cfg.robot.max_bend_deg == 60.0
+    # kappa_max: the section's inner side pressed to the solid length
+    solid_gap = 1.0 - cfg.robot.solid_length_ratio
+    assert all(math.isclose(k * d, solid_gap) for k, d in
+               zip(cfg.robot.kappa_max_per_mm, cfg.robot.tendon_offset_mm, strict=True))
 
 
 def test_a_file_overrides_only_what_it_names(tmp_path):

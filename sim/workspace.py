@@ -1,0 +1,102 @@
+"""The arm's workspace, sampled with the real model, and the scenario tags it implies.
+
+    python -m sim.workspace          check every scenario's tags against the model
+    python -m sim.workspace --retag  rewrite the tags in sim/scenarios/*.toml
+
+A configuration of the workspace is a bend of the bending primitive (any
+direction, amplitudes up to `controller.reach_amplitude_max_mm`, no resistance),
+solved by `tendril.kinematics.forward`; the tags follow from `tag_placement`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.bend import agonist_pulls
+from sim.scenarios import SCENARIO_DIR, Tags, available_scenarios, load_scenario, tag_placement
+from tendril import kinematics
+from tendril.config import Config, Robot
+from tendril.messages import Target
+
+POINTS_PER_SECTION = 10
+
+
+def body_radius_mm(robot: Robot, points_per_section: int = POINTS_PER_SECTION) -> np.ndarray:
+    """(S * points_per_section + 1,) the arm's outer radius at each backbone point."""
+    radius = np.repeat(np.asarray(robot.outer_diameter_mm) / 2.0, points_per_section)
+    return np.concatenate([radius[:1], radius])
+
+
+@dataclass(frozen=True)
+class Workspace:
+    body_points: NDArray[np.float64]
+    """(N, P, 3) backbone points of every sampled configuration."""
+    sensor_origins: NDArray[np.float64]
+    sensor_axes: NDArray[np.float64]
+
+    def tags(self, targets: tuple[Target, ...], cfg: Config) -> Tags:
+        return tag_placement(targets, self.body_points, body_radius_mm(cfg.robot),
+                             self.sensor_origins, self.sensor_axes,
+                             math.radians(cfg.sensors.cone_deg) / 2,
+                             cfg.controller.contact_mm, cfg.sensors.max_range_mm)
+
+
+@cache
+def sample(cfg: Config, directions: int = 120, amplitudes: int = 29) -> Workspace:
+    """Bends toward `directions` azimuths at `amplitudes` levels from 0 to the largest."""
+    levels = np.linspace(0.0, cfg.controller.reach_amplitude_max_mm, amplitudes)
+    pulls = np.array([agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
+                      for i in range(directions) for a in levels])
+    arm = kinematics.forward(pulls, cfg.robot, cfg.sensors, POINTS_PER_SECTION)
+    return Workspace(arm.backbone_mm, arm.sensor_origin_mm, arm.sensor_axis)
+
+
+def retag(name: str, cfg: Config) -> list[str]:
+    """Rewrite the tags of scenario `name` from the workspace; the placements changed."""
+    scenario = load_scenario(name)
+    text = scenario.path.read_text()
+    changed = []
+    blocks = re.split(r"(?m)^(?=\[\[placements\]\])", text)
+    head, rest = blocks[0], blocks[1:]
+    for i, (block, placement) in enumerate(zip(rest, scenario.placements, strict=True)):
+        tags = sample(cfg).tags(placement.targets, cfg)
+        if tags != (placement.reachable, placement.observable):
+            changed.append(f"{placement.name}: reachable {tags.reachable}, "
+                           f"observable {tags.observable}")
+        for key, value in tags._asdict().items():
+            block = re.sub(rf"(?m)^{key} = \w+", f"{key} = {str(value).lower()}", block)
+        rest[i] = block
+    scenario.path.write_text(head + "".join(rest))
+    return changed
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim.workspace", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--retag", action="store_true", help=f"rewrite the tags in {SCENARIO_DIR}")
+    args = p.parse_args(argv)
+    cfg, stale = Config(), 0
+    for name in available_scenarios():
+        if args.retag:
+            for line in retag(name, cfg):
+                print(f"{name}: retagged {line}")
+            continue
+        for placement in load_scenario(name).placements:
+            tags = sample(cfg).tags(placement.targets, cfg)
+            ok = tags == (placement.reachable, placement.observable)
+            stale += not ok
+            print(f"{name:<12} {placement.name:<18} reachable {tags.reachable!s:<5} "
+                  f"observable {tags.observable!s:<5} {'ok' if ok else 'STALE: run --retag'}")
+    return 1 if stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""The Rerun bridge: one real `launch.py --sim` episode, its recording read back with the
+Rerun SDK's reader and compared with what went over the network; the recording rendered
+by the real viewer, headless."""
+
+from __future__ import annotations
+
+import ctypes.util
+import json
+import logging
+import math
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+
+from agents import rerun_bridge as rb
+from agents.knowledge import load
+from tendril import keys
+from tendril.__main__ import list_agents
+from tendril.messages import MotorState, encode
+from tests.conftest import ROOT, free_endpoint, wait_for
+
+AGENTS = ("sim", "circumnutation", "bend", "resist", "knowledge", "reach", "arbiter",
+          "rerun_bridge")
+Rows = dict[str, list[dict[str, Any]]]
+
+
+def read(path: Path) -> Rows:
+    """Entity path -> its rows: `tick`, `sim_time` (ns) and each component's value, static
+    rows without either."""
+    rows: Rows = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        columns = {}
+        for name, column in zip(batch.schema.names, batch.columns, strict=True):
+            if name == "rerun.controls.RowId":
+                continue
+            if pa.types.is_duration(column.type) or pa.types.is_timestamp(column.type):
+                column = column.cast(pa.int64())
+            columns[name] = column.to_pylist()
+        for i in range(chunk.num_rows):
+            rows[chunk.entity_path.lstrip("/")].append({k: v[i] for k, v in columns.items()})
+    return rows
+
+
+def by_tick(rows: list[dict[str, Any]], component: str) -> dict[int, list[float]]:
+    return {r["tick"]: r[component] for r in rows if "tick" in r}
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory) -> tuple[Path, dict, Rows]:
+    """One short real episode with the bridge saving: (run folder, summary, recording)."""
+    out = tmp_path_factory.mktemp("bridge") / "run"
+    run = subprocess.run([sys.executable, "launch.py", "--sim", "--listen", free_endpoint(),
+                          "--out", str(out), "--set", "controller.rotations=2", "--timeout",
+                          "100", "--quiet"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=110)
+    assert run.returncode == 0, run.stdout + run.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    return out, summary, read(out / rb.RECORDING)
+
+
+def test_the_recording_holds_the_3d_scene_the_series_the_graph_and_the_logs(episode):
+    _, _, rows = episode
+    expected = {
+        f"{rb.TRUTH}/backbone", f"{rb.TRUTH}/discs", f"{rb.MODEL}/backbone",
+        f"{rb.MODEL}/discs", rb.TARGETS, rb.RAYS, rb.CONES, rb.TIP_TRUTH, rb.TIP_MODEL,
+        rb.RANGES, rb.DISTANCE, rb.GOAL, rb.PRESENT, rb.CURVATURE, rb.BEND_ANGLE,
+        rb.BEND_DIRECTION, rb.BEND_AMPLITUDE, f"{rb.PULLS}/bend", f"{rb.PULLS}/resist",
+        rb.PHASE, rb.RESIST_MODE, rb.BEND_SOURCE, rb.NETWORK, f"{rb.LOGS}/episode",
+        f"{rb.LOGS}/network",
+    }
+    assert expected <= rows.keys(), sorted(expected - rows.keys())
+    assert [r["StateChange:state"] for r in rows[rb.PHASE]] == [["explore"], ["reach"], ["done"]]
+    plates = rows[f"{rb.TRUTH}/discs"][0]["LineStrips3D:strips"]
+    assert len(plates) == 7  # the base plate and two per section
+
+
+def test_every_log_line_after_the_bridge_came_is_a_text_log(episode):
+    """Every line from the first one the bridge heard (the others log their start before
+    the bridge listens, or before their new session knows of it)."""
+    out, _, rows = episode
+    for name in ("sim", "circumnutation", "reach", "resist"):
+        written = [line.split(f" {name}: ", 1)[1]
+                   for line in (out / "logs" / f"{name}.log").read_text().splitlines()
+                   if f" {name}: " in line]
+        logged = [r["TextLog:text"][0] for r in rows[f"{rb.LOGS}/{name}"]]
+        assert logged == written[-len(logged):] and logged, name
+
+
+def test_every_tick_of_the_episode_is_logged_once_at_its_simulated_time(episode):
+    _, summary, rows = episode
+    ticks = list(range(summary["ticks"] + 1))  # tick 0 to the tick of the result
+    for path in (rb.RANGES, rb.PRESENT, rb.DISTANCE, rb.TIP_TRUTH):
+        logged = sorted({r["tick"] for r in rows[path] if "tick" in r})
+        assert logged == ticks, path
+    tick_s = 0.02  # the simulator's default tick
+    temporal = [r for r in rows[rb.RANGES] if "tick" in r]
+    for r in temporal:
+        assert r["sim_time"] == pytest.approx(r["tick"] * tick_s * 1e9, abs=1e3)
+    assert max(r["sim_time"] for r in temporal) == pytest.approx(summary["t"] * 1e9, abs=1e3)
+
+
+def test_the_logged_values_are_the_ones_published_for_that_tick(episode):
+    out, _, rows = episode
+    records = load(out / "knowledge.arm0.msgpack", logging.getLogger(__name__))
+    assert len(records) > 600
+    ranges = by_tick(rows[rb.RANGES], "Scalars:scalars")
+    present = by_tick(rows[rb.PRESENT], "Scalars:scalars")
+    for record in records:
+        logged = [None if math.isnan(v) else v for v in ranges[record.tick]]
+        assert logged == list(record.range_mm), record.tick
+        assert present[record.tick] == list(record.motor_pull_mm), record.tick
+
+
+def test_the_graph_held_every_agent_that_ran_with_its_keys(episode):
+    _, _, rows = episode
+    graphs = [r for r in rows[rb.NETWORK] if r.get("GraphNodes:node_ids")]
+    everyone = {f"agent:{name}" for name in AGENTS}
+    full = [g for g in graphs if everyone <= set(g["GraphNodes:node_ids"])]
+    assert full, [g["GraphNodes:node_ids"] for g in graphs]
+    edges = {tuple(e.values()) if isinstance(e, dict) else tuple(e)
+             for e in full[-1]["GraphEdges:edges"]}
+    assert ("agent:arbiter", "key:motor/goal") in edges
+    assert ("key:motor/goal", "agent:sim") in edges
+    assert ("key:pull/bend", "agent:arbiter") in edges
+    assert ("key:**", "agent:rerun_bridge") in edges
+    joined = [r["TextLog:text"][0] for r in rows[f"{rb.LOGS}/network"]]
+    assert all(any(line.startswith(f"{name} (") for line in joined) for name in AGENTS)
+
+
+def test_the_recording_holds_the_default_blueprint(episode):
+    out, _, _ = episode
+    assert len(RrdReader(out / rb.RECORDING).blueprints()) == 1
+
+
+def vulkan_missing() -> str | None:
+    """Why the viewer cannot render here, or None."""
+    if sys.platform != "linux":
+        return None
+    icds = [p for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d")
+            for p in Path(d).glob("*.json")]
+    if ctypes.util.find_library("vulkan") is None or not icds:
+        return ("no Vulkan driver for the headless viewer: install Debian's "
+                "mesa-vulkan-drivers (.ci/run does)")
+    return None
+
+
+def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
+    """Render `rrd` at `tick` with the real viewer, headless (no window, no display), to `png`."""
+    from rerun.experimental import ViewerClient
+
+    port = int(free_endpoint().rsplit(":", 1)[1])
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    viewer = subprocess.Popen([rerun, "--headless", "--port", str(port), "--window-size", size,
+                               "--hide-welcome-screen"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+
+    def connected() -> ViewerClient | None:
+        try:
+            client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+            client.get_state()
+            return client
+        except Exception:
+            return None
+
+    try:
+        client = wait_for(connected, 30, "the headless viewer")
+        client.open(str(rrd))
+        wait_for(lambda: not client.get_state().loading, 30, "the recording to load")
+        client.set_time(rb.TICK, sequence=tick, play_state="paused")
+        time.sleep(3.0)  # the graph's layout settles over a few frames
+        client.save_screenshot(str(png))
+    finally:
+        viewer.send_signal(signal.SIGTERM)
+        try:
+            viewer.wait(10)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+            viewer.wait()
+
+
+def test_the_recording_renders_headless_into_a_picture_of_the_arm(episode, tmp_path):
+    reason = vulkan_missing()
+    if reason:
+        pytest.skip(reason)
+    from PIL import Image
+
+    out, summary, _ = episode
+    png = tmp_path / "bridge.png"
+    render(out / rb.RECORDING, png, summary["ticks"])
+    pixels = np.asarray(Image.open(png).convert("RGB")).reshape(-1, 3).astype(int)
+    colours, counts = np.unique(pixels, axis=0, return_counts=True)
+    assert len(colours) > 1000 and counts.max() < 0.9 * len(pixels)  # not blank
+    orange = np.abs(pixels - rb.TRUTH_COLOUR).max(axis=1) < 40
+    assert orange.sum() > 200  # the arm, drawn in the truth's colour
+
+
+def test_a_bad_payload_is_dropped_and_counted_and_the_bridge_goes_on(spawn, client, tmp_path):
+    bridge = spawn("agents.rerun_bridge", "--run-dir", str(tmp_path))
+    wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
+                         for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+    state = MotorState(t=0.5, tick=-1, pull_mm=(1.0,) * 9, current_ma=(0.0,) * 9,
+                       temperature_c=(30.0,) * 9, hw_error=(0,) * 9, torque_on=True)
+    key = keys.MOTOR_STATE.on("arm0")
+
+    def dropped() -> int:
+        info = next(a for a in list_agents(client, "arm0") if a.name == "rerun_bridge")
+        return info.dropped_payloads
+
+    def garbage_counted() -> bool:  # sent again until the bridge's subscription is known
+        client.put(key, b"\xc1 not msgpack")
+        time.sleep(0.2)
+        return dropped() > 0
+
+    wait_for(garbage_counted, 10, "the bridge to count a payload that is not msgpack")
+    first = dropped()
+    client.put(key, msgpack.packb({"t": 1.0, "tick": -1, "pull_mm": [1.0]}))
+    client.put(key, encode(state))
+    wait_for(lambda: dropped() == first + 1, 10, "a dropped payload with missing fields")
+    assert bridge.poll() is None
+    bridge.send_signal(signal.SIGTERM)
+    assert bridge.wait(5) == 0
+    rows = read(tmp_path / rb.RECORDING)
+    logged = [r for r in rows[rb.PRESENT] if "sim_time" in r]
+    assert [r["Scalars:scalars"] for r in logged] == [[1.0] * 9]
+    assert logged[0]["sim_time"] == 500_000_000 and "tick" not in logged[0]  # realtime
