@@ -108,3 +108,21 @@ def test_realtime_steps_on_the_wall_clock_toward_the_latest_goal(spawn, client, 
     time.sleep(1.0)
     rate = len(listen[keys.MOTOR_STATE]) - start
     assert 25 <= rate <= 55  # 50 Hz nominal, on a loaded 2-core machine
+
+
+def test_disturbances_move_the_target_and_offset_a_tendon(spawn, client, bench):
+    from tendril.messages import SimDisturb, Target
+
+    listen = Listen(client, (keys.SENSOR_PROXIMITY, Proximity), (keys.SIM_TRUTH, SimTruth))
+    spawn("sim", "--config", bench(lockstep=False))
+    wait_for(lambda: listen[keys.SENSOR_PROXIMITY] and
+             listen[keys.SENSOR_PROXIMITY][-1].range_mm[0] is not None, 20, "the target seen")
+    disturb = client.declare_publisher(keys.SIM_DISTURB.on("arm0"))
+    far = Target(center_mm=(0.0, 0.0, -900.0), radius_mm=50.0)
+    offset = (0.0,) * 6 + (6.0, 0.0, 0.0)  # the tip tendon of route 0 lost 6 mm
+    disturb.put(encode(SimDisturb(tendon_offset_mm=offset, targets=(far,))))
+    wait_for(lambda: listen[keys.SIM_TRUTH][-1].targets == (far,), 10, "the target moved")
+    time.sleep(0.2)
+    assert listen[keys.SENSOR_PROXIMITY][-1].range_mm == (None, None, None)
+    truth = listen[keys.SIM_TRUTH][-1]
+    assert truth.tip_mm[0] > 5.0  # the shortened tendon bends the arm toward route 0
