@@ -242,7 +242,10 @@ class Agent:
         s, arm = self.session, self.arm
         self._tokens = [s.liveliness().declare_token(f"{keys.prefix(arm)}/{keys.agent(self.name)}")]
         for expr, key in self._outputs.items():
-            self._publishers[expr] = s.declare_publisher(key.on(arm))
+            # BLOCK, not zenoh's default DROP: a phase change or a tick lost to a full
+            # queue on a loaded machine stalls the controller; the rates are small.
+            self._publishers[expr] = s.declare_publisher(
+                key.on(arm), congestion_control=zenoh.CongestionControl.BLOCK)
             token = f"{keys.prefix(arm)}/{keys.publisher_token(self.name, key)}"
             self._tokens.append(s.liveliness().declare_token(token))
         self._subscribers = []
@@ -291,6 +294,7 @@ class Agent:
             for i, timer in enumerate(self._timers):
                 if now >= due[i] and not self._stopping.is_set():
                     due[i] = max(due[i] + timer.period_s, now)
+                    self.tick, self._tick_t = -1, None  # a timer answers no tick
                     self._call(timer.handler, timer.out)
 
     def _deliver(self, spec: _Input, key: str, payload: bytes) -> None:

@@ -15,7 +15,7 @@ def episode(tmp_path, name, *args):
                           "--out", str(out), "--timeout", "240", "--quiet", *args],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert "episode done" in run.stdout.splitlines()[-1]
+    assert any(line.startswith("tendril: episode done") for line in run.stdout.splitlines())
     return json.loads((out / "summary.json").read_text()), run.stdout
 
 
