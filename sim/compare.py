@@ -48,7 +48,8 @@ def run_trial(trial: Trial, out: Path, seed: int) -> dict:
     cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--quiet", "--overwrite",
            "--listen", _free_endpoint(), "--out", str(folder), "--timeout", "600",
            "--scenario", trial.scenario, "--placement", str(trial.placement),
-           "--strategy", trial.strategy, "--seed", str(seed)]
+           "--strategy", trial.strategy, "--seed", str(seed),
+           "--without", "rerun_bridge"]  # no recordings: the table needs only the summaries
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{folder.name} failed:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
