@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 
 from tendril import keys
-from tendril.agent import Agent, each_tick
+from tendril.agent import Agent, on
 from tendril.config import Controller
 from tendril.messages import BendCmd, Phase, Proximity
 
@@ -42,9 +42,10 @@ class Circumnutation(Agent):
     closest_mm: float | None = None
     last = BendCmd(direction_rad=0.0, amplitude_mm=0.0, source=SOURCE)
 
-    @each_tick(keys.SENSOR_PROXIMITY)
+    @on(keys.SENSOR_PROXIMITY)
     def circular_shift(self, reading: Proximity) -> None:
         if not self.exploring:
+            self.publish(keys.PHASE, self.ended)  # the phase stays reach: say so every tick
             return
         c = self.cfg.controller
         if self.ticks == 0:
@@ -56,7 +57,8 @@ class Circumnutation(Agent):
         if step is None or self.passed_minimum(reading.sensed_mm):
             self.exploring = False
             self.log.info("exploration done after %d ticks", self.ticks - 1)
-            self.publish(keys.PHASE, Phase(phase="reach"))
+            self.ended = Phase(t=self.now(), tick=self.tick, phase="reach")
+            self.publish(keys.PHASE, self.ended)
             self.publish(keys.BEND_CMD, self.last)  # hold it: the reaching starts next tick
             return
         direction, amplitude = step

@@ -13,7 +13,8 @@ their least valid one (`Proximity.sensed_mm`), with the bend command (`bend/cmd`
 resistance mode (`resist/mode`), each behaviour's pull (`pull/*`), the motors' pulls
 (`motor/state`) and the phase (`phase`) in effect when it was taken (`in_effect`). The
 messages of different keys can reach the agent in either order, a few milliseconds
-apart (they come from different processes, over different links), so a lockstep reading is stored 0.2 s after it came, when everything behind
+apart (they come from different processes, over different links), so a lockstep
+reading is stored 0.2 s after it came, when everything behind
 it has been heard; a tick the simulator sends again is stored once. A realtime reading
 (tick -1) is stored at once, with the newest of everything. The agent only listens and
 answers: it publishes nothing in the control loop and takes no part in the lockstep join.

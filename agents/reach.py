@@ -22,7 +22,7 @@ import numpy as np
 
 from agents.bend import bend_of
 from tendril import keys
-from tendril.agent import Agent, each_tick, on
+from tendril.agent import Agent, on
 from tendril.messages import (
     BadPayload,
     BendCmd,
@@ -76,7 +76,7 @@ class Reach(Agent):
             self.explored_until = phase.tick
             next(self.plan)
 
-    @each_tick(keys.SENSOR_PROXIMITY)
+    @on(keys.SENSOR_PROXIMITY)
     def step(self, reading: Proximity) -> None:
         if self.started_wall is None:
             self.started_wall = time.monotonic()

@@ -25,6 +25,7 @@ from sim.scenarios import load_scenario
 STRATEGIES = ("off", "constant", "proportional")
 PAIRS = (("off", "constant"), ("off", "proportional"), ("constant", "proportional"))
 ROOT = Path(__file__).resolve().parent.parent
+NOTES = "<!-- notes: kept when the report is regenerated -->"
 
 
 @dataclass(frozen=True)
@@ -120,8 +121,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{n}/{len(trials)}] {trial.scenario} {trial.name} {trial.strategy}: "
                   f"{rows[-1][1]['final_distance_mm']:.1f} mm "
                   f"({time.monotonic() - start:.0f} s)", flush=True)
+    report_path = Path(args.report)
+    old = report_path.read_text() if report_path.exists() else ""
+    notes = old[old.index(NOTES):] if NOTES in old else ""
     text = report(rows)
-    Path(args.report).write_text(text)
+    report_path.write_text(text + ("\n" + notes if notes else ""))
     (out / "trials.json").write_text(json.dumps(
         [{**t.__dict__, **r} for t, r in rows], indent=1))
     print(text)

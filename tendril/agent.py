@@ -145,6 +145,10 @@ class Agent:
         self.tick = -1
         """The tick being handled; -1 outside lockstep."""
         self._tick_t: float | None = None
+        self._handled: dict[int, int] = {}
+        """Per @on input, the last tick it handled."""
+        self._sent_tick, self._sent = -1, []
+        """What was published while handling the last tick, to send again on a resend."""
         self._timers = [
             _Timer(period_s(cfg) if callable(period_s) else period_s, attr, out)
             for attr, (period_s, out) in _marked(type(self), "_tendril_timer")
@@ -178,7 +182,12 @@ class Agent:
             raise KeyError(f"{self.name} publishes {key.expr} but did not declare it")
         if msg.t == 0.0 and msg.tick == -1:
             msg = dataclasses.replace(msg, t=self.now(), tick=self.tick)
-        self._publishers[key.expr].put(encode(msg))
+        payload = encode(msg)
+        if self.tick >= 0:
+            if self._sent_tick != self.tick:
+                self._sent_tick, self._sent = self.tick, []
+            self._sent.append((key.expr, payload))
+        self._publishers[key.expr].put(payload)
 
     def now(self) -> float:
         """Seconds on this agent's clock: the handled message's time in lockstep (simulated
@@ -304,12 +313,30 @@ class Agent:
             self._drop(key, str(e))
             return
         if spec.join is not None:
+            if 0 <= msg.tick <= spec.join.done:
+                self._resend(msg.tick)
+                return
             for tick, args in spec.join.offer(spec.slot, key, msg, time.monotonic()):
                 self._run_tick(spec.join, tick, args)
             return
+        if msg.tick >= 0:
+            last = self._handled.get(id(spec), -1)
+            if msg.tick < last or (msg.tick == last and self._resend(msg.tick)):
+                return
+            self._handled[id(spec)] = msg.tick
         extra = (key,) if "*" in spec.key.expr else ()
         self.tick, self._tick_t = msg.tick, msg.t if msg.tick >= 0 else None
         self._call(spec.handler, spec.out, msg, *extra)
+
+    def _resend(self, tick: int) -> bool:
+        """A tick handled before came again (the simulator resends a tick whose goal did not
+        come, DESIGN section 5): send again what was sent for it, so that a message lost on
+        the way is made good; False when nothing was sent for it."""
+        if tick != self._sent_tick or not self._sent:
+            return False
+        for expr, payload in self._sent:
+            self._publishers[expr].put(payload)
+        return True
 
     def _run_tick(self, join: _TickJoin, tick: int, args: list[Any]) -> None:
         self.tick = tick
