@@ -4,7 +4,7 @@ Runs one simulated episode (`launch.py --sim`) per strategy and placement of the
 scenarios, then writes a report of the final arm-to-target distance, grouped by
 whether the placement is reachable: mean and spread per strategy, and the paired
 differences between strategies as in Table I ("how much one strategy outperforms
-the other"; negative: the first is closer).
+the other"): for "A vs B", B's distance minus A's, negative where B ends closer.
 """
 
 from __future__ import annotations
@@ -71,14 +71,16 @@ def report(rows: list[tuple[Trial, dict]]) -> str:
                      for t, _ in rows})
     lines = ["# Reaching strategies compared (simulation)", "",
              "Final arm-to-target distance (sim truth) after one episode per placement and "
-             "strategy; regenerate with `python -m sim.compare`.", "",
+             "strategy; regenerate with `python -m sim.compare`. \"A vs B\": B's distance "
+             "minus A's, mean ± standard deviation over the placements (negative: B closer).",
+             "",
              "| target | " + " | ".join(STRATEGIES) + " | "
              + " | ".join(f"{a} vs {b}" for a, b in PAIRS) + " |",
              "|---" * (1 + len(STRATEGIES) + len(PAIRS)) + "|"]
     for reachable in (False, True):
         group = [p for p in places if p[3] == reachable]
         per = [_stats([final[(p[0], p[1], s)] for p in group]) for s in STRATEGIES]
-        diffs = [_stats([final[(p[0], p[1], a)] - final[(p[0], p[1], b)] for p in group])
+        diffs = [_stats([final[(p[0], p[1], b)] - final[(p[0], p[1], a)] for p in group])
                  for a, b in PAIRS]
         label = f"{'reachable' if reachable else 'not reachable'} ({len(group)})"
         lines.append(f"| {label} | " + " | ".join(per + diffs) + " |")
@@ -103,7 +105,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--observable-only", action="store_true",
                    help="skip placements no sensor can see (they only measure exploration)")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the report from <out>/trials.json without running episodes")
     args = p.parse_args(argv)
+    out = Path(args.out)
+    if args.report_only:
+        fields = {f for f in Trial.__dataclass_fields__}
+        saved = json.loads((out / "trials.json").read_text())
+        write_report(Path(args.report), [(Trial(**{k: v for k, v in r.items() if k in fields}),
+                                          r) for r in saved])
+        return 0
     trials = []
     for name in args.scenarios.split(","):
         scenario = load_scenario(name)
@@ -112,7 +123,6 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             trials += [Trial(name, i, place.name, place.reachable, place.observable, s)
                        for s in STRATEGIES]
-    out = Path(args.out)
     rows, start = [], time.monotonic()
     with ThreadPoolExecutor(args.jobs) as pool:
         futures = [(t, pool.submit(run_trial, t, out, args.seed)) for t in trials]
@@ -121,15 +131,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{n}/{len(trials)}] {trial.scenario} {trial.name} {trial.strategy}: "
                   f"{rows[-1][1]['final_distance_mm']:.1f} mm "
                   f"({time.monotonic() - start:.0f} s)", flush=True)
-    report_path = Path(args.report)
-    old = report_path.read_text() if report_path.exists() else ""
-    notes = old[old.index(NOTES):] if NOTES in old else ""
-    text = report(rows)
-    report_path.write_text(text + ("\n" + notes if notes else ""))
     (out / "trials.json").write_text(json.dumps(
         [{**t.__dict__, **r} for t, r in rows], indent=1))
-    print(text)
+    print(write_report(Path(args.report), rows))
     return 0
+
+
+def write_report(path: Path, rows: list[tuple[Trial, dict]]) -> str:
+    """Write the report to `path`, keeping the notes below its NOTES line."""
+    old = path.read_text() if path.exists() else ""
+    notes = old[old.index(NOTES):] if NOTES in old else ""
+    text = report(rows)
+    path.write_text(text + ("\n" + notes if notes else ""))
+    return text
 
 
 if __name__ == "__main__":
