@@ -8,6 +8,7 @@ import ctypes.util
 import json
 import logging
 import math
+import os
 import shutil
 import signal
 import subprocess
@@ -82,7 +83,7 @@ def test_the_recording_holds_the_3d_scene_the_series_the_graph_and_the_logs(epis
     }
     assert expected <= rows.keys(), sorted(expected - rows.keys())
     assert [r["StateChange:state"] for r in rows[rb.PHASE]] == [["explore"], ["reach"], ["done"]]
-    plates = rows[f"{rb.TRUTH}/discs"][0]["LineStrips3D:strips"]
+    plates = next(r for r in rows[f"{rb.TRUTH}/discs"] if "tick" in r)["LineStrips3D:strips"]
     assert len(plates) == 7  # the base plate and two per section
 
 
@@ -98,12 +99,17 @@ def test_every_log_line_after_the_bridge_came_is_a_text_log(episode):
         assert logged == written[-len(logged):] and logged, name
 
 
-def test_every_tick_of_the_episode_is_logged_once_at_its_simulated_time(episode):
+def test_every_tick_of_the_episode_is_logged_at_its_simulated_time(episode):
     _, summary, rows = episode
     ticks = list(range(summary["ticks"] + 1))  # tick 0 to the tick of the result
-    for path in (rb.RANGES, rb.PRESENT, rb.DISTANCE, rb.TIP_TRUTH):
+    readings, commands = (rb.RANGES, rb.PRESENT), (rb.BEND_AMPLITUDE, f"{rb.PULLS}/bend", rb.GOAL)
+    for path in (*readings, *commands):
         logged = sorted({r["tick"] for r in rows[path] if "tick" in r})
-        assert logged == ticks, path
+        assert logged == (ticks if path in readings else ticks[:-1]), path  # none answers the last
+    shape_ticks = ticks[::10]  # the bridge's default --shape-every
+    for path in (rb.DISTANCE, rb.TIP_TRUTH, rb.TIP_MODEL, rb.CURVATURE, rb.BEND_ANGLE,
+                 f"{rb.TRUTH}/backbone", f"{rb.MODEL}/backbone", rb.RAYS):
+        assert sorted({r["tick"] for r in rows[path] if "tick" in r}) == shape_ticks, path
     tick_s = 0.02  # the simulator's default tick
     temporal = [r for r in rows[rb.RANGES] if "tick" in r]
     for r in temporal:
@@ -164,7 +170,7 @@ def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
     rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
     viewer = subprocess.Popen([rerun, "--headless", "--port", str(port), "--window-size", size,
                                "--hide-welcome-screen"], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+                              stderr=subprocess.DEVNULL, start_new_session=True)
 
     def connected() -> ViewerClient | None:
         try:
@@ -181,12 +187,12 @@ def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
         client.set_time(rb.TICK, sequence=tick, play_state="paused")
         time.sleep(3.0)  # the graph's layout settles over a few frames
         client.save_screenshot(str(png))
-    finally:
-        viewer.send_signal(signal.SIGTERM)
+    finally:  # the `rerun` script runs the viewer binary as its child: stop them both
+        os.killpg(viewer.pid, signal.SIGTERM)
         try:
             viewer.wait(10)
         except subprocess.TimeoutExpired:
-            viewer.kill()
+            os.killpg(viewer.pid, signal.SIGKILL)
             viewer.wait()
 
 
