@@ -41,8 +41,8 @@ import math
 import os
 import queue
 import resource
-import shutil
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -577,13 +577,10 @@ def blueprint() -> rrb.Blueprint:
 
 
 def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger) -> rr.RecordingStream:
-    """The recording, saved to the run folder and shown as `--rerun` says (nothing when off).
-    A viewer that cannot be reached leaves the file alone with an error line."""
+    """The recording, saved to the run folder and shown as `--rerun` says. A viewer that
+    cannot be had leaves the file alone, with an error line."""
     run_dir = Path(args.run_dir)
-    rec = rr.RecordingStream(APP_ID, recording_id=f"{arm}-{run_dir.resolve().name}",
-                             default_enabled=args.rerun != "off")
-    if args.rerun == "off":
-        return rec
+    rec = rr.RecordingStream(APP_ID, recording_id=f"{arm}-{run_dir.resolve().name}")
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / RECORDING
     for n in itertools.count(1):  # a restarted bridge keeps what its predecessor saved
@@ -592,9 +589,9 @@ def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger) -> r
         path = run_dir / f"recording.{n}.rrd"
     sinks: list[Any] = [rr.FileSink(str(path))]
     try:
-        sinks += viewer(args, rec, log)
-    except Exception as e:  # the viewer is an extra: the file goes on without it
-        log.error("no Rerun viewer (%s): %s; saving only", args.rerun, e)
+        sinks += viewer(args, log)
+    except OSError as e:  # the viewer is an extra: the file goes on without it
+        log.error("no Rerun viewer (%s, %s): %s; saving only", args.rerun, args.rerun_url, e)
     rec.set_sinks(*sinks)
     rec.set_log_time_enabled(False)
     rec.send_recording_name(f"tendril {arm} {run_dir.name}")
@@ -603,32 +600,37 @@ def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger) -> r
     return rec
 
 
-def viewer(args: argparse.Namespace, rec: rr.RecordingStream, log: logging.Logger) -> list[Any]:
-    """The sinks of the chosen viewer: spawned (native, when there is a display; else the web
-    viewer is served), served to browsers, or a running one connected to."""
+def viewer(args: argparse.Namespace, log: logging.Logger) -> list[Any]:
+    """The sinks of the chosen viewer; OSError when there can be none. `spawn` and `serve`
+    host a gRPC server that the native viewer started here (when there is a display, else
+    the web viewer is served) or browsers connect to, and that never holds up the exit;
+    `connect` sends to a running viewer."""
     mode, url = args.rerun, args.rerun_url
-    port = urllib.parse.urlsplit(url).port or 9876
+    parts = urllib.parse.urlsplit(url)
+    port = parts.port or 9876
     if mode == "spawn" and not (sys.platform == "darwin" or os.environ.get("DISPLAY")
                                 or os.environ.get("WAYLAND_DISPLAY")):
         log.warning("no display for the native viewer: serving the web viewer instead")
         mode = "serve"
+    if mode == "connect":
+        socket.create_connection((parts.hostname, port), timeout=1.0).close()
+        return [rr.GrpcSink(url)]
+    with socket.socket() as probe:  # the server would only log that the port is taken
+        probe.bind(("0.0.0.0", port))
+    local = f"rerun+http://127.0.0.1:{port}/proxy"
     if mode == "spawn":
         beside = Path(sys.executable).parent / "rerun"  # the viewer of this environment's SDK
-        rr.spawn(port=port, connect=False, recording=rec,
-                 executable_path=str(beside) if beside.exists() else shutil.which("rerun"))
-        return [rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy")]
-    if mode == "serve":
-        sink = rr.GrpcServerSink(port=port)
-        rr.serve_web_viewer(web_port=args.web_port, open_browser=False,
-                            connect_to=f"rerun+http://127.0.0.1:{port}/proxy")
+        subprocess.Popen([str(beside) if beside.exists() else "rerun", "--connect", local],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+        log.info("native viewer started, connected to %s", local)
+    else:
+        rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=local)
         host = socket.gethostname()
         grpc = urllib.parse.quote(f"rerun+http://{host}:{port}/proxy", safe="")
         log.info("web viewer: http://%s:%d/?url=%s (native: rerun rerun+http://%s:%d/proxy)",
                  host, args.web_port, grpc, host, port)
-        return [sink]
-    if mode == "connect":
-        return [rr.GrpcSink(url)]
-    return []
+    return [rr.GrpcServerSink(port=port)]
 
 
 def idle_priority() -> None:
@@ -642,6 +644,16 @@ def idle_priority() -> None:
 
 class RerunBridge(Agent):
     """Log the arm's whole network to Rerun: 3D arm, time series, agents' graph, logs."""
+
+    recorder: Recorder | None = None
+    """None with `--rerun off`: the bridge is live but logs nothing."""
+    viewer_gone = False
+
+    def run(self) -> int:
+        code = super().run()
+        if self.viewer_gone:
+            os._exit(code)  # rather than wait seconds at exit for a viewer that went away
+        return code
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -661,6 +673,9 @@ class RerunBridge(Agent):
                             "(default: %(default)s)")
 
     def setup(self) -> None:
+        if self.args.rerun == "off":
+            self.log.info("rerun off: logging nothing")
+            return
         idle_priority()  # this thread, and the Rerun threads it starts
         self.rec = open_recording(self.args, self.arm, self.log)
         self.recorder = Recorder(self.rec, self.cfg, max(self.args.shape_every, 1))
@@ -672,9 +687,6 @@ class RerunBridge(Agent):
         self.agents: list[AgentInfo] = []
         """The newest answer of the agents' info queryables, written by the querier thread."""
         self.agents_logged = self.agents
-        if self.args.rerun == "off":
-            self.log.info("rerun off: logging nothing")
-            return
         prefix = keys.prefix(self.arm)
         self.subscriptions = [
             self.session.declare_subscriber(
@@ -686,7 +698,7 @@ class RerunBridge(Agent):
         self.querier.start()
 
     def info(self) -> AgentInfo:
-        subscribes = () if self.args.rerun == "off" else ("**", keys.AGENTS_ANY)
+        subscribes = () if self.recorder is None else ("**", keys.AGENTS_ANY)
         return dataclasses.replace(super().info(), subscribes=subscribes)
 
     def receive(self, sample: zenoh.Sample) -> None:
@@ -715,6 +727,8 @@ class RerunBridge(Agent):
     @every(FLUSH_S)
     def drain(self) -> None:
         """Log what has come since the last round, then send it."""
+        if self.recorder is None:
+            return
         for _ in range(self.inbox.qsize()):
             sample = self.inbox.get_nowait()
             self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
@@ -734,6 +748,8 @@ class RerunBridge(Agent):
                 self.log.exception("could not log %s", relative_key)
 
     def teardown(self) -> None:
+        if self.recorder is None:
+            return
         self.done.set()
         with contextlib.suppress(AttributeError, OSError):  # the rest at normal priority
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -741,8 +757,9 @@ class RerunBridge(Agent):
         self.recorder.close()
         try:
             self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        except Exception as e:
-            self.log.warning("Rerun did not take everything within %.1f s: %s",
+        except RuntimeError as e:  # the file has it all; a viewer that went away has not
+            self.viewer_gone = True
+            self.log.warning("the viewer did not take everything within %.1f s: %s",
                              FLUSH_TIMEOUT_S, e)
         usage = resource.getrusage(resource.RUSAGE_SELF)
         self.log.info("logged %d messages, dropped %d, in %.1f s of CPU",

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import socket
 import statistics
 import subprocess
 import sys
@@ -120,14 +121,24 @@ def in_process(count: int) -> None:
                   f"{count / seconds:>7,.0f} ticks/s  ({seconds * 1e6 / count:.0f} us a tick)")
 
 
-def episode_wall_s(with_bridge: bool, folder: Path, index: int) -> float:
-    """The wall_s of one short lockstep episode, with or without the bridge."""
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def episode_wall_s(with_bridge: bool, folder: Path, index: int) -> float | None:
+    """The wall_s of one short lockstep episode, with or without the bridge; None (and the
+    launcher's last line) if it failed."""
     out = folder / f"{'with' if with_bridge else 'without'}-{index}"
-    port = 17600 + index * 2 + with_bridge
     args = [sys.executable, "launch.py", "--sim", "--set", "controller.rotations=2",
-            "--listen", f"tcp/127.0.0.1:{port}", "--out", str(out), "--quiet",
-            "--timeout", "120", *([] if with_bridge else ["--without", "rerun_bridge"])]
-    subprocess.run(args, cwd=ROOT, check=True, capture_output=True, timeout=180)
+            "--listen", f"tcp/127.0.0.1:{free_port()}", "--out", str(out), "--quiet",
+            "--timeout", "60", *([] if with_bridge else ["--without", "rerun_bridge"])]
+    run = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    if run.returncode != 0:
+        print(f"  a run {'with' if with_bridge else 'without'} the bridge failed: "
+              f"{(run.stdout + run.stderr).strip().splitlines()[-1]}")
+        return None
     return json.loads((out / "summary.json").read_text())["wall_s"]
 
 
@@ -138,7 +149,12 @@ def closed_loop(runs: int) -> None:
     with tempfile.TemporaryDirectory() as folder:
         for i in range(runs):
             for with_bridge in (False, True):
-                walls[with_bridge].append(episode_wall_s(with_bridge, Path(folder), i))
+                wall = episode_wall_s(with_bridge, Path(folder), i)
+                if wall is not None:
+                    walls[with_bridge].append(wall)
+    if not (walls[True] and walls[False]):
+        print("  no comparison: runs failed")
+        return
     without, with_ = (statistics.median(walls[b]) for b in (False, True))
     ratio = with_ / without
     print(f"  {'':<16}{'median wall_s':>14}  runs")

@@ -8,6 +8,8 @@ import pytest
 
 from tests.conftest import ROOT, free_endpoint
 
+pytestmark = pytest.mark.timeout(600)  # whole episodes: a minute each on a loaded machine
+
 
 def episode(tmp_path, name, *args):
     out = tmp_path / name

@@ -1,20 +1,22 @@
 """The Rerun bridge: one real `launch.py --sim` episode, its recording read back with the
-Rerun SDK's reader and compared with what went over the network; the recording rendered
-by the real viewer, headless."""
+Rerun SDK's reader and compared with what went over the network, and rendered by the real
+viewer, headless; a real viewer watching live; bad payloads dropped and counted."""
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import json
 import logging
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,18 +24,22 @@ import msgpack
 import numpy as np
 import pyarrow as pa
 import pytest
+from PIL import Image
 from rerun.chunk import RrdReader
+from rerun.experimental import ViewerClient
 
 from agents import rerun_bridge as rb
 from agents.knowledge import load
 from tendril import keys
 from tendril.__main__ import list_agents
-from tendril.messages import MotorState, encode
+from tendril.messages import MotorState, Proximity, encode
 from tests.conftest import ROOT, free_endpoint, wait_for
 
 AGENTS = ("sim", "circumnutation", "bend", "resist", "knowledge", "reach", "arbiter",
           "rerun_bridge")
 Rows = dict[str, list[dict[str, Any]]]
+
+pytestmark = pytest.mark.timeout(600)  # one real episode runs in the first test
 
 
 def read(path: Path) -> Rows:
@@ -64,8 +70,8 @@ def episode(tmp_path_factory) -> tuple[Path, dict, Rows]:
     out = tmp_path_factory.mktemp("bridge") / "run"
     run = subprocess.run([sys.executable, "launch.py", "--sim", "--listen", free_endpoint(),
                           "--out", str(out), "--set", "controller.rotations=2", "--timeout",
-                          "100", "--quiet"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=110)
+                          "300", "--quiet"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=360)
     assert run.returncode == 0, run.stdout + run.stderr
     summary = json.loads((out / "summary.json").read_text())
     return out, summary, read(out / rb.RECORDING)
@@ -162,13 +168,21 @@ def vulkan_missing() -> str | None:
     return None
 
 
-def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
-    """Render `rrd` at `tick` with the real viewer, headless (no window, no display), to `png`."""
-    from rerun.experimental import ViewerClient
+def free_port() -> int:
+    return int(free_endpoint().rsplit(":", 1)[1])
 
-    port = int(free_endpoint().rsplit(":", 1)[1])
-    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
-    viewer = subprocess.Popen([rerun, "--headless", "--port", str(port), "--window-size", size,
+
+@contextlib.contextmanager
+def headless_viewer(size: str = "1600x1000") -> Iterator[tuple[ViewerClient, int]]:
+    """The real viewer, headless (no window, no display), and its port; skips the test when
+    this machine has no Vulkan driver for it."""
+    reason = vulkan_missing()
+    if reason:
+        pytest.skip(reason)
+    port = free_port()
+    beside = Path(sys.executable).parent / "rerun"
+    viewer = subprocess.Popen([str(beside) if beside.exists() else "rerun", "--headless",
+                               "--port", str(port), "--window-size", size,
                                "--hide-welcome-screen"], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
 
@@ -181,12 +195,7 @@ def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
             return None
 
     try:
-        client = wait_for(connected, 30, "the headless viewer")
-        client.open(str(rrd))
-        wait_for(lambda: not client.get_state().loading, 30, "the recording to load")
-        client.set_time(rb.TICK, sequence=tick, play_state="paused")
-        time.sleep(3.0)  # the graph's layout settles over a few frames
-        client.save_screenshot(str(png))
+        yield wait_for(connected, 30, "the headless viewer"), port
     finally:  # the `rerun` script runs the viewer binary as its child: stop them both
         os.killpg(viewer.pid, signal.SIGTERM)
         try:
@@ -196,12 +205,18 @@ def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
             viewer.wait()
 
 
-def test_the_recording_renders_headless_into_a_picture_of_the_arm(episode, tmp_path):
-    reason = vulkan_missing()
-    if reason:
-        pytest.skip(reason)
-    from PIL import Image
+def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
+    """Render the recording `rrd` at `tick` with the headless viewer into `png` (also how
+    docs/rerun.png is made)."""
+    with headless_viewer(size) as (client, _):
+        client.open(str(rrd))
+        wait_for(lambda: not client.get_state().loading, 30, "the recording to load")
+        client.set_time(rb.TICK, sequence=tick, play_state="paused")
+        time.sleep(3.0)  # the graph's layout settles over a few frames
+        client.save_screenshot(str(png))
 
+
+def test_the_recording_renders_headless_into_a_picture_of_the_arm(episode, tmp_path):
     out, summary, _ = episode
     png = tmp_path / "bridge.png"
     render(out / rb.RECORDING, png, summary["ticks"])
@@ -241,3 +256,28 @@ def test_a_bad_payload_is_dropped_and_counted_and_the_bridge_goes_on(spawn, clie
     logged = [r for r in rows[rb.PRESENT] if "sim_time" in r]
     assert [r["Scalars:scalars"] for r in logged] == [[1.0] * 9]
     assert logged[0]["sim_time"] == 500_000_000 and "tick" not in logged[0]  # realtime
+
+
+@pytest.mark.parametrize("output", ["connect", "serve"])
+def test_a_viewer_watches_live(output, spawn, client, tmp_path):
+    """`connect`: the bridge sends to a running viewer; `serve`: a viewer (or the web
+    viewer, whose page is served too) connects to the bridge."""
+    with headless_viewer("800x600") as (viewer, viewer_port):
+        grpc_port, web_port = free_port(), free_port()
+        url = f"rerun+http://127.0.0.1:{viewer_port if output == 'connect' else grpc_port}/proxy"
+        spawn("agents.rerun_bridge", "--run-dir", str(tmp_path), "--rerun", output,
+              "--rerun-url", url, "--web-port", str(web_port))
+        wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
+                             for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+        if output == "serve":
+            page = urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5).read()
+            assert b"<html" in page.lower()
+            viewer.open(url)
+
+        def ticks_shown() -> int | None:
+            client.put(keys.SENSOR_PROXIMITY.on("arm0"), encode(Proximity(
+                t=0.02 * 7, tick=7, range_mm=(120.0, None, 80.0), status=(0, 2, 0))))
+            return next((t.end for r in viewer.get_state().recordings for t in r.timelines
+                         if t.name == rb.TICK), None)
+
+        assert wait_for(ticks_shown, 20, f"the viewer to show tick 7 ({output})") == 7
