@@ -17,16 +17,17 @@ line) goes at the newest tick, or at the first tick if it came before it (HOLD_S
   `agents/<name>/info`, redrawn as agents come and go, on this machine or another.
 - `logs/<agent>`: every `log/<agent>` line; the episode result, estops, disturbances.
 
-The bridge never slows the control loop: it publishes nothing into it; the Zenoh callback
-only puts the sample in a bounded queue (when the queue is full, the message is dropped
-and counted in `dropped_payloads`); the main thread, which runs only on CPU time the loop
-leaves idle (`idle_priority`), decodes and logs what has come every FLUSH_S, as columns
-(one `send_columns` per entity and round, far cheaper than a `log` per message); and what
-takes the arm's shape (the kinematic model, the 3D scene, the tip, the distance,
-curvature and bending angle) is drawn every `--shape-every` ticks only (`sim/truth` of
-the other ticks is not even decoded). A payload that does not decode is dropped and
-counted, as in every agent. What is logged goes to `<run dir>/recording.rrd`, and to a
-viewer as `--rerun` says.
+The bridge is built to stay out of the control loop's way: it publishes nothing into it;
+the whole process runs on CPU time the loop leaves idle (`idle_priority`); Zenoh queues
+what comes in a ring of QUEUE_MAX samples, with no Python on its threads (when the ring
+is full Zenoh lets the oldest go, and the round that finds it full counts a drop in
+`dropped_payloads`); the main thread decodes and logs what has come every FLUSH_S, as
+columns (one `send_columns` per entity and round, far cheaper than a `log` per message);
+and what takes the arm's shape (the kinematic model, the 3D scene, the tip, the
+distance, curvature and bending angle) is drawn every `--shape-every` ticks only
+(`sim/truth` of the other ticks is not even decoded). A payload that does not decode is
+dropped and counted, as in every agent. What is logged goes to `<run dir>/recording.rrd`,
+and to a viewer as `--rerun` says.
 """
 
 from __future__ import annotations
@@ -39,7 +40,6 @@ import itertools
 import logging
 import math
 import os
-import queue
 import resource
 import socket
 import subprocess
@@ -89,8 +89,10 @@ TICK = "tick"
 SIM_TIME = "sim_time"
 
 WORLD = "world"
-TRUTH = "world/arm/truth"
-MODEL = "world/arm/model"
+TRUTH_BACKBONE = "world/arm/truth/backbone"
+TRUTH_DISCS = "world/arm/truth/discs"
+MODEL_BACKBONE = "world/arm/model/backbone"
+MODEL_DISCS = "world/arm/model/discs"
 TARGETS = "world/targets"
 RAYS = "world/sensors/rays"
 CONES = "world/sensors/cones"
@@ -104,7 +106,6 @@ GOAL = "tendons/goal_mm"
 PRESENT = "tendons/present_mm"
 CURVATURE = "sections/curvature_per_mm"
 BEND_ANGLE = "sections/bend_deg"
-BEND = "bend"
 BEND_DIRECTION = "bend/direction_deg"
 BEND_AMPLITUDE = "bend/amplitude_mm"
 PULLS = "pulls"
@@ -118,12 +119,13 @@ LOGS = "logs"
 FLUSH_S = 0.25
 """How often the main thread logs what has come."""
 QUEUE_MAX = 50_000
-"""Messages waiting for the main thread (about 40 s of a lockstep run); more are dropped."""
+"""Messages waiting for the main thread (about 20 s of a lockstep run); more are dropped."""
 FLUSH_TIMEOUT_S = 0.5
 """How long the exit waits for Rerun to take what is left."""
 SETTLE_S = 0.2
 """How long the graph waits after an agent came or went, for the others of a burst."""
 INFO_TIMEOUT_S = 1.0
+"""How long an agent has to answer its info queryable."""
 HOLD_S = 5.0
 """How long messages without a tick (agents' start-up log lines) wait for a tick or an
 untimed reading to say whether the arm runs in lockstep: in lockstep they go at the first
@@ -266,9 +268,11 @@ class Columns:
         self.rows[path].append((*stamp, fields))
 
     def send(self, rec: rr.RecordingStream) -> int:
-        """Send every row gathered; the number of Rerun calls made."""
+        """Send every row gathered (rows that cannot be sent are let go with them); the
+        number of Rerun calls made."""
+        rows_by_path, self.rows = self.rows, defaultdict(list)
         calls = 0
-        for path, rows in self.rows.items():
+        for path, rows in rows_by_path.items():
             ticks = np.array([r[0] for r in rows])
             times = np.array([r[1] for r in rows])
             fields = [np.array([r[2][i] for r in rows]) for i in range(len(rows[0][2]))]
@@ -280,7 +284,6 @@ class Columns:
                     columns = self.makers[path](*(f[part] for f in fields))
                     rec.send_columns(path, indexes=index, columns=columns)
                     calls += 1
-        self.rows.clear()
         return calls
 
 
@@ -324,6 +327,10 @@ class Recorder:
         self.messages = 0
         self.calls = 0
         """Rerun calls made (log and send_columns), for the benchmark."""
+        self.log_styles()
+
+    def log_styles(self) -> None:
+        """Once: the series' names and the 3D entities' colours and sizes."""
         names, colours = tendon_names(), tendon_colours()
         self.log(GOAL, rr.SeriesLines(names=names, colors=colours, widths=1.0), static=True)
         self.log(PRESENT, rr.SeriesLines(names=names, colors=colours, widths=2.0), static=True)
@@ -331,13 +338,13 @@ class Recorder:
         sections = [f"section {j}" for j in range(self.robot.sections)]
         self.log(CURVATURE, rr.SeriesLines(names=sections), static=True)
         self.log(BEND_ANGLE, rr.SeriesLines(names=sections), static=True)
-        for path, style in (  # the 3D entities' colours and sizes, once
+        for path, style in (
                 (TIP_TRUTH, rr.Points3D.from_fields(colors=TRUTH_COLOUR, radii=1.0)),
                 (TIP_MODEL, rr.Points3D.from_fields(colors=MODEL_COLOUR, radii=1.0)),
-                (f"{TRUTH}/backbone", rr.LineStrips3D.from_fields(colors=TRUTH_COLOUR, radii=1.2)),
-                (f"{TRUTH}/discs", rr.LineStrips3D.from_fields(colors=TRUTH_COLOUR, radii=0.6)),
-                (f"{MODEL}/backbone", rr.Points3D.from_fields(colors=MODEL_COLOUR, radii=2.2)),
-                (f"{MODEL}/discs", rr.LineStrips3D.from_fields(colors=MODEL_COLOUR, radii=0.6)),
+                (TRUTH_BACKBONE, rr.LineStrips3D.from_fields(colors=TRUTH_COLOUR, radii=1.2)),
+                (TRUTH_DISCS, rr.LineStrips3D.from_fields(colors=TRUTH_COLOUR, radii=0.6)),
+                (MODEL_BACKBONE, rr.Points3D.from_fields(colors=MODEL_COLOUR, radii=2.2)),
+                (MODEL_DISCS, rr.LineStrips3D.from_fields(colors=MODEL_COLOUR, radii=0.6)),
                 (RAYS, rr.Arrows3D.from_fields(radii=0.6)),
                 (CONES, rr.LineStrips3D.from_fields(radii=0.4))):
             self.log(path, style, static=True)
@@ -428,7 +435,7 @@ class Recorder:
 
     def motor_state(self, msg: MotorState) -> None:
         self.scalar(PRESENT, msg.pull_mm)
-        if self.shape_due(msg, MODEL):
+        if self.shape_due(msg, MODEL_BACKBONE):
             self.model = arm = kinematics.forward(msg.pull_mm, self.robot, self.sensors)
             self.scalar(CURVATURE, arm.shape.curvature_per_mm)
             self.scalar(BEND_ANGLE, np.degrees(arm.shape.bend_rad))
@@ -444,7 +451,7 @@ class Recorder:
             self.rays(msg, self.model)
 
     def truth(self, msg: SimTruth) -> None:
-        if not self.shape_due(msg, TRUTH):
+        if not self.shape_due(msg, TRUTH_BACKBONE):
             return
         self.scalar(DISTANCE, [msg.distance_mm])
         self.columns.add(TIP_TRUTH, points, self.stamp, [msg.tip_mm])
@@ -495,18 +502,18 @@ class Recorder:
     # -- what the handlers draw ---------------------------------------------------------
 
     def truth_arm(self, backbone: np.ndarray) -> None:
-        self.columns.add(f"{TRUTH}/backbone", strips, self.stamp, [backbone])
-        self.discs(TRUTH, plates(backbone, self.robot))
+        self.columns.add(TRUTH_BACKBONE, strips, self.stamp, [backbone])
+        self.discs(TRUTH_DISCS, plates(backbone, self.robot))
 
     def model_arm(self, backbone: np.ndarray) -> None:
         """Beads on the backbone and plates a little wider than the truth's line and plates,
         so that both show where they agree."""
-        self.columns.add(f"{MODEL}/backbone", points, self.stamp, backbone)
-        self.discs(MODEL, plates(backbone, self.robot, MODEL_WIDER_MM))
+        self.columns.add(MODEL_BACKBONE, points, self.stamp, backbone)
+        self.discs(MODEL_DISCS, plates(backbone, self.robot, MODEL_WIDER_MM))
 
     def discs(self, path: str, rings: np.ndarray | None) -> None:
         if rings is not None:
-            self.columns.add(f"{path}/discs", strips, self.stamp, rings)
+            self.columns.add(path, strips, self.stamp, rings)
 
     def rays(self, msg: Proximity, arm: kinematics.Forward) -> None:
         """Each sensor's optical axis out to its measured range, and its cone's rim there."""
@@ -570,7 +577,7 @@ def blueprint() -> rrb.Blueprint:
                 rrb.TextLogView(name="logs", origin=LOGS),
                 row_shares=[3, 1, 2]),
             column_shares=[3, 3, 2]),
-        rrb.TimePanel(timeline=TICK, play_state="following"),
+        rrb.TimePanel(timeline=TICK, play_state="following", state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )
@@ -589,7 +596,7 @@ def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger) -> r
         path = run_dir / f"recording.{n}.rrd"
     sinks: list[Any] = [rr.FileSink(str(path))]
     try:
-        sinks += viewer(args, log)
+        sinks += viewer(args, log) if args.rerun != "save" else []
     except OSError as e:  # the viewer is an extra: the file goes on without it
         log.error("no Rerun viewer (%s, %s): %s; saving only", args.rerun, args.rerun_url, e)
     rec.set_sinks(*sinks)
@@ -634,8 +641,9 @@ def viewer(args: argparse.Namespace, log: logging.Logger) -> list[Any]:
 
 
 def idle_priority() -> None:
-    """Run the calling thread, and the threads it starts, only on CPU time the control loop
-    leaves idle: Linux's SCHED_IDLE, elsewhere the lowest priority."""
+    """Run the calling thread, and the threads it starts, on CPU time the control loop
+    leaves idle: Linux's SCHED_IDLE (the least weight, never preempting), elsewhere the
+    lowest priority. Zenoh's threads too: receiving costs the bridge as much as logging."""
     if hasattr(os, "SCHED_IDLE"):
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     else:
@@ -650,6 +658,7 @@ class RerunBridge(Agent):
     viewer_gone = False
 
     def run(self) -> int:
+        idle_priority()  # before the session opens: its threads, and all others, inherit it
         code = super().run()
         if self.viewer_gone:
             os._exit(code)  # rather than wait seconds at exit for a viewer that went away
@@ -676,10 +685,8 @@ class RerunBridge(Agent):
         if self.args.rerun == "off":
             self.log.info("rerun off: logging nothing")
             return
-        idle_priority()  # this thread, and the Rerun threads it starts
         self.rec = open_recording(self.args, self.arm, self.log)
         self.recorder = Recorder(self.rec, self.cfg, max(self.args.shape_every, 1))
-        self.inbox: queue.Queue[zenoh.Sample] = queue.Queue(QUEUE_MAX)
         self.prefix_len = len(keys.prefix(self.arm)) + 1
         self.changed = threading.Event()
         """Set when an agent came or went."""
@@ -688,25 +695,16 @@ class RerunBridge(Agent):
         """The newest answer of the agents' info queryables, written by the querier thread."""
         self.agents_logged = self.agents
         prefix = keys.prefix(self.arm)
-        self.subscriptions = [
-            self.session.declare_subscriber(
-                f"{prefix}/**", zenoh.handlers.Callback(self.receive, indirect=False)),
-            self.session.liveliness().declare_subscriber(
-                f"{prefix}/{keys.AGENTS_ANY}", lambda _: self.changed.set(), history=True),
-        ]
+        self.inbox = self.session.declare_subscriber(
+            f"{prefix}/**", zenoh.handlers.RingChannel(QUEUE_MAX))
+        self.liveliness = self.session.liveliness().declare_subscriber(
+            f"{prefix}/{keys.AGENTS_ANY}", lambda _: self.changed.set(), history=True)
         self.querier = threading.Thread(target=self.query_agents, name="agents", daemon=True)
         self.querier.start()
 
     def info(self) -> AgentInfo:
         subscribes = () if self.recorder is None else ("**", keys.AGENTS_ANY)
         return dataclasses.replace(super().info(), subscribes=subscribes)
-
-    def receive(self, sample: zenoh.Sample) -> None:
-        """On Zenoh's thread: queue the sample, or drop and count it when the queue is full."""
-        try:
-            self.inbox.put_nowait(sample)
-        except queue.Full:
-            self._drop(str(sample.key_expr)[self.prefix_len:], "the bridge is behind")
 
     def query_agents(self) -> None:
         """Off the main thread: every live agent's info each time one comes or goes, and
@@ -729,9 +727,14 @@ class RerunBridge(Agent):
         """Log what has come since the last round, then send it."""
         if self.recorder is None:
             return
-        for _ in range(self.inbox.qsize()):
-            sample = self.inbox.get_nowait()
+        for _ in range(QUEUE_MAX):
+            sample = self.inbox.try_recv()
+            if sample is None:
+                break
             self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
+        else:  # the ring was full: Zenoh let the oldest go
+            self._drop("**", f"the bridge fell behind by {QUEUE_MAX} messages; older ones "
+                       "were let go")
         if self.agents is not self.agents_logged:
             self.agents_logged = self.agents
             self.recorder.network(self.agents_logged)

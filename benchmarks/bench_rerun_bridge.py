@@ -5,12 +5,14 @@
 1. In process: how many messages, and Rerun calls, the bridge's logging sustains. It is
    fed a lockstep tick's messages (motor/state, sensor/proximity, sim/truth, clock,
    bend/cmd, pull/bend, pull/resist, motor/goal) tick after tick, decoded, and sends what
-   it gathered every 16 ticks (FLUSH_S at the loop's pace), saving to a file as it does
+   it gathered every 50 ticks (FLUSH_S at the loop's pace), saving to a file as it does
    by default; then the same from the payload bytes (key lookup, decoding, and the
    sampling of sim/truth at the 3D rate included): the bridge's whole work per message.
 2. Closed loop: `launch.py --sim --set controller.rotations=2` with the bridge and without
-   it (`--without rerun_bridge`), alternately, `--runs` times each; the medians of the
-   episode's wall_s side by side and their ratio (the bridge may cost at most 10%).
+   it (`--without rerun_bridge`), alternately, `--runs` times with it; the medians of the
+   episode's wall_s side by side, and the ratio (the bridge may cost at most 10%): the
+   median, over the runs with the bridge, of each one's wall_s against the mean of the two
+   runs without it either side, which cancels the drift of a shared machine's load.
 
 A report, not a test: it always exits 0 (other load on the machine shows in the figures).
 """
@@ -47,7 +49,8 @@ from tendril.messages import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-TICKS_PER_SEND = 16
+TICKS_PER_SEND = 50
+"""Ticks the loop runs in the bridge's FLUSH_S, at about 200 ticks a second."""
 MAX_SLOWDOWN = 1.10
 
 Tick = list[tuple[keys.Key, str, Message]]
@@ -143,26 +146,33 @@ def episode_wall_s(with_bridge: bool, folder: Path, index: int) -> float | None:
 
 
 def closed_loop(runs: int) -> None:
-    print(f"Closed loop: launch.py --sim --set controller.rotations=2, {runs} runs each, "
-          "alternately")
-    walls: dict[bool, list[float]] = {True: [], False: []}
+    print(f"Closed loop: launch.py --sim --set controller.rotations=2, {runs} runs with the "
+          f"bridge between {runs + 1} without")
+    walls: dict[bool, list[float | None]] = {True: [], False: []}
     with tempfile.TemporaryDirectory() as folder:
-        for i in range(runs):
-            for with_bridge in (False, True):
-                wall = episode_wall_s(with_bridge, Path(folder), i)
-                if wall is not None:
-                    walls[with_bridge].append(wall)
-    if not (walls[True] and walls[False]):
+        for i in range(runs + 1):
+            walls[False].append(episode_wall_s(False, Path(folder), i))
+            if i < runs:
+                walls[True].append(episode_wall_s(True, Path(folder), i))
+    # each run with the bridge against the two without it either side: the machine's load
+    # drifts over minutes, and this cancels it
+    pairs = [w / ((a + b) / 2) for w, a, b in zip(walls[True], walls[False], walls[False][1:],
+                                                  strict=False) if w and a and b]
+    if not pairs:
         print("  no comparison: runs failed")
         return
-    without, with_ = (statistics.median(walls[b]) for b in (False, True))
-    ratio = with_ / without
+    medians = {}
     print(f"  {'':<16}{'median wall_s':>14}  runs")
     for name, b in (("without bridge", False), ("with bridge", True)):
-        print(f"  {name:<16}{statistics.median(walls[b]):>14.2f}  "
-              + " ".join(f"{w:.2f}" for w in walls[b]))
+        done = [w for w in walls[b] if w is not None]
+        medians[b] = statistics.median(done)
+        print(f"  {name:<16}{medians[b]:>14.2f}  " + " ".join(f"{w:.2f}" for w in done))
+    ratio = statistics.median(pairs)
+    low, _, high = statistics.quantiles(pairs, n=4) if len(pairs) > 1 else (ratio,) * 3
     verdict = "within" if ratio <= MAX_SLOWDOWN else "OVER"
-    print(f"  ratio with/without {ratio:.3f} ({verdict} the {MAX_SLOWDOWN:.2f} allowed)")
+    print(f"  ratio with/without {ratio:.3f} ({verdict} the {MAX_SLOWDOWN:.2f} allowed): the "
+          f"median of {len(pairs)} runs, each against the runs either side (quartiles "
+          f"{low:.3f}-{high:.3f}); of the medians {medians[True] / medians[False]:.3f}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                                 description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ticks", type=int, default=2000, help="in-process ticks (default: 2000)")
-    p.add_argument("--runs", type=int, default=3, help="closed-loop runs each (default: 3)")
+    p.add_argument("--runs", type=int, default=6,
+                   help="closed-loop runs with the bridge (default: 6)")
     p.add_argument("--skip-loop", action="store_true", help="only the in-process figures")
     args = p.parse_args(argv)
     in_process(args.ticks)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import math
 import os
 import queue
 import signal
@@ -149,6 +150,12 @@ class Agent:
         """Per @on input, the last tick it handled."""
         self._sent_tick, self._sent = -1, []
         """What was published while handling the last tick, to send again on a resend."""
+        self._resent_at = -math.inf
+        self._resend_holdoff_s = cfg.arbiter.lockstep_timeout_s / 2.0
+        """A tick is sent again at most once in this time: the simulator resends a tick
+        every lockstep timeout, and a stage that answered each copy of each input (a stage
+        of k inputs k times, the next stage as often as all of its inputs came again) would
+        multiply the copies round the loop, tick after tick, into a storm."""
         self._timers = [
             _Timer(period_s(cfg) if callable(period_s) else period_s, attr, out)
             for attr, (period_s, out) in _marked(type(self), "_tendril_timer")
@@ -185,7 +192,7 @@ class Agent:
         payload = encode(msg)
         if self.tick >= 0:
             if self._sent_tick != self.tick:
-                self._sent_tick, self._sent = self.tick, []
+                self._sent_tick, self._sent, self._resent_at = self.tick, [], -math.inf
             self._sent.append((key.expr, payload))
         self._publishers[key.expr].put(payload)
 
@@ -334,8 +341,11 @@ class Agent:
         the way is made good; False when nothing was sent for it."""
         if tick != self._sent_tick or not self._sent:
             return False
-        for expr, payload in self._sent:
-            self._publishers[expr].put(payload)
+        now = time.monotonic()
+        if now - self._resent_at >= self._resend_holdoff_s:
+            self._resent_at = now
+            for expr, payload in self._sent:
+                self._publishers[expr].put(payload)
         return True
 
     def _run_tick(self, join: _TickJoin, tick: int, args: list[Any]) -> None:

@@ -13,7 +13,7 @@ import dataclasses
 import math
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
@@ -213,7 +213,7 @@ M = TypeVar("M", bound=Message)
 
 def encode(msg: Message) -> bytes:
     """The msgpack bytes of `msg`; numpy arrays and scalars become plain lists and numbers."""
-    data = _plain(dataclasses.asdict(msg))
+    data = as_dict(msg)
     _check_fields(type(msg), data)
     return msgpack.packb(data, use_bin_type=True)
 
@@ -229,75 +229,140 @@ def decode(cls: type[M], payload: bytes) -> M:
 
 def as_dict(msg: Message) -> dict[str, Any]:
     """The message as the plain map that goes on the wire."""
-    return _plain(dataclasses.asdict(msg))
+    return {f.name: _plain(getattr(msg, f.name)) for f in _fields(type(msg))}
 
 
 @cache
-def _schema(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls, include_extras=True)
+def _fields(cls: type) -> tuple[dataclasses.Field, ...]:
+    return dataclasses.fields(cls)
+
+
+@cache
+def _schema(cls: type) -> dict[str, Checker]:
+    """A checker per field of `cls`, compiled once from its type hints."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    return {name: _checker(hint) for name, hint in hints.items()}
 
 
 def _check_fields(cls: type, data: Any) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise BadPayload(f"{cls.__name__}: payload must be a map, got {type(data).__name__}")
     schema = _schema(cls)
-    missing = schema.keys() - data.keys()
-    extra = data.keys() - schema.keys()
-    if missing or extra:
+    if data.keys() != schema.keys():
+        missing = schema.keys() - data.keys()
+        extra = data.keys() - schema.keys()
         parts = [f"missing {sorted(missing)}"] * bool(missing)
         parts += [f"unknown {sorted(map(str, extra))}"] * bool(extra)
         raise BadPayload(f"{cls.__name__}: {', '.join(parts)}")
-    return {name: _check(hint, data[name], name) for name, hint in schema.items()}
+    return {name: check(data[name], name) for name, check in schema.items()}
 
 
-def _check(hint: Any, value: Any, where: str) -> Any:
-    """`value` converted to `hint` (lists to tuples, maps to dataclasses), or BadPayload."""
+Checker = Callable[[Any, str], Any]
+"""`check(value, where)`: `value` converted to its field's type (lists to tuples, maps to
+dataclasses), or BadPayload naming `where`."""
+
+
+@cache
+def _checker(hint: Any) -> Checker:
+    """The checker of a field of type `hint`, built once per type."""
     origin = get_origin(hint)
     if origin is Annotated:
         inner, length = get_args(hint)
+        return _sized(_checker(inner), length)
+    if origin is tuple:
+        item = get_args(hint)[0]
+        return _floats(_checker(item)) if item is float else _items(_checker(item))
+    if origin is types.UnionType:  # X | None
+        (inner,) = (a for a in get_args(hint) if a is not type(None))
+        return _optional(_checker(inner))
+    if origin is Literal:
+        return _one_of(get_args(hint))
+    if dataclasses.is_dataclass(hint):
+        return lambda value, where: hint(**_check_fields(hint, value))
+    if hint is float:
+        return _float
+    if hint is int:
+        return _int
+    if hint in (bool, str):
+        return _instance(hint)
+    raise TypeError(f"unsupported message field type {hint!r}")
+
+
+def _sized(inner: Checker, length: int) -> Checker:
+    def check(value: Any, where: str) -> Any:
         if isinstance(value, list | tuple) and len(value) != length:
             raise BadPayload(f"{where}: needs {length} values, got {len(value)}")
-        return _check(inner, value, where)
-    if origin is tuple:
+        return inner(value, where)
+    return check
+
+
+def _items(item: Checker) -> Checker:
+    def check(value: Any, where: str) -> tuple:
         if not isinstance(value, list | tuple):
             raise BadPayload(f"{where}: must be a list, got {type(value).__name__}")
-        item = get_args(hint)[0]
-        return tuple(_check(item, v, f"{where}[{i}]") for i, v in enumerate(value))
-    if origin is types.UnionType:  # X | None
-        if value is None:
-            return None
-        (inner,) = (a for a in get_args(hint) if a is not type(None))
-        return _check(inner, value, where)
-    if origin is Literal:
-        if value not in get_args(hint):
-            raise BadPayload(f"{where}: must be one of {get_args(hint)}, got {value!r}")
+        return tuple(item(v, f"{where}[{i}]") for i, v in enumerate(value))
+    return check
+
+
+def _floats(item: Checker) -> Checker:
+    """`_items` of floats, with a fast path for the usual case: all floats, all finite."""
+    slow = _items(item)
+
+    def check(value: Any, where: str) -> tuple:
+        if (isinstance(value, list | tuple) and all(type(v) is float for v in value)
+                and math.isfinite(sum(value))):
+            return tuple(value)
+        return slow(value, where)
+    return check
+
+
+def _optional(inner: Checker) -> Checker:
+    return lambda value, where: None if value is None else inner(value, where)
+
+
+def _one_of(names: tuple[str, ...]) -> Checker:
+    def check(value: Any, where: str) -> Any:
+        if value not in names:
+            raise BadPayload(f"{where}: must be one of {names}, got {value!r}")
         return value
-    if dataclasses.is_dataclass(hint):
-        return hint(**_check_fields(hint, value))
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise BadPayload(f"{where}: must be a number, got {type(value).__name__}")
-        if not math.isfinite(value):
-            raise BadPayload(f"{where}: must be finite, got {value}")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise BadPayload(f"{where}: must be an integer, got {type(value).__name__}")
+    return check
+
+
+def _float(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise BadPayload(f"{where}: must be a number, got {type(value).__name__}")
+    if not math.isfinite(value):
+        raise BadPayload(f"{where}: must be finite, got {value}")
+    return float(value)
+
+
+def _int(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise BadPayload(f"{where}: must be an integer, got {type(value).__name__}")
+    return value
+
+
+def _instance(kind: type) -> Checker:
+    def check(value: Any, where: str) -> Any:
+        if not isinstance(value, kind):
+            raise BadPayload(f"{where}: must be {kind.__name__}, got {type(value).__name__}")
         return value
-    if hint in (bool, str):
-        if not isinstance(value, hint):
-            raise BadPayload(f"{where}: must be {hint.__name__}, got {type(value).__name__}")
-        return value
-    raise TypeError(f"unsupported message field type {hint!r} at {where}")
+    return check
 
 
 def _plain(value: Any) -> Any:
+    """`value` as msgpack takes it: messages as maps, sequences and numpy arrays as lists,
+    numpy scalars as numbers."""
+    if type(value) in (float, int, bool, str, bytes) or value is None:
+        return value
+    if dataclasses.is_dataclass(value):
+        return as_dict(value)
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        value = value.tolist()
+    if isinstance(value, list | tuple):
+        if all(type(v) is float for v in value):
+            return list(value)
+        return [_plain(v) for v in value]
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, str | bytes):
-        return value
-    if isinstance(value, Sequence) or hasattr(value, "tolist"):
-        value = value.tolist() if hasattr(value, "tolist") else value
-        return [_plain(v) for v in value] if isinstance(value, list | tuple) else value
     return value
-

@@ -3,9 +3,13 @@
 import json
 import subprocess
 import sys
+from collections import Counter
 
+import msgpack
 import pytest
+import zenoh
 
+from tendril import keys
 from tests.conftest import ROOT, free_endpoint
 
 pytestmark = pytest.mark.timeout(600)  # whole episodes: a minute each on a loaded machine
@@ -46,3 +50,28 @@ def test_the_same_seed_gives_the_same_episode(tmp_path, strategy):
     for summary in (first, second):
         summary.pop("wall_s")
     assert first == second
+
+
+def test_resent_ticks_heal_without_multiplying_into_a_storm(router, client, tmp_path):
+    """A lockstep timeout of 0.1 s makes the simulator resend many ticks, and every stage
+    answer the copies: still one goal a tick or so, and the episode ends (a stage that
+    answered every copy of every input multiplied them round the loop, tick after tick)."""
+    goals: Counter[int] = Counter()
+    subscriber = client.declare_subscriber(
+        f"{keys.prefix('arm0')}/{keys.MOTOR_GOAL.expr}",
+        zenoh.handlers.Callback(lambda s: goals.update([msgpack.unpackb(
+            s.payload.to_bytes())["tick"]]), indirect=False))
+    out = tmp_path / "resent"
+    run = subprocess.run([sys.executable, "launch.py", "--sim", "--connect", router,
+                          "--out", str(out), "--timeout", "240", "--quiet",
+                          "--set", "controller.rotations=1",
+                          "--set", "arbiter.lockstep_timeout_s=0.1", "--without", "rerun_bridge"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    subscriber.undeclare()
+    assert run.returncode == 0, run.stdout + run.stderr
+    ticks = json.loads((out / "summary.json").read_text())["ticks"]
+    resent = sum(goals.values()) - len(goals)
+    assert "sending it again" in (out / "logs" / "sim.log").read_text()  # the case is made
+    assert len(goals) >= ticks - 1
+    assert sum(goals.values()) <= 2 * ticks, (resent, goals.most_common(3))
+    assert max(goals.values()) <= 25, goals.most_common(3)

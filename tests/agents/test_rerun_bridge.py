@@ -80,8 +80,8 @@ def episode(tmp_path_factory) -> tuple[Path, dict, Rows]:
 def test_the_recording_holds_the_3d_scene_the_series_the_graph_and_the_logs(episode):
     _, _, rows = episode
     expected = {
-        f"{rb.TRUTH}/backbone", f"{rb.TRUTH}/discs", f"{rb.MODEL}/backbone",
-        f"{rb.MODEL}/discs", rb.TARGETS, rb.RAYS, rb.CONES, rb.TIP_TRUTH, rb.TIP_MODEL,
+        rb.TRUTH_BACKBONE, rb.TRUTH_DISCS, rb.MODEL_BACKBONE,
+        rb.MODEL_DISCS, rb.TARGETS, rb.RAYS, rb.CONES, rb.TIP_TRUTH, rb.TIP_MODEL,
         rb.RANGES, rb.DISTANCE, rb.GOAL, rb.PRESENT, rb.CURVATURE, rb.BEND_ANGLE,
         rb.BEND_DIRECTION, rb.BEND_AMPLITUDE, f"{rb.PULLS}/bend", f"{rb.PULLS}/resist",
         rb.PHASE, rb.RESIST_MODE, rb.BEND_SOURCE, rb.NETWORK, f"{rb.LOGS}/episode",
@@ -89,7 +89,7 @@ def test_the_recording_holds_the_3d_scene_the_series_the_graph_and_the_logs(epis
     }
     assert expected <= rows.keys(), sorted(expected - rows.keys())
     assert [r["StateChange:state"] for r in rows[rb.PHASE]] == [["explore"], ["reach"], ["done"]]
-    plates = next(r for r in rows[f"{rb.TRUTH}/discs"] if "tick" in r)["LineStrips3D:strips"]
+    plates = next(r for r in rows[rb.TRUTH_DISCS] if "tick" in r)["LineStrips3D:strips"]
     assert len(plates) == 7  # the base plate and two per section
 
 
@@ -114,7 +114,7 @@ def test_every_tick_of_the_episode_is_logged_at_its_simulated_time(episode):
         assert logged == (ticks if path in readings else ticks[:-1]), path  # none answers the last
     shape_ticks = ticks[::10]  # the bridge's default --shape-every
     for path in (rb.DISTANCE, rb.TIP_TRUTH, rb.TIP_MODEL, rb.CURVATURE, rb.BEND_ANGLE,
-                 f"{rb.TRUTH}/backbone", f"{rb.MODEL}/backbone", rb.RAYS):
+                 rb.TRUTH_BACKBONE, rb.MODEL_BACKBONE, rb.RAYS):
         assert sorted({r["tick"] for r in rows[path] if "tick" in r}) == shape_ticks, path
     tick_s = 0.02  # the simulator's default tick
     temporal = [r for r in rows[rb.RANGES] if "tick" in r]
