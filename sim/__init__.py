@@ -1,1 +1,2 @@
-"""The kinematic simulator: servo and time-of-flight sensor models, targets and scenarios."""
+"""The kinematic simulator: servo and time-of-flight sensor models, targets and scenarios;
+an emulator of the Dynamixel servo bus."""

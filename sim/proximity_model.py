@@ -6,7 +6,7 @@ the nearest surface it sees up to about 2 m, with one new measurement per timing
 budget, and with a RangeStatus code; when it sees nothing it reads 8190 mm with
 status 4 (phase / out-of-range fail). On the network a reading is a range in
 millimetres, or None with a nonzero status (DESIGN section 4, `sensor/proximity`);
-`reading_from_device_mm` is that mapping, shared by the simulator and the hardware
+`tendril.ranging.reading_from_device_mm` is that mapping, shared with the hardware
 driver. The targets are spheres (paper, section IV.B).
 """
 
@@ -18,19 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tendril.config import Sensors
-
-STATUS_VALID = 0
-"""VL53L0X RangeStatus: the range is valid."""
-STATUS_SIGMA_FAIL = 1
-"""RangeStatus: the estimated standard deviation of the range is above its limit."""
-STATUS_SIGNAL_FAIL = 2
-"""RangeStatus: the return signal is below its limit."""
-STATUS_MIN_RANGE_FAIL = 3
-"""RangeStatus: the target is nearer than the minimum range."""
-STATUS_PHASE_FAIL = 4
-"""RangeStatus: phase out of the valid window, the device's report for no target."""
-STATUS_NO_TARGET = STATUS_PHASE_FAIL
-"""The status of a reading that saw nothing within range."""
+from tendril.ranging import STATUS_VALID, reading_from_device_mm
 
 _CLOCK_SLACK = 1e-9
 """Fraction of a timing budget by which a read may come early and still see its update
@@ -75,22 +63,6 @@ def cone_sphere_range(
     ranges = np.where(hits, along, np.inf)
     ranges = np.where(d <= radii, 0.0, ranges)
     return np.min(ranges, axis=-1, initial=np.inf)
-
-
-def reading_from_device_mm(
-    raw_mm: float, device_status: int, sensors: Sensors
-) -> tuple[float | None, int]:
-    """The network reading (range in mm, or None; status) of one raw VL53L0X measurement.
-
-    A nonzero device RangeStatus passes through with no range; the no-target value
-    (`sensors.no_target_mm`, 8190 on the device) and anything beyond
-    `sensors.max_range_mm` become None with `STATUS_NO_TARGET`.
-    """
-    if device_status != STATUS_VALID:
-        return None, device_status
-    if raw_mm >= sensors.no_target_mm or raw_mm > sensors.max_range_mm:
-        return None, STATUS_NO_TARGET
-    return float(raw_mm), STATUS_VALID
 
 
 class ProximityModel:

@@ -3,9 +3,8 @@
 After the ROBOTIS XM430-W210-R e-Manual: in extended position mode the servo
 follows its goal with a trapezoidal velocity profile, bounded by the Profile
 Velocity (rpm) and the Profile Acceleration (rev/min^2); it reports present
-position, current, temperature and a hardware error status. A spool of radius r
-turns one revolution into 2*pi*r mm of tendon (DESIGN section 1). The tick
-conversions here are the ones the hardware driver uses too.
+position, current, temperature and a hardware error status. The tendon units
+(tendril.servo) are the ones the hardware driver uses too.
 """
 
 from __future__ import annotations
@@ -16,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tendril.config import Motors
+from tendril.servo import rpm2_to_mm_per_s2, rpm_to_mm_per_s
 
 STALL_TORQUE_NM = 3.0
 """XM430-W210-R stall torque at 12 V (e-Manual)."""
@@ -33,35 +33,6 @@ THERMAL_TIME_S = 600.0
 
 _ARRIVE_MM = 1e-9
 """A motor this close to its goal after a step is at its goal (float rounding)."""
-
-
-def rpm_to_mm_per_s(rpm: float, spool_radius_mm: float) -> float:
-    """Tendon speed of a spool turning at `rpm`."""
-    return rpm / 60.0 * 2.0 * math.pi * spool_radius_mm
-
-
-def rpm2_to_mm_per_s2(rev_per_min2: float, spool_radius_mm: float) -> float:
-    """Tendon acceleration of a spool accelerating at `rev_per_min2` (rev/min^2)."""
-    return rev_per_min2 / 3600.0 * 2.0 * math.pi * spool_radius_mm
-
-
-def pull_mm_to_ticks(
-    pull_mm: ArrayLike, motors: Motors, zero_ticks: ArrayLike
-) -> NDArray[np.int64]:
-    """Goal positions (ticks) that wind `pull_mm` of tendon in from the `zero_ticks` rest
-    positions, with each motor's `motors.direction`; rounded to the nearest tick."""
-    ticks_per_mm = motors.ticks_per_rev / (2.0 * math.pi * motors.spool_radius_mm)
-    turns = np.rint(np.asarray(motors.direction) * np.asarray(pull_mm, float) * ticks_per_mm)
-    return np.asarray(zero_ticks, np.int64) + turns.astype(np.int64)
-
-
-def ticks_to_pull_mm(
-    ticks: ArrayLike, motors: Motors, zero_ticks: ArrayLike
-) -> NDArray[np.float64]:
-    """The tendon pull (mm) of present positions `ticks`; the inverse of `pull_mm_to_ticks`."""
-    mm_per_tick = 2.0 * math.pi * motors.spool_radius_mm / motors.ticks_per_rev
-    offset = np.asarray(ticks, np.int64) - np.asarray(zero_ticks, np.int64)
-    return np.asarray(motors.direction) * offset * mm_per_tick
 
 
 class ServoBank:

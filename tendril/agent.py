@@ -136,6 +136,7 @@ class Agent:
         self.log = logging.getLogger(self.name)
         self.dropped: Counter[str] = Counter()
         self.handler_errors = 0
+        self._exit_code = 0
         self._inputs = [
             _Input(key, attr, out) for attr, (key, out) in _marked(type(self), "_tendril_input")
         ]
@@ -211,6 +212,14 @@ class Agent:
         self._stopping.set()
         self._inbox.put(None)
 
+    def fail(self, why: str) -> None:
+        """Stop with exit code 1 (the launcher restarts the agent), logging `why`, which
+        says what to check, as one error line. From `setup`: the agent never says it is
+        live."""
+        self.log.error("%s", why)
+        self._exit_code = 1
+        self.stop()
+
     # -- lifecycle -------------------------------------------------------------------
 
     @classmethod
@@ -244,10 +253,11 @@ class Agent:
         try:
             self._declare()
             self.setup()
-            self.log.info("%s live on %s (pid %d)", self.name, endpoint, os.getpid())
-            self._loop()
+            if not self._exit_code:
+                self.log.info("%s live on %s (pid %d)", self.name, endpoint, os.getpid())
+                self._loop()
             self.teardown()
-            return 0
+            return self._exit_code
         except Exception:
             self.log.critical("stopped by an error:\n%s", traceback.format_exc())
             return 1

@@ -98,6 +98,12 @@ class Motors:
     profile_velocity_rpm: float = 30.0
     profile_acceleration_rpm2: float = 2000.0
     current_limit_ma: float = 1000.0
+    """The servos' current, hence tendon tension, limit (current-based position mode)."""
+    state_rate_hz: float = 20.0
+    """Driver bus cycles per second: the goal written, motor/state read and published.
+    A cycle of the nine servos takes about 50 ms at the factory 57600 baud, 7 ms at 1 Mbps."""
+    max_comm_failures: int = 10
+    """Bus cycles failing in a row (no or corrupt status) before the driver stops."""
 
 
 @dataclass(frozen=True)
@@ -119,7 +125,12 @@ class Sensors:
     noise_fraction: float = 0.01
     """Range noise standard deviation: noise_mm + noise_fraction * range."""
     i2c_bus: int = 1
+    """The bus the sensors share, /dev/i2c-<i2c_bus>."""
     i2c_addresses: tuple[int, ...] = (0x30, 0x31, 0x32)
+    """7-bit address of each sensor; the driver moves a sensor still at the power-up
+    address 0x29 to the first of these that does not answer (docs/hardware.md)."""
+    max_read_errors: int = 10
+    """Consecutive failed reads of one sensor after which the proximity driver stops."""
 
 
 @dataclass(frozen=True)
@@ -330,6 +341,10 @@ def _checked(cfg: Config, where: str) -> Config:
         "robot.unit_length_mm": robot.unit_length_mm,
         "motors.spool_radius_mm": cfg.motors.spool_radius_mm,
         "sim.tick_s": cfg.sim.tick_s,
+        "motors.state_rate_hz": cfg.motors.state_rate_hz,
+        "motors.max_comm_failures": cfg.motors.max_comm_failures,
+        "sensors.max_read_errors": cfg.sensors.max_read_errors,
+        "sensors.timing_budget_s": cfg.sensors.timing_budget_s,
         "controller.steps_per_rotation": cfg.controller.steps_per_rotation,
     }
     for key, value in positive.items():

@@ -11,6 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from sim import proximity_model as pm
+from tendril import ranging
 from tendril.config import Sensors
 
 HALF_ANGLE = math.radians(Sensors().cone_deg) / 2
@@ -164,18 +165,18 @@ def test_noisy_ranges_clip_at_zero_inside_a_target() -> None:
     ]
     ranges = np.array([r for rs, _ in readings for r in rs])
     assert ranges.min() == 0.0 and ranges.max() > 0.0
-    assert all(s == [pm.STATUS_VALID] * 3 for _, s in readings)
+    assert all(s == [ranging.STATUS_VALID] * 3 for _, s in readings)
 
 
 def test_no_target_and_out_of_range_read_none_with_a_status() -> None:
     sensors = Sensors()
     model = pm.ProximityModel(sensors, np.random.default_rng(3))
     far = sensor_facing(sensors.max_range_mm + 100.0)
-    assert model.read(*far, t_s=0.0) == ([None] * 3, [pm.STATUS_NO_TARGET] * 3)
+    assert model.read(*far, t_s=0.0) == ([None] * 3, [ranging.STATUS_NO_TARGET] * 3)
     origins, axes, centres, radii = sensor_facing(300.0)
     looking_away = model.read(origins, -axes, centres, radii, t_s=1.0)
-    assert looking_away == ([None] * 3, [pm.STATUS_NO_TARGET] * 3)
-    assert pm.STATUS_NO_TARGET == 4
+    assert looking_away == ([None] * 3, [ranging.STATUS_NO_TARGET] * 3)
+    assert ranging.STATUS_NO_TARGET == 4
 
 
 def test_reading_holds_for_a_timing_budget() -> None:
@@ -211,16 +212,16 @@ def test_same_seed_same_readings() -> None:
 
 def test_device_no_target_value_becomes_none() -> None:
     sensors = Sensors()
-    assert pm.reading_from_device_mm(8190, pm.STATUS_VALID, sensors) == (None, 4)
-    assert pm.reading_from_device_mm(1234, pm.STATUS_VALID, sensors) == (1234.0, 0)
-    assert pm.reading_from_device_mm(2100, pm.STATUS_VALID, sensors) == (None, 4)
-    failed = pm.reading_from_device_mm(300, pm.STATUS_SIGNAL_FAIL, sensors)
-    assert failed == (None, pm.STATUS_SIGNAL_FAIL)
+    assert ranging.reading_from_device_mm(8190, ranging.STATUS_VALID, sensors) == (None, 4)
+    assert ranging.reading_from_device_mm(1234, ranging.STATUS_VALID, sensors) == (1234.0, 0)
+    assert ranging.reading_from_device_mm(2100, ranging.STATUS_VALID, sensors) == (None, 4)
+    failed = ranging.reading_from_device_mm(300, ranging.STATUS_SIGNAL_FAIL, sensors)
+    assert failed == (None, ranging.STATUS_SIGNAL_FAIL)
 
 
 @given(raw=st.integers(0, 8191), status=st.integers(0, 5))
 def test_device_mapping_has_a_range_exactly_when_valid(raw: int, status: int) -> None:
     sensors = Sensors()
-    range_mm, code = pm.reading_from_device_mm(raw, status, sensors)
-    assert (range_mm is None) == (code != pm.STATUS_VALID)
+    range_mm, code = ranging.reading_from_device_mm(raw, status, sensors)
+    assert (range_mm is None) == (code != ranging.STATUS_VALID)
     assert range_mm is None or range_mm == raw <= sensors.max_range_mm

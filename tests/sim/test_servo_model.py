@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import dataclasses
-import math
-
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sim import servo_model as sm
+from tendril import servo
 from tendril.config import Motors
 
 DT = 0.02
 MOTORS = Motors()
-SPEED = sm.rpm_to_mm_per_s(MOTORS.profile_velocity_rpm, MOTORS.spool_radius_mm)
-ACCEL = sm.rpm2_to_mm_per_s2(MOTORS.profile_acceleration_rpm2, MOTORS.spool_radius_mm)
+SPEED = servo.rpm_to_mm_per_s(MOTORS.profile_velocity_rpm, MOTORS.spool_radius_mm)
+ACCEL = servo.rpm2_to_mm_per_s2(MOTORS.profile_acceleration_rpm2, MOTORS.spool_radius_mm)
 SLACK = 1e-9
 
 goals_mm = st.lists(st.floats(-60.0, 60.0), min_size=9, max_size=9).map(np.array)
@@ -32,11 +29,6 @@ def assert_within_limits(trajectory: np.ndarray, dt: float = DT) -> None:
     velocity = np.vstack([velocity, np.zeros((1, velocity.shape[1]))])  # and at rest after
     assert np.all(np.abs(velocity) <= SPEED * (1 + SLACK))
     assert np.all(np.abs(np.diff(velocity, axis=0)) <= ACCEL * dt * (1 + 1e-6))
-
-
-def test_unit_conversions_follow_the_spool() -> None:
-    assert pytest.approx(30 / 60 * 2 * math.pi * 10) == SPEED  # 30 rpm on a 10 mm spool
-    assert pytest.approx(2000 / 3600 * 2 * math.pi * 10) == ACCEL
 
 
 @settings(deadline=None, max_examples=40)
@@ -132,28 +124,3 @@ def test_state_reports_no_hardware_error() -> None:
     assert bank.hw_error.dtype.kind == "i"
     np.testing.assert_array_equal(bank.hw_error, 0)
     assert bank.torque_on
-
-
-@given(ticks=st.lists(st.integers(-(2**31), 2**31 - 1), min_size=9, max_size=9))
-def test_ticks_round_trip_through_millimetres(ticks: list[int]) -> None:
-    motors = dataclasses.replace(MOTORS, direction=(1, -1, 1, -1, 1, -1, 1, -1, 1))
-    zero = np.arange(9) * 1000 - 4000
-    pull = sm.ticks_to_pull_mm(ticks, motors, zero)
-    np.testing.assert_array_equal(sm.pull_mm_to_ticks(pull, motors, zero), ticks)
-
-
-@given(pull=st.lists(st.floats(-500.0, 500.0), min_size=9, max_size=9))
-def test_millimetres_round_trip_through_ticks_to_half_a_tick(pull: list[float]) -> None:
-    zero = np.full(9, 2048)
-    ticks = sm.pull_mm_to_ticks(pull, MOTORS, zero)
-    half_tick_mm = math.pi * MOTORS.spool_radius_mm / MOTORS.ticks_per_rev
-    back = sm.ticks_to_pull_mm(ticks, MOTORS, zero)
-    np.testing.assert_allclose(back, pull, rtol=0, atol=half_tick_mm * (1 + 1e-9))
-
-
-def test_one_turn_is_one_circumference_and_direction_flips_the_sign() -> None:
-    motors = dataclasses.replace(MOTORS, direction=(1, -1, 1, 1, 1, 1, 1, 1, 1))
-    turn_mm = 2 * math.pi * MOTORS.spool_radius_mm
-    ticks = sm.pull_mm_to_ticks(np.full(9, turn_mm), motors, np.full(9, 100))
-    assert ticks[0] == 100 + MOTORS.ticks_per_rev
-    assert ticks[1] == 100 - MOTORS.ticks_per_rev

@@ -1,0 +1,243 @@
+"""The proximity driver: the three VL53L0X sensors of the distal section on one I2C bus,
+published on `sensor/proximity` at their measurement rate (DESIGN sections 3-4,
+docs/protocol.md).
+
+Addresses. Every VL53L0X powers up at 0x29, so three on one bus must be moved to
+`sensors.i2c_addresses` (0x30, 0x31, 0x32) one at a time while the others are held in
+reset by their XSHUT pins; the address holds until power-down. GPIO is outside smbus2,
+so tendril does not drive XSHUT: at start the driver moves a sensor waiting alone at
+0x29 to the first configured address that does not answer, and
+`python -m drivers.proximity --readdress` does just that and exits, for a power-up
+script that releases XSHUT one sensor at a time (docs/hardware.md).
+
+Readings. Each sensor ranges back to back; every `sensors.timing_budget_s` the driver
+takes each sensor's next measurement and publishes the three through
+`tendril.ranging` (the simulator's mapping: 8190 no-target -> None), stamped with wall
+time and tick -1. A sensor that fails a read gets None with `STATUS_READ_ERROR` for
+that reading, and the error is counted and logged; `sensors.max_read_errors` failures
+in a row stop the driver with a message naming the sensor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+from collections.abc import Callable, Sequence
+
+from drivers.vl53l0x import DEFAULT_ADDRESS, MODEL_ID, VL53L0X, SMBusLike, VL53L0XError
+from tendril import keys
+from tendril.agent import Agent, every
+from tendril.config import Config, Sensors
+from tendril.messages import Proximity
+from tendril.ranging import STATUS_READ_ERROR, reading_from_device_mm
+
+READ_TIMEOUT_BUDGETS = 4
+"""A measurement not ready within this many timing budgets is a read error."""
+FIRST_ADDRESS, LAST_ADDRESS = 0x08, 0x77
+"""The 7-bit addresses I2C leaves free for devices."""
+
+
+class ProximityError(RuntimeError):
+    """The driver cannot go on; the message says what to check."""
+
+
+def load_factory(spec: str) -> Callable[[int], SMBusLike]:
+    """The callable named `module:attribute` that opens a bus by number (smbus2:SMBus)."""
+    module, _, attribute = spec.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attribute)
+    except (ImportError, AttributeError) as e:
+        raise ProximityError(f"--bus-factory {spec}: {e}") from e
+
+
+def open_bus(factory: Callable[[int], SMBusLike], number: int) -> SMBusLike:
+    """The I2C bus /dev/i2c-<number>, or a `ProximityError` saying what to check."""
+    path = f"/dev/i2c-{number}"
+    try:
+        return factory(number)
+    except FileNotFoundError as e:
+        raise ProximityError(
+            f"I2C bus {number} ({path}) does not exist: enable I2C (Raspberry Pi: "
+            "raspi-config > Interface Options > I2C, or dtparam=i2c_arm=on in config.txt, "
+            "then reboot), list the buses with `ls /dev/i2c-*`, and choose one with "
+            "--set sensors.i2c_bus=N") from e
+    except PermissionError as e:
+        raise ProximityError(
+            f"no permission to open I2C bus {number} ({path}): add the user to the i2c "
+            "group (sudo usermod -aG i2c $USER, then log in again)") from e
+
+
+def answers(bus: SMBusLike, address: int) -> bool:
+    """Whether a VL53L0X answers at `address`; a `ProximityError` if another device does."""
+    try:
+        found = VL53L0X(bus, address).model_id()
+    except VL53L0XError:
+        return False
+    if found != MODEL_ID:
+        raise ProximityError(
+            f"the device at 0x{address:02X} has model id 0x{found:02X}, not the VL53L0X's "
+            f"0x{MODEL_ID:02X}: another device holds that address; choose free ones with "
+            "--set sensors.i2c_addresses=[...]")
+    return True
+
+
+def place_sensors(bus: SMBusLike, addresses: Sequence[int],
+                  log: logging.Logger) -> list[bool]:
+    """Whether each sensor answers at its address, after moving a sensor waiting at 0x29
+    to the first address that did not (VL53L0X_SetDeviceAddress)."""
+    bad = [a for a in addresses if not FIRST_ADDRESS <= a <= LAST_ADDRESS or a == DEFAULT_ADDRESS]
+    if bad or len(set(addresses)) != len(addresses):
+        raise ProximityError(
+            f"sensors.i2c_addresses {[hex(a) for a in addresses]} must be distinct 7-bit "
+            f"addresses in 0x{FIRST_ADDRESS:02X}-0x{LAST_ADDRESS:02X} other than 0x29")
+    present = [answers(bus, a) for a in addresses]
+    if not all(present) and answers(bus, DEFAULT_ADDRESS):
+        index = present.index(False)
+        VL53L0X(bus, DEFAULT_ADDRESS, f"sensor {index}").set_address(addresses[index])
+        present[index] = answers(bus, addresses[index])
+        log.info("moved sensor %d from 0x%02X to 0x%02X", index, DEFAULT_ADDRESS,
+                 addresses[index])
+    return present
+
+
+def missing_sensor(index: int, address: int, bus_number: int) -> ProximityError:
+    return ProximityError(
+        f"sensor {index} does not answer at 0x{address:02X}, and no sensor waits at 0x29 to "
+        f"take that address: check its wiring (VIN, GND, SDA, SCL), that its XSHUT pin is "
+        f"high, and what answers on the bus with `i2cdetect -y {bus_number}`; sensors let out "
+        "of reset together all move to the first address, so release their XSHUT pins one "
+        "at a time (docs/hardware.md)")
+
+
+class Ranging:
+    """The sensors' readings, one per sensor per call, with their read errors counted."""
+
+    def __init__(self, sensors: Sequence[VL53L0X], cfg: Sensors, log: logging.Logger) -> None:
+        self.sensors = list(sensors)
+        self.cfg = cfg
+        self.log = log
+        self.timeout_s = READ_TIMEOUT_BUDGETS * cfg.timing_budget_s
+        self.errors = [0] * len(sensors)
+        """Failed reads of each sensor since start."""
+        self.in_a_row = [0] * len(sensors)
+
+    def read(self) -> tuple[tuple[float | None, ...], tuple[int, ...]]:
+        """(range_mm, status) of every sensor, as sensor/proximity carries them."""
+        readings = [self._read(i, sensor) for i, sensor in enumerate(self.sensors)]
+        return tuple(r for r, _ in readings), tuple(s for _, s in readings)
+
+    def _read(self, index: int, sensor: VL53L0X) -> tuple[float | None, int]:
+        try:
+            m = sensor.read(self.timeout_s)
+        except VL53L0XError as e:
+            self.errors[index] += 1
+            self.in_a_row[index] += 1
+            if self.in_a_row[index] >= self.cfg.max_read_errors:
+                raise ProximityError(
+                    f"{sensor} failed {self.in_a_row[index]} reads in a row (the last: {e}); "
+                    "check its wiring and power, then start the driver again") from e
+            self.log.warning("%s (read error %d since start)", e, self.errors[index])
+            return None, STATUS_READ_ERROR
+        self.in_a_row[index] = 0
+        return reading_from_device_mm(m.range_mm, m.range_status, self.cfg)
+
+
+class ProximityDriver(Agent):
+    """The three VL53L0X time-of-flight sensors over I2C: publishes sensor/proximity."""
+
+    publishes = (keys.SENSOR_PROXIMITY,)
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--bus-factory", default="smbus2:SMBus", metavar="MODULE:CALLABLE",
+                            help="what opens the I2C bus, called with sensors.i2c_bus "
+                            "(default: %(default)s; the tests pass an emulator)")
+        parser.add_argument("--readdress", action="store_true",
+                            help="move the sensor waiting at 0x29 to the first configured "
+                            "address that does not answer, say where each sensor is, and "
+                            "exit (no router needed; run it after releasing each XSHUT)")
+
+    def __init__(self, cfg: Config, args: argparse.Namespace) -> None:
+        super().__init__(cfg, args)
+        self.bus: SMBusLike | None = None
+        self.sensors: list[VL53L0X] = []
+        self.started: list[VL53L0X] = []
+        """The sensors ranging, to stop on the way out."""
+        self.ranging: Ranging | None = None
+
+    def run(self) -> int:
+        return self.readdress() if self.args.readdress else super().run()
+
+    def readdress(self) -> int:
+        """The --readdress step: 0 when every sensor answers or one was moved."""
+        logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+        cfg = self.cfg.sensors
+        try:
+            self.bus = open_bus(load_factory(self.args.bus_factory), cfg.i2c_bus)
+            before = [answers(self.bus, a) for a in cfg.i2c_addresses]
+            present = place_sensors(self.bus, cfg.i2c_addresses, self.log)
+        except ProximityError as e:
+            self.log.error("%s", e)
+            return 1
+        finally:
+            self._close_bus()
+        for index, (address, found) in enumerate(zip(cfg.i2c_addresses, present, strict=True)):
+            self.log.info("sensor %d at 0x%02X: %s", index, address,
+                          "answers" if found else "missing")
+        if all(present) or sum(present) > sum(before):
+            return 0
+        index = present.index(False)
+        self.log.error("%s", missing_sensor(index, cfg.i2c_addresses[index], cfg.i2c_bus))
+        return 1
+
+    def setup(self) -> None:
+        cfg = self.cfg.sensors
+        try:
+            self.bus = open_bus(load_factory(self.args.bus_factory), cfg.i2c_bus)
+            present = place_sensors(self.bus, cfg.i2c_addresses, self.log)
+            for index, (address, found) in enumerate(zip(cfg.i2c_addresses, present,
+                                                         strict=True)):
+                if not found:
+                    raise missing_sensor(index, address, cfg.i2c_bus)
+                self.sensors.append(VL53L0X(self.bus, address, f"sensor {index}"))
+            for sensor in self.sensors:
+                sensor.init(cfg.timing_budget_s)
+            for sensor in self.sensors:
+                sensor.start_continuous()
+                self.started.append(sensor)
+        except (ProximityError, VL53L0XError, ValueError) as e:
+            self.fail(str(e))
+            return
+        self.ranging = Ranging(self.sensors, cfg, self.log)
+        self.log.info("%d sensors ranging on /dev/i2c-%d at %s, every %.0f ms",
+                      len(self.sensors), cfg.i2c_bus,
+                      ", ".join(f"0x{a:02X}" for a in cfg.i2c_addresses),
+                      cfg.timing_budget_s * 1e3)
+
+    @every(lambda cfg: cfg.sensors.timing_budget_s)
+    def measure(self) -> None:
+        try:
+            range_mm, status = self.ranging.read()
+        except ProximityError as e:
+            self.fail(str(e))
+            return
+        self.publish(keys.SENSOR_PROXIMITY, Proximity(range_mm=range_mm, status=status))
+
+    def teardown(self) -> None:
+        for sensor in self.started:
+            try:
+                sensor.stop_continuous()
+            except VL53L0XError as e:
+                self.log.warning("could not stop ranging: %s", e)
+        self._close_bus()
+
+    def _close_bus(self) -> None:
+        close = getattr(self.bus, "close", None)
+        if close is not None:
+            close()
+        self.bus = None
+
+
+if __name__ == "__main__":
+    ProximityDriver.main()

@@ -1,0 +1,44 @@
+"""Tendon units of the servos, shared by the simulator and the Dynamixel driver.
+
+A spool of radius r turns one revolution into 2*pi*r mm of tendon (DESIGN section 1);
+a servo counts `motors.ticks_per_rev` ticks per revolution. A pull is measured from
+each motor's zero, the position of the taut rest configuration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tendril.config import Motors
+
+
+def rpm_to_mm_per_s(rpm: float, spool_radius_mm: float) -> float:
+    """Tendon speed of a spool turning at `rpm`."""
+    return rpm / 60.0 * 2.0 * math.pi * spool_radius_mm
+
+
+def rpm2_to_mm_per_s2(rev_per_min2: float, spool_radius_mm: float) -> float:
+    """Tendon acceleration of a spool accelerating at `rev_per_min2` (rev/min^2)."""
+    return rev_per_min2 / 3600.0 * 2.0 * math.pi * spool_radius_mm
+
+
+def pull_mm_to_ticks(
+    pull_mm: ArrayLike, motors: Motors, zero_ticks: ArrayLike
+) -> NDArray[np.int64]:
+    """Goal positions (ticks) that wind `pull_mm` of tendon in from the `zero_ticks` rest
+    positions, with each motor's `motors.direction`; rounded to the nearest tick."""
+    ticks_per_mm = motors.ticks_per_rev / (2.0 * math.pi * motors.spool_radius_mm)
+    turns = np.rint(np.asarray(motors.direction) * np.asarray(pull_mm, float) * ticks_per_mm)
+    return np.asarray(zero_ticks, np.int64) + turns.astype(np.int64)
+
+
+def ticks_to_pull_mm(
+    ticks: ArrayLike, motors: Motors, zero_ticks: ArrayLike
+) -> NDArray[np.float64]:
+    """The tendon pull (mm) of present positions `ticks`; the inverse of `pull_mm_to_ticks`."""
+    mm_per_tick = 2.0 * math.pi * motors.spool_radius_mm / motors.ticks_per_rev
+    offset = np.asarray(ticks, np.int64) - np.asarray(zero_ticks, np.int64)
+    return np.asarray(motors.direction) * offset * mm_per_tick
