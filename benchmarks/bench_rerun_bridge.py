@@ -180,8 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                                 description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ticks", type=int, default=2000, help="in-process ticks (default: 2000)")
-    p.add_argument("--runs", type=int, default=6,
-                   help="closed-loop runs with the bridge (default: 6)")
+    p.add_argument("--runs", type=int, default=8,
+                   help="closed-loop runs with the bridge (default: 8)")
     p.add_argument("--skip-loop", action="store_true", help="only the in-process figures")
     args = p.parse_args(argv)
     in_process(args.ticks)
