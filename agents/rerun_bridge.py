@@ -116,8 +116,11 @@ BEND_SOURCE = "controller/bend_source"
 NETWORK = "network"
 LOGS = "logs"
 
-FLUSH_S = 0.25
-"""How often the main thread logs what has come."""
+ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+"""The bridge's Zenoh runtime (the `ZENOH_RUNTIME` environment variable overrides it)."""
+FLUSH_S = 0.5
+"""How often the main thread logs what has come: each round costs a `send_columns` per
+entity, about 0.3 ms each, whatever the number of rows."""
 QUEUE_MAX = 50_000
 """Messages waiting for the main thread (about 20 s of a lockstep run); more are dropped."""
 FLUSH_TIMEOUT_S = 0.5
@@ -174,8 +177,12 @@ def circles(centres: np.ndarray, normals: np.ndarray, radii: np.ndarray) -> np.n
     return centres[:, None] + radii[:, None, None] * (UNIT_CIRCLE @ np.stack([u, v], axis=1))
 
 
-def plates(backbone: np.ndarray, robot: config.Robot, wider_mm: float = 0.0) -> np.ndarray | None:
-    """The arm's plates as circles of their outer diameter (plus `wider_mm`) on `backbone`
+Plates = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""(centres (k, 3), normals (k, 3), radii (k,)) of k circles."""
+
+
+def plates(backbone: np.ndarray, robot: config.Robot, wider_mm: float = 0.0) -> Plates | None:
+    """The arm's plates, circles of their outer diameter (plus `wider_mm`) on `backbone`
     (base to tip, the same number of points per activation unit), or None when the points
     do not say where the plates are."""
     count = robot.sections * robot.units_per_section
@@ -186,7 +193,7 @@ def plates(backbone: np.ndarray, robot: config.Robot, wider_mm: float = 0.0) -> 
     tangents = backbone[np.minimum(at + 1, len(backbone) - 1)] - backbone[np.maximum(at - 1, 0)]
     section = np.maximum(np.arange(count + 1) - 1, 0) // robot.units_per_section
     radii = 0.5 * np.asarray(robot.outer_diameter_mm)[section] + wider_mm
-    return circles(backbone[at], tangents, radii)
+    return backbone[at], tangents, radii
 
 
 key_for = functools.lru_cache(maxsize=1024)(keys.for_key)
@@ -244,6 +251,16 @@ def strips(lines: np.ndarray, colours: np.ndarray | None = None) -> Any:
     rows, k, m = lines.shape[:3]
     more = {} if colours is None else {"colors": colours.reshape(-1, 3)}
     return rr.LineStrips3D.columns(strips=lines.reshape(-1, m, 3), **more).partition([k] * rows)
+
+
+def rings(centres: np.ndarray, normals: np.ndarray, radii: np.ndarray,
+          colours: np.ndarray | None = None) -> Any:
+    """(rows, k, 3), (rows, k, 3), (rows, k) and colours (rows, k, 3) when given -> a row of
+    k circles each: computed for all the rows of a round at once, which costs numpy about
+    what one row would."""
+    rows, k = centres.shape[:2]
+    lines = circles(centres.reshape(-1, 3), normals.reshape(-1, 3), radii.reshape(-1))
+    return strips(lines.reshape(rows, k, *lines.shape[1:]), colours)
 
 
 def arrows(origins: np.ndarray, vectors: np.ndarray, colours: np.ndarray) -> Any:
@@ -511,9 +528,9 @@ class Recorder:
         self.columns.add(MODEL_BACKBONE, points, self.stamp, backbone)
         self.discs(MODEL_DISCS, plates(backbone, self.robot, MODEL_WIDER_MM))
 
-    def discs(self, path: str, rings: np.ndarray | None) -> None:
-        if rings is not None:
-            self.columns.add(path, strips, self.stamp, rings)
+    def discs(self, path: str, circles: Plates | None) -> None:
+        if circles is not None:
+            self.columns.add(path, rings, self.stamp, *circles)
 
     def rays(self, msg: Proximity, arm: kinematics.Forward) -> None:
         """Each sensor's optical axis out to its measured range, and its cone's rim there."""
@@ -526,7 +543,7 @@ class Recorder:
         rim = length * math.tan(math.radians(self.sensors.cone_deg / 2.0))
         ray = axis * length[:, None]
         self.columns.add(RAYS, arrows, self.stamp, origin, ray, colours)
-        self.columns.add(CONES, strips, self.stamp, circles(origin + ray, axis, rim), colours)
+        self.columns.add(CONES, rings, self.stamp, origin + ray, axis, rim, colours)
 
     def network(self, infos: list[AgentInfo]) -> None:
         """The live agents changed: redraw the graph, once the arm's clock is known."""
@@ -658,7 +675,10 @@ class RerunBridge(Agent):
     viewer_gone = False
 
     def run(self) -> int:
-        idle_priority()  # before the session opens: its threads, and all others, inherit it
+        # before the session opens, whose threads inherit both: one Zenoh receiving thread
+        # (two cost the bridge 40% more CPU in handing samples over), at idle priority
+        os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+        idle_priority()
         code = super().run()
         if self.viewer_gone:
             os._exit(code)  # rather than wait seconds at exit for a viewer that went away

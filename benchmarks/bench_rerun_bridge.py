@@ -5,7 +5,7 @@
 1. In process: how many messages, and Rerun calls, the bridge's logging sustains. It is
    fed a lockstep tick's messages (motor/state, sensor/proximity, sim/truth, clock,
    bend/cmd, pull/bend, pull/resist, motor/goal) tick after tick, decoded, and sends what
-   it gathered every 50 ticks (FLUSH_S at the loop's pace), saving to a file as it does
+   it gathered every 150 ticks (FLUSH_S at the loop's pace), saving to a file as it does
    by default; then the same from the payload bytes (key lookup, decoding, and the
    sampling of sim/truth at the 3D rate included): the bridge's whole work per message.
 2. Closed loop: `launch.py --sim --set controller.rotations=2` with the bridge and without
@@ -49,8 +49,8 @@ from tendril.messages import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-TICKS_PER_SEND = 50
-"""Ticks the loop runs in the bridge's FLUSH_S, at about 200 ticks a second."""
+TICKS_PER_SEND = 150
+"""Ticks the loop runs in the bridge's FLUSH_S, at about 300 ticks a second."""
 MAX_SLOWDOWN = 1.10
 
 Tick = list[tuple[keys.Key, str, Message]]
@@ -180,8 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                                 description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ticks", type=int, default=2000, help="in-process ticks (default: 2000)")
-    p.add_argument("--runs", type=int, default=8,
-                   help="closed-loop runs with the bridge (default: 8)")
+    p.add_argument("--runs", type=int, default=16,
+                   help="closed-loop runs with the bridge (default: 16)")
     p.add_argument("--skip-loop", action="store_true", help="only the in-process figures")
     args = p.parse_args(argv)
     in_process(args.ticks)

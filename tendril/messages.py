@@ -13,7 +13,7 @@ import dataclasses
 import math
 import types
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache
 from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
@@ -271,7 +271,8 @@ def _checker(hint: Any) -> Checker:
         return _sized(_checker(inner), length)
     if origin is tuple:
         item = get_args(hint)[0]
-        return _floats(_checker(item)) if item is float else _items(_checker(item))
+        fast = {float: _all_floats, int: _all_ints}.get(item)
+        return _items(_checker(item), fast)
     if origin is types.UnionType:  # X | None
         (inner,) = (a for a in get_args(hint) if a is not type(None))
         return _optional(_checker(inner))
@@ -296,24 +297,29 @@ def _sized(inner: Checker, length: int) -> Checker:
     return check
 
 
-def _items(item: Checker) -> Checker:
+def _items(item: Checker, fast: Callable[[Sequence], bool] | None = None) -> Checker:
+    """A checker of lists of `item`; `fast(value)`, when given, says in one pass that
+    every value is already right (all floats and finite, say), the usual case."""
     def check(value: Any, where: str) -> tuple:
         if not isinstance(value, list | tuple):
             raise BadPayload(f"{where}: must be a list, got {type(value).__name__}")
-        return tuple(item(v, f"{where}[{i}]") for i, v in enumerate(value))
-    return check
-
-
-def _floats(item: Checker) -> Checker:
-    """`_items` of floats, with a fast path for the usual case: all floats, all finite."""
-    slow = _items(item)
-
-    def check(value: Any, where: str) -> tuple:
-        if (isinstance(value, list | tuple) and all(type(v) is float for v in value)
-                and math.isfinite(sum(value))):
+        if fast is not None and fast(value):
             return tuple(value)
-        return slow(value, where)
+        try:
+            return tuple([item(v, where) for v in value])
+        except BadPayload:  # again, to name the value's index
+            for i, v in enumerate(value):
+                item(v, f"{where}[{i}]")
+            raise
     return check
+
+
+def _all_floats(values: Sequence) -> bool:
+    return all(type(v) is float for v in values) and math.isfinite(sum(values))
+
+
+def _all_ints(values: Sequence) -> bool:
+    return all(type(v) is int for v in values)
 
 
 def _optional(inner: Checker) -> Checker:
