@@ -84,6 +84,7 @@ from tendril.messages import (
 APP_ID = "tendril"
 RECORDING = "recording.rrd"
 OUTPUTS = ("save", "spawn", "serve", "connect", "off")
+VIEWERS = ("spawn", "serve", "connect")
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 TICK = "tick"
 SIM_TIME = "sim_time"
@@ -122,9 +123,12 @@ FLUSH_S = 0.5
 """How often the main thread logs what has come: each round costs a `send_columns` per
 entity, about 0.3 ms each, whatever the number of rows."""
 QUEUE_MAX = 50_000
-"""Messages waiting for the main thread (about 20 s of a lockstep run); more are dropped."""
+"""Messages that may wait for the main thread (about 20 s of a lockstep run), by default;
+when more come, Zenoh lets the oldest go."""
 FLUSH_TIMEOUT_S = 0.5
 """How long the exit waits for Rerun to take what is left."""
+EXIT_WAIT_S = 1.0
+"""How long the exit may then wait for a viewer (within the launcher's 2 s grace)."""
 SETTLE_S = 0.2
 """How long the graph waits after an agent came or went, for the others of a burst."""
 INFO_TIMEOUT_S = 1.0
@@ -672,7 +676,6 @@ class RerunBridge(Agent):
 
     recorder: Recorder | None = None
     """None with `--rerun off`: the bridge is live but logs nothing."""
-    viewer_gone = False
 
     def run(self) -> int:
         # before the session opens, whose threads inherit both: one Zenoh receiving thread
@@ -680,8 +683,11 @@ class RerunBridge(Agent):
         os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
         idle_priority()
         code = super().run()
-        if self.viewer_gone:
-            os._exit(code)  # rather than wait seconds at exit for a viewer that went away
+        if self.args.rerun in VIEWERS:  # the exit closes the recording (the file gets its
+            # footer), unless a viewer that stopped reading holds that up: then, at most this
+            watchdog = threading.Timer(EXIT_WAIT_S, os._exit, (code,))
+            watchdog.daemon = True
+            watchdog.start()
         return code
 
     @classmethod
@@ -696,6 +702,9 @@ class RerunBridge(Agent):
                             "where the viewer listens (default: %(default)s)")
         parser.add_argument("--web-port", type=int, default=9090,
                             help="serve: the web viewer's HTTP port (default: %(default)s)")
+        parser.add_argument("--queue", type=int, default=QUEUE_MAX, metavar="N",
+                            help="messages that may wait for the bridge; when more come, the "
+                            "oldest are let go and counted as dropped (default: %(default)s)")
         parser.add_argument("--shape-every", type=int, default=10, metavar="N",
                             help="draw the arm's shape (the 3D scene, the tip, the distance to "
                             "the target, curvature and bending angle) every Nth tick "
@@ -716,7 +725,7 @@ class RerunBridge(Agent):
         self.agents_logged = self.agents
         prefix = keys.prefix(self.arm)
         self.inbox = self.session.declare_subscriber(
-            f"{prefix}/**", zenoh.handlers.RingChannel(QUEUE_MAX))
+            f"{prefix}/**", zenoh.handlers.RingChannel(max(self.args.queue, 1)))
         self.liveliness = self.session.liveliness().declare_subscriber(
             f"{prefix}/{keys.AGENTS_ANY}", lambda _: self.changed.set(), history=True)
         self.querier = threading.Thread(target=self.query_agents, name="agents", daemon=True)
@@ -747,14 +756,14 @@ class RerunBridge(Agent):
         """Log what has come since the last round, then send it."""
         if self.recorder is None:
             return
-        for _ in range(QUEUE_MAX):
+        for _ in range(max(self.args.queue, 1)):
             sample = self.inbox.try_recv()
             if sample is None:
                 break
             self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
         else:  # the ring was full: Zenoh let the oldest go
-            self._drop("**", f"the bridge fell behind by {QUEUE_MAX} messages; older ones "
-                       "were let go")
+            self._drop("**", f"the bridge fell behind by {self.args.queue} messages; older "
+                       "ones were let go")
         if self.agents is not self.agents_logged:
             self.agents_logged = self.agents
             self.recorder.network(self.agents_logged)
@@ -781,7 +790,6 @@ class RerunBridge(Agent):
         try:
             self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         except RuntimeError as e:  # the file has it all; a viewer that went away has not
-            self.viewer_gone = True
             self.log.warning("the viewer did not take everything within %.1f s: %s",
                              FLUSH_TIMEOUT_S, e)
         usage = resource.getrusage(resource.RUSAGE_SELF)

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+import warnings
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
@@ -173,9 +174,11 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def headless_viewer(size: str = "1600x1000") -> Iterator[tuple[ViewerClient, int]]:
-    """The real viewer, headless (no window, no display), and its port; skips the test when
-    this machine has no Vulkan driver for it."""
+def headless_viewer(size: str = "1600x1000"
+                    ) -> Iterator[tuple[ViewerClient, int, subprocess.Popen]]:
+    """The real viewer, headless (no window, no display), its port and its process (the
+    leader of its process group); skips the test when this machine has no Vulkan driver
+    for it."""
     reason = vulkan_missing()
     if reason:
         pytest.skip(reason)
@@ -195,9 +198,11 @@ def headless_viewer(size: str = "1600x1000") -> Iterator[tuple[ViewerClient, int
             return None
 
     try:
-        yield wait_for(connected, 30, "the headless viewer"), port
+        yield wait_for(connected, 30, "the headless viewer"), port, viewer
     finally:  # the `rerun` script runs the viewer binary as its child: stop them both
-        os.killpg(viewer.pid, signal.SIGTERM)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(viewer.pid, signal.SIGCONT)
+            os.killpg(viewer.pid, signal.SIGTERM)
         try:
             viewer.wait(10)
         except subprocess.TimeoutExpired:
@@ -208,7 +213,7 @@ def headless_viewer(size: str = "1600x1000") -> Iterator[tuple[ViewerClient, int
 def render(rrd: Path, png: Path, tick: int, size: str = "1600x1000") -> None:
     """Render the recording `rrd` at `tick` with the headless viewer into `png` (also how
     docs/rerun.png is made)."""
-    with headless_viewer(size) as (client, _):
+    with headless_viewer(size) as (client, _, _):
         client.open(str(rrd))
         wait_for(lambda: not client.get_state().loading, 30, "the recording to load")
         client.set_time(rb.TICK, sequence=tick, play_state="paused")
@@ -258,11 +263,72 @@ def test_a_bad_payload_is_dropped_and_counted_and_the_bridge_goes_on(spawn, clie
     assert logged[0]["sim_time"] == 500_000_000 and "tick" not in logged[0]  # realtime
 
 
+def test_a_bridge_that_falls_behind_lets_the_oldest_go_counts_it_and_goes_on(
+        spawn, client, tmp_path):
+    """More messages in one round than may wait (`--queue 50`): the newest are logged."""
+    bridge = spawn("agents.rerun_bridge", "--run-dir", str(tmp_path), "--queue", "50")
+    wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
+                         for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+    key = keys.MOTOR_STATE.on("arm0")
+
+    def state(n: int) -> bytes:
+        return encode(MotorState(t=0.02 * n, tick=n, pull_mm=(float(n),) * 9,
+                                 current_ma=(0.0,) * 9, temperature_c=(30.0,) * 9,
+                                 hw_error=(0,) * 9, torque_on=True))
+
+    burst = [state(n) for n in range(2000)]
+    publisher = client.declare_publisher(key)
+    for payload in burst:  # far faster than the bridge's round of 0.5 s
+        publisher.put(payload)
+    info = lambda: next(a for a in list_agents(client, "arm0") if a.name == "rerun_bridge")  # noqa: E731
+    wait_for(lambda: info().dropped_payloads > 0, 10, "the bridge to count what it let go")
+    assert bridge.poll() is None
+    bridge.send_signal(signal.SIGTERM)
+    assert bridge.wait(10) == 0
+    ticks = [r["tick"] for r in read(tmp_path / rb.RECORDING)[rb.PRESENT] if "tick" in r]
+    assert 0 < len(ticks) < len(burst) and ticks[-1] == len(burst) - 1  # the newest kept
+
+
+@pytest.mark.parametrize("stop", [signal.SIGKILL, signal.SIGSTOP], ids=["quits", "hangs"])
+def test_a_viewer_that_goes_away_leaves_the_recording_whole(stop, spawn, client, tmp_path):
+    """The viewer dies, or stops reading: the bridge goes on, and exits in time with every
+    message in the saved recording, which has its footer when the viewer died."""
+    with headless_viewer("800x600") as (viewer, viewer_port, process):
+        bridge = spawn("agents.rerun_bridge", "--run-dir", str(tmp_path), "--rerun", "connect",
+                       "--rerun-url", f"rerun+http://127.0.0.1:{viewer_port}/proxy")
+        wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
+                             for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+
+        def sent(tick: int) -> bytes:
+            return encode(Proximity(t=0.02 * tick, tick=tick, range_mm=(120.0, None, 80.0),
+                                    status=(0, 2, 0)))
+
+        def tick_shown() -> int | None:
+            client.put(keys.SENSOR_PROXIMITY.on("arm0"), sent(7))
+            return next((t.end for r in viewer.get_state().recordings for t in r.timelines
+                         if t.name == rb.TICK), None)
+
+        wait_for(tick_shown, 20, "the viewer to show tick 7")
+        os.killpg(process.pid, stop)
+        for tick in range(8, 2000):
+            client.put(keys.SENSOR_PROXIMITY.on("arm0"), sent(tick))
+        time.sleep(1.5)  # three of the bridge's rounds
+        assert bridge.poll() is None
+        bridge.send_signal(signal.SIGTERM)
+        assert bridge.wait(10) == 0
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        ticks = {r["tick"] for r in read(tmp_path / rb.RECORDING)[rb.RANGES] if "tick" in r}
+    assert set(range(8, 2000)) <= ticks
+    if stop == signal.SIGKILL:
+        assert not [w for w in said if "footer" in str(w.message)]
+
+
 @pytest.mark.parametrize("output", ["connect", "serve"])
 def test_a_viewer_watches_live(output, spawn, client, tmp_path):
     """`connect`: the bridge sends to a running viewer; `serve`: a viewer (or the web
     viewer, whose page is served too) connects to the bridge."""
-    with headless_viewer("800x600") as (viewer, viewer_port):
+    with headless_viewer("800x600") as (viewer, viewer_port, _):
         grpc_port, web_port = free_port(), free_port()
         url = f"rerun+http://127.0.0.1:{viewer_port if output == 'connect' else grpc_port}/proxy"
         spawn("agents.rerun_bridge", "--run-dir", str(tmp_path), "--rerun", output,
