@@ -74,3 +74,18 @@ def test_a_used_run_folder_is_refused_unless_overwritten(tmp_path):
               free_endpoint(), "--timeout", "1", "--out", str(tmp_path), "--overwrite")
     assert "no episode result" in out.stdout
     assert not (tmp_path / "knowledge.arm0.msgpack").exists()
+
+
+def test_hardware_without_its_devices_says_which_is_missing_and_what_to_check(tmp_path):
+    """The first run on a bench where the servos' port or the sensors' bus is not there."""
+    out = run("--hardware", "--listen", free_endpoint(), "--out", str(tmp_path), "--quiet",
+              "--set", 'motors.port="/dev/ttyNOPE"', "--set", "sensors.i2c_bus=99",
+              "--timeout", "60", timeout=120)
+    assert out.returncode == 1
+    servos = "agent dynamixel (drivers.dynamixel) could not start" in out.stdout
+    sensors = "agent proximity (drivers.proximity) could not start" in out.stdout
+    assert servos or sensors, out.stdout
+    if servos:
+        assert "/dev/ttyNOPE" in out.stdout and "ls /dev/ttyUSB*" in out.stdout
+    if sensors:
+        assert "/dev/i2c-99" in out.stdout and "ls /dev/i2c-*" in out.stdout
