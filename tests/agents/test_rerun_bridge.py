@@ -33,7 +33,7 @@ from agents import rerun_bridge as rb
 from agents.knowledge import load
 from tendril import keys
 from tendril.__main__ import list_agents
-from tendril.messages import MotorState, Proximity, encode
+from tendril.messages import AgentInfo, MotorState, Proximity, encode
 from tests.conftest import ROOT, free_endpoint, wait_for
 
 AGENTS = ("sim", "circumnutation", "bend", "resist", "knowledge", "reach", "arbiter",
@@ -232,17 +232,26 @@ def test_the_recording_renders_headless_into_a_picture_of_the_arm(episode, tmp_p
     assert orange.sum() > 200  # the arm, drawn in the truth's colour
 
 
+def bridge_info(client) -> AgentInfo:
+    return next(a for a in list_agents(client, "arm0") if a.name == "rerun_bridge")
+
+
+def bridge_live(client) -> AgentInfo:
+    """The bridge's info, once it answers as live."""
+    return wait_for(lambda: next((a for a in list_agents(client, "arm0")
+                                  if a.name == "rerun_bridge" and a.pid > 0), None),
+                    20, "the bridge to be live")
+
+
 def test_a_bad_payload_is_dropped_and_counted_and_the_bridge_goes_on(spawn, client, tmp_path):
     bridge = spawn("agents.rerun_bridge", "--run-dir", str(tmp_path))
-    wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
-                         for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+    bridge_live(client)
     state = MotorState(t=0.5, tick=-1, pull_mm=(1.0,) * 9, current_ma=(0.0,) * 9,
                        temperature_c=(30.0,) * 9, hw_error=(0,) * 9, torque_on=True)
     key = keys.MOTOR_STATE.on("arm0")
 
     def dropped() -> int:
-        info = next(a for a in list_agents(client, "arm0") if a.name == "rerun_bridge")
-        return info.dropped_payloads
+        return bridge_info(client).dropped_payloads
 
     def garbage_counted() -> bool:  # sent again until the bridge's subscription is known
         client.put(key, b"\xc1 not msgpack")
@@ -267,8 +276,7 @@ def test_a_bridge_that_falls_behind_lets_the_oldest_go_counts_it_and_goes_on(
         spawn, client, tmp_path):
     """More messages in one round than may wait (`--queue 50`): the newest are logged."""
     bridge = spawn("agents.rerun_bridge", "--run-dir", str(tmp_path), "--queue", "50")
-    wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
-                         for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+    bridge_live(client)
     key = keys.MOTOR_STATE.on("arm0")
 
     def state(n: int) -> bytes:
@@ -280,8 +288,8 @@ def test_a_bridge_that_falls_behind_lets_the_oldest_go_counts_it_and_goes_on(
     publisher = client.declare_publisher(key)
     for payload in burst:  # far faster than the bridge's round of 0.5 s
         publisher.put(payload)
-    info = lambda: next(a for a in list_agents(client, "arm0") if a.name == "rerun_bridge")  # noqa: E731
-    wait_for(lambda: info().dropped_payloads > 0, 10, "the bridge to count what it let go")
+    wait_for(lambda: bridge_info(client).dropped_payloads > 0, 10,
+             "the bridge to count what it let go")
     assert bridge.poll() is None
     bridge.send_signal(signal.SIGTERM)
     assert bridge.wait(10) == 0
@@ -296,8 +304,7 @@ def test_a_viewer_that_goes_away_leaves_the_recording_whole(stop, spawn, client,
     with headless_viewer("800x600") as (viewer, viewer_port, process):
         bridge = spawn("agents.rerun_bridge", "--run-dir", str(tmp_path), "--rerun", "connect",
                        "--rerun-url", f"rerun+http://127.0.0.1:{viewer_port}/proxy")
-        wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
-                             for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+        bridge_live(client)
 
         def sent(tick: int) -> bytes:
             return encode(Proximity(t=0.02 * tick, tick=tick, range_mm=(120.0, None, 80.0),
@@ -333,8 +340,7 @@ def test_a_viewer_watches_live(output, spawn, client, tmp_path):
         url = f"rerun+http://127.0.0.1:{viewer_port if output == 'connect' else grpc_port}/proxy"
         spawn("agents.rerun_bridge", "--run-dir", str(tmp_path), "--rerun", output,
               "--rerun-url", url, "--web-port", str(web_port))
-        wait_for(lambda: any(a.name == "rerun_bridge" and a.pid > 0
-                             for a in list_agents(client, "arm0")), 20, "the bridge to be live")
+        bridge_live(client)
         if output == "serve":
             page = urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5).read()
             assert b"<html" in page.lower()
