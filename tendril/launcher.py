@@ -348,7 +348,8 @@ class Launcher:
             f"reached {'yes' if result.reached else 'no'}, "
             f"best sensed {'-' if best is None else f'{best:.1f} mm'}, "
             f"final distance {'-' if final is None else f'{final:.1f} mm'}, "
-            f"{result.ticks} ticks in {result.wall_s:.1f} s -> {self.out / 'summary.json'}"
+            f"{f'{result.ticks} ticks' if result.ticks else 'realtime'} in "
+            f"{result.wall_s:.1f} s -> {self.out / 'summary.json'}"
         )
 
     def _stop_all(self) -> None:

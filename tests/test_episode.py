@@ -43,6 +43,16 @@ def test_an_unobservable_target_ends_not_reached(tmp_path):
     assert summary["final_distance_mm"] > 50.0
 
 
+def test_a_realtime_episode_explores_and_reaches_on_the_wall_clock(tmp_path):
+    """As on the arm: every agent on events, the simulator stepping every 20 ms of wall
+    time. Two rotations, from 67 mm away at rest."""
+    summary, stdout = episode(tmp_path, "realtime", "--realtime",
+                              "--set", "controller.rotations=2")
+    assert summary["ticks"] == 0 and "realtime in" in stdout
+    assert summary["best_sensed_mm"] is not None
+    assert summary["final_distance_mm"] < 30.0, stdout
+
+
 @pytest.mark.parametrize("strategy", ["constant"])
 def test_the_same_seed_gives_the_same_episode(tmp_path, strategy):
     first, _ = episode(tmp_path, "a", "--seed", "5", "--strategy", strategy)
