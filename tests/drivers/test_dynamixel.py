@@ -10,11 +10,13 @@ import threading
 import msgpack
 import pytest
 
+from agents.bend import agonist_pulls
 from drivers import xm430
 from sim.dynamixel_emulator import SYNC_WRITE, DynamixelBus, Servo
 from tendril import keys
 from tendril.__main__ import list_agents
-from tendril.messages import Estop, MotorGoal, MotorState, decode, encode
+from tendril.config import Robot
+from tendril.messages import BendCmd, Estop, MotorGoal, MotorState, decode, encode
 from tests.conftest import wait_for
 
 IDS = (11, 12, 13, 14, 15, 16, 17, 18, 19)
@@ -184,3 +186,25 @@ def test_a_missing_port_is_named_and_the_driver_exits_1(spawn, config, tmp_path)
     assert proc.wait(START_S) == 1
     output = proc.stdout.read()
     assert f"cannot open the servo port {port}" in output and "dialout" in output
+
+
+def test_the_behaviours_bend_the_arm_through_the_driver(driver, spawn, client, config, bus):
+    """The --hardware chain on emulated servos, in realtime: bend/cmd -> bend -> pull/bend ->
+    resist, arbiter -> motor/goal -> the driver -> the servos, whose positions come back as
+    motor/state (which resist reads)."""
+    _, states = driver
+    for module in ("agents.bend", "agents.resist", "agents.arbiter"):
+        spawn(module, "--config", config(bus.port))
+    wait_for(lambda: {"bend", "resist", "arbiter"} <= {a.name for a in list_agents(client, "arm0")
+                                                        if a.pid > 0},
+             START_S, "the behaviours to be live")
+    want_mm = agonist_pulls(math.radians(60.0), 4.0, Robot())  # bend's own rule
+    command = encode(BendCmd(direction_rad=math.radians(60.0), amplitude_mm=4.0, source="test"))
+
+    def bent() -> bool:
+        client.put(keys.BEND_CMD.on("arm0"), command)
+        return states.last.pull_mm == pytest.approx(want_mm, abs=0.05)
+
+    wait_for(bent, 30, f"the servos at bend's pulls {want_mm}; last {states.last}")
+    assert sum(want_mm > 0) == 6  # two routes of every section: a principal direction
+    assert goal_registers(bus) != list(START_TICKS)
