@@ -253,7 +253,9 @@ class Agent:
         try:
             self._declare()
             self.setup()
-            if not self._exit_code:
+            if not self._exit_code:  # live only once set up: a failed start is not a crash
+                self._tokens.append(self.session.liveliness().declare_token(
+                    f"{keys.prefix(self.arm)}/{keys.agent(self.name)}"))
                 self.log.info("%s live on %s (pid %d)", self.name, endpoint, os.getpid())
                 self._loop()
             self.teardown()
@@ -266,7 +268,7 @@ class Agent:
 
     def _declare(self) -> None:
         s, arm = self.session, self.arm
-        self._tokens = [s.liveliness().declare_token(f"{keys.prefix(arm)}/{keys.agent(self.name)}")]
+        self._tokens = []
         for expr, key in self._outputs.items():
             # BLOCK, not zenoh's default DROP: a phase change or a tick lost to a full
             # queue on a loaded machine stalls the controller; the rates are small.

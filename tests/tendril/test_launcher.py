@@ -81,7 +81,7 @@ def test_hardware_without_its_devices_says_which_is_missing_and_what_to_check(tm
     out = run("--hardware", "--listen", free_endpoint(), "--out", str(tmp_path), "--quiet",
               "--set", 'motors.port="/dev/ttyNOPE"', "--set", "sensors.i2c_bus=99",
               "--timeout", "60", timeout=120)
-    assert out.returncode == 1
+    assert out.returncode == 1, out.stdout
     servos = "agent dynamixel (drivers.dynamixel) could not start" in out.stdout
     sensors = "agent proximity (drivers.proximity) could not start" in out.stdout
     assert servos or sensors, out.stdout
