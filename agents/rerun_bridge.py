@@ -664,7 +664,9 @@ def viewer(args: argparse.Namespace, log: logging.Logger) -> list[Any]:
 def idle_priority() -> None:
     """Run the calling thread, and the threads it starts, on CPU time the control loop
     leaves idle: Linux's SCHED_IDLE (the least weight, never preempting), elsewhere the
-    lowest priority. Zenoh's threads too: receiving costs the bridge as much as logging."""
+    lowest priority. Zenoh's threads too: receiving costs the bridge as much as logging.
+    Priority is not isolation: on a small VM the loop still feels the bridge's CPU
+    (docs/rerun.md), so the bridge is kept cheap as well."""
     if hasattr(os, "SCHED_IDLE"):
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     else:
@@ -724,8 +726,9 @@ class RerunBridge(Agent):
         """The newest answer of the agents' info queryables, written by the querier thread."""
         self.agents_logged = self.agents
         prefix = keys.prefix(self.arm)
+        self.queue = max(self.args.queue, 1)
         self.inbox = self.session.declare_subscriber(
-            f"{prefix}/**", zenoh.handlers.RingChannel(max(self.args.queue, 1)))
+            f"{prefix}/**", zenoh.handlers.RingChannel(self.queue))
         self.liveliness = self.session.liveliness().declare_subscriber(
             f"{prefix}/{keys.AGENTS_ANY}", lambda _: self.changed.set(), history=True)
         self.querier = threading.Thread(target=self.query_agents, name="agents", daemon=True)
@@ -756,13 +759,13 @@ class RerunBridge(Agent):
         """Log what has come since the last round, then send it."""
         if self.recorder is None:
             return
-        for _ in range(max(self.args.queue, 1)):
+        for _ in range(self.queue):
             sample = self.inbox.try_recv()
             if sample is None:
                 break
             self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
         else:  # the ring was full: Zenoh let the oldest go
-            self._drop("**", f"the bridge fell behind by {self.args.queue} messages; older "
+            self._drop("**", f"the bridge fell behind by {self.queue} messages; older "
                        "ones were let go")
         if self.agents is not self.agents_logged:
             self.agents_logged = self.agents
