@@ -6,7 +6,8 @@ Start. Open the port; ping every id of `motors.ids` and check that each is an
 XM430-W210 (model 1030) without a hardware error; then per servo: torque off,
 Operating Mode 5, current-based position control (multi-turn like extended position
 mode 4, and the only position mode that applies the current limit: e-Manual,
-Current Limit(38)), Current Limit and Goal Current from `motors.current_limit_ma`,
+Current Limit(38)), a velocity-based profile (Drive Mode bit 2 cleared; the
+direction bit is left as it is), Current Limit and Goal Current from `motors.current_limit_ma`,
 Profile Velocity and Acceleration from the config (after the mode: a mode change
 resets them), and indirect addresses that gather what a cycle reads into one block.
 EEPROM registers are written only when they differ (they live in flash).
@@ -162,6 +163,8 @@ class ServoChain:
                 faults[dxl_id] = describe_hw_error(bits)
                 continue
             self._write_eeprom(dxl_id, xm430.OPERATING_MODE, xm430.CURRENT_BASED_POSITION_MODE)
+            drive_mode = self._read(dxl_id, xm430.DRIVE_MODE)  # the profile in rpm, not ms
+            self._write_eeprom(dxl_id, xm430.DRIVE_MODE, drive_mode & ~xm430.TIME_BASED_PROFILE)
             self._write_eeprom(dxl_id, xm430.CURRENT_LIMIT, limit)
             self._write_bytes(dxl_id, xm430.INDIRECT_ADDRESS_1.address, indirect,
                               "Indirect Address 1..")

@@ -30,6 +30,10 @@ ID = Register("ID", 7, 1)
 BAUD_RATE = Register("Baud Rate", 8, 1)
 RETURN_DELAY_TIME = Register("Return Delay Time", 9, 1)
 """2 us per unit; 250 (0.5 ms) from the factory."""
+DRIVE_MODE = Register("Drive Mode", 10, 1)
+"""Bit 0 reverses the direction of rotation; bit 2 (TIME_BASED_PROFILE) makes Profile
+Velocity and Acceleration times in ms instead of velocities (e-Manual, Drive Mode(10))."""
+TIME_BASED_PROFILE = 0x04
 OPERATING_MODE = Register("Operating Mode", 11, 1)
 CURRENT_LIMIT = Register("Current Limit", 38, 2)
 """CURRENT_UNIT_MA per unit, 0 to CURRENT_LIMIT_MAX; used in current and current-based

@@ -93,6 +93,17 @@ def driver(spawn, client, bus, config):
     return proc, states
 
 
+def test_a_time_based_profile_is_switched_to_velocity_and_a_reversed_servo_stays_so(
+        spawn, client, bus, config):
+    servo = bus.servos[IDS[0]]
+    servo.poke(xm430.DRIVE_MODE, 0x01 | xm430.TIME_BASED_PROFILE)  # reversed, profile in ms
+    states = States(client)
+    proc = spawn("drivers.dynamixel", "--config", config(bus.port))
+    wait_for(lambda: states.last or proc.poll() is not None, START_S, "the first motor/state")
+    assert servo.peek(xm430.DRIVE_MODE) == 0x01
+    assert all(bus.servos[i].peek(xm430.DRIVE_MODE) == 0 for i in IDS[1:])
+
+
 def test_start_holds_every_servo_where_it_is_with_the_configured_profile(driver, bus):
     _, states = driver
     state = states.last
