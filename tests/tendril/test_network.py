@@ -32,7 +32,8 @@ def test_messages_flow_between_two_agents_through_the_launchers_router(launch, t
         decode(BendCmd, s.payload.to_bytes())))
     session.declare_subscriber(keys.pull("listener").on("arm0"), lambda s: pulls.append(
         decode(Pull, s.payload.to_bytes())))
-    wait_for(lambda: len(pulls) >= 20, 10, "20 pulls from the listener")
+    wait_for(lambda: len(pulls) >= 20 and len(commands) >= 20, 10,
+             "20 commands from the talker and 20 pulls from the listener")
     session.close()
     assert all(p.pull_mm[0] == 1.0 and p.pull_mm[1:] == (0.0,) * 8 for p in pulls)
     # the talker's commands are numbered; every one of them was seen in order
