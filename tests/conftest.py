@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from tendril import bus
+from tendril import bus, keys
+from tendril.messages import Message, decode
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -34,6 +35,40 @@ def wait_for(predicate: Callable[[], object], timeout_s: float, what: str) -> ob
             return value
         time.sleep(0.02)
     pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class Heard:
+    """The decoded messages of one key of arm0, as a subscriber of `session` hears them:
+    `heard()` all so far, `len(heard)`, `heard.last`."""
+
+    def __init__(self, session, key: keys.Key) -> None:
+        self._key = key
+        self._got: list[Message] = []
+        self._lock = threading.Lock()
+        self._subscriber = session.declare_subscriber(key.on("arm0"), self._keep)
+
+    def _keep(self, sample) -> None:
+        msg = decode(self._key.message, sample.payload.to_bytes())
+        with self._lock:
+            self._got.append(msg)
+
+    def __call__(self) -> list[Message]:
+        with self._lock:
+            return list(self._got)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._got)
+
+    @property
+    def last(self) -> Message | None:
+        with self._lock:
+            return self._got[-1] if self._got else None
+
+    def after(self, count: int, timeout_s: float = 10) -> Message:
+        """The newest message once more than `count` have been heard."""
+        wait_for(lambda: len(self) > count, timeout_s, f"{self._key.expr} #{count + 1}")
+        return self.last
 
 
 def python(*args: str, **kwargs) -> subprocess.Popen:

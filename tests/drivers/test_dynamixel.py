@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import signal
-import threading
 
 import msgpack
 import pytest
@@ -16,8 +15,8 @@ from sim.dynamixel_emulator import SYNC_WRITE, DynamixelBus, Servo
 from tendril import keys
 from tendril.__main__ import list_agents
 from tendril.config import Robot
-from tendril.messages import BendCmd, Estop, MotorGoal, MotorState, decode, encode
-from tests.conftest import wait_for
+from tendril.messages import BendCmd, Estop, MotorGoal, encode
+from tests.conftest import Heard, wait_for
 
 IDS = (11, 12, 13, 14, 15, 16, 17, 18, 19)
 DIRECTION = (1, -1, 1, 1, -1, 1, 1, 1, -1)
@@ -35,33 +34,6 @@ def goal_registers(bus: DynamixelBus) -> list[int]:
 
 def torque(bus: DynamixelBus) -> list[int]:
     return [bus.servos[i].peek(xm430.TORQUE_ENABLE) for i in IDS]
-
-
-class States:
-    """The motor/state messages heard."""
-
-    def __init__(self, session) -> None:
-        self.got: list[MotorState] = []
-        self.lock = threading.Lock()
-        self.sub = session.declare_subscriber(keys.MOTOR_STATE.on("arm0"), self._keep)
-
-    def _keep(self, sample) -> None:
-        with self.lock:
-            self.got.append(decode(MotorState, sample.payload.to_bytes()))
-
-    def __len__(self) -> int:
-        with self.lock:
-            return len(self.got)
-
-    @property
-    def last(self) -> MotorState | None:
-        with self.lock:
-            return self.got[-1] if self.got else None
-
-    def after(self, count: int) -> MotorState:
-        """The next state once `count` have been heard."""
-        wait_for(lambda: len(self) > count, 10, f"motor/state #{count + 1}")
-        return self.last
 
 
 @pytest.fixture
@@ -86,7 +58,7 @@ def config(tmp_path):
 def driver(spawn, client, bus, config):
     """The driver started on the emulated bus; (process, motor/state listener) once it
     publishes."""
-    states = States(client)
+    states = Heard(client, keys.MOTOR_STATE)
     proc = spawn("drivers.dynamixel", "--config", config(bus.port))
     wait_for(lambda: states.last or proc.poll() is not None, START_S, "the first motor/state")
     assert proc.poll() is None, proc.stdout.read()
@@ -97,7 +69,7 @@ def test_a_time_based_profile_is_switched_to_velocity_and_a_reversed_servo_stays
         spawn, client, bus, config):
     servo = bus.servos[IDS[0]]
     servo.poke(xm430.DRIVE_MODE, 0x01 | xm430.TIME_BASED_PROFILE)  # reversed, profile in ms
-    states = States(client)
+    states = Heard(client, keys.MOTOR_STATE)
     proc = spawn("drivers.dynamixel", "--config", config(bus.port))
     wait_for(lambda: states.last or proc.poll() is not None, START_S, "the first motor/state")
     assert servo.peek(xm430.DRIVE_MODE) == 0x01

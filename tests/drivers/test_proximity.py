@@ -7,7 +7,6 @@ import itertools
 import logging
 import statistics
 import subprocess
-import threading
 import time
 
 import pytest
@@ -17,8 +16,7 @@ from drivers import vl53l0x as reg
 from drivers.proximity import ProximityError, Ranging, answers, open_bus, place_sensors
 from tendril import keys, ranging
 from tendril.config import Sensors
-from tendril.messages import Proximity, decode
-from tests.conftest import python, wait_for
+from tests.conftest import Heard, python, wait_for
 from tests.drivers.vl53l0x_emulator import EmulatedBus, EmulatedVL53L0X
 
 ADDRESSES = (0x30, 0x31, 0x32)
@@ -124,23 +122,6 @@ def test_a_sensor_that_keeps_failing_stops_the_driver_naming_it() -> None:
 # -- the process -----------------------------------------------------------------------------
 
 
-class Listen:
-    """Collects the sensor/proximity messages."""
-
-    def __init__(self, session) -> None:
-        self.got: list[Proximity] = []
-        self.lock = threading.Lock()
-        self.sub = session.declare_subscriber(keys.SENSOR_PROXIMITY.on("arm0"), self._keep)
-
-    def _keep(self, sample) -> None:
-        with self.lock:
-            self.got.append(decode(Proximity, sample.payload.to_bytes()))
-
-    def __call__(self) -> list[Proximity]:
-        with self.lock:
-            return list(self.got)
-
-
 def finish(proc: subprocess.Popen, timeout_s: float = 30.0) -> tuple[int, str]:
     try:
         out, _ = proc.communicate(timeout=timeout_s)
@@ -152,7 +133,7 @@ def finish(proc: subprocess.Popen, timeout_s: float = 30.0) -> tuple[int, str]:
 
 
 def test_driver_publishes_the_emulated_ranges(spawn, client) -> None:
-    listen = Listen(client)
+    listen = Heard(client, keys.SENSOR_PROXIMITY)
     proc = spawn("drivers.proximity", "--bus-factory", f"{EMULATOR}:bench_three")
     got = wait_for(lambda: len(listen()) >= 20 and listen(), 30, "20 proximity readings")
     assert proc.poll() is None
@@ -182,7 +163,7 @@ def test_a_missing_sensor_stops_the_process_naming_it(spawn) -> None:
 
 
 def test_a_sensor_dying_while_ranging_stops_the_process(spawn, client) -> None:
-    listen = Listen(client)
+    listen = Heard(client, keys.SENSOR_PROXIMITY)
     code, out = finish(spawn("drivers.proximity", "--bus-factory",
                              f"{EMULATOR}:bench_sensor_2_dies"))
     assert code != 0

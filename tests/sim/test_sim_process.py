@@ -1,15 +1,14 @@
 """The simulator process driven through a real router, in lockstep and in realtime."""
 
 import math
-import threading
 import time
 
 import numpy as np
 import pytest
 
 from tendril import config, keys, kinematics
-from tendril.messages import Clock, MotorGoal, MotorState, Proximity, SimTruth, decode, encode
-from tests.conftest import wait_for
+from tendril.messages import MotorGoal, encode
+from tests.conftest import Heard, wait_for
 
 GOAL = (4.0, 0.0, 0.0, 8.0, 0.0, 0.0, 12.0, 0.0, 0.0)
 
@@ -44,27 +43,18 @@ def bench(tmp_path):
 
 
 class Listen:
-    """Collects the decoded messages of some keys."""
+    """The decoded messages of some keys: `listen[key]`, those of `key` so far."""
 
-    def __init__(self, session, *pairs):
-        self.got = {k.expr: [] for k, _ in pairs}
-        self.lock = threading.Lock()
-        self.subs = [session.declare_subscriber(k.on("arm0"), self._keep(k)) for k, _ in pairs]
+    def __init__(self, session, *watched: keys.Key):
+        self.heard = {key: Heard(session, key) for key in watched}
 
-    def _keep(self, key):
-        def keep(sample):
-            with self.lock:
-                self.got[key.expr].append(decode(key.message, sample.payload.to_bytes()))
-        return keep
-
-    def __getitem__(self, key):
-        with self.lock:
-            return list(self.got[key.expr])
+    def __getitem__(self, key: keys.Key) -> list:
+        return self.heard[key]()
 
 
 def test_lockstep_advances_one_tick_per_goal_and_tracks_it(spawn, client, bench):
-    listen = Listen(client, (keys.CLOCK, Clock), (keys.MOTOR_STATE, MotorState),
-                    (keys.SENSOR_PROXIMITY, Proximity), (keys.SIM_TRUTH, SimTruth))
+    listen = Listen(client, keys.CLOCK, keys.MOTOR_STATE, keys.SENSOR_PROXIMITY,
+                    keys.SIM_TRUTH)
     spawn("sim", "--config", bench(lockstep=True))
     wait_for(lambda: listen[keys.CLOCK], 20, "tick 0 of the simulator")
     reading = listen[keys.SENSOR_PROXIMITY][-1]
@@ -95,7 +85,7 @@ def test_lockstep_advances_one_tick_per_goal_and_tracks_it(spawn, client, bench)
 
 
 def test_realtime_steps_on_the_wall_clock_toward_the_latest_goal(spawn, client, bench):
-    listen = Listen(client, (keys.MOTOR_STATE, MotorState), (keys.CLOCK, Clock))
+    listen = Listen(client, keys.MOTOR_STATE, keys.CLOCK)
     spawn("sim", "--config", bench(lockstep=False))
     wait_for(lambda: len(listen[keys.MOTOR_STATE]) > 5, 20, "realtime motor states")
     goal = client.declare_publisher(keys.MOTOR_GOAL.on("arm0"))
@@ -113,7 +103,7 @@ def test_realtime_steps_on_the_wall_clock_toward_the_latest_goal(spawn, client, 
 def test_disturbances_move_the_target_and_offset_a_tendon(spawn, client, bench):
     from tendril.messages import SimDisturb, Target
 
-    listen = Listen(client, (keys.SENSOR_PROXIMITY, Proximity), (keys.SIM_TRUTH, SimTruth))
+    listen = Listen(client, keys.SENSOR_PROXIMITY, keys.SIM_TRUTH)
     spawn("sim", "--config", bench(lockstep=False))
     wait_for(lambda: listen[keys.SENSOR_PROXIMITY] and
              listen[keys.SENSOR_PROXIMITY][-1].range_mm[0] is not None, 20, "the target seen")
