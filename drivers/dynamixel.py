@@ -239,7 +239,7 @@ class ServoChain:
             data, result, error = self.packets.readTxRx(self.port, dxl_id, register.address,
                                                        register.size)
             self._check(dxl_id, result, error, f"reading {register.name}")
-            return int.from_bytes(bytes(data), "little", signed=register.signed)
+            return xm430.from_bytes(register, data)
 
         return self._retried(read)
 

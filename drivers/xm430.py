@@ -96,6 +96,11 @@ def to_bytes(register: Register, value: int) -> list[int]:
     return list(int(value).to_bytes(register.size, "little", signed=register.signed))
 
 
+def from_bytes(register: Register, data: bytes | list[int]) -> int:
+    """The register's value from its little-endian bytes; the inverse of `to_bytes`."""
+    return int.from_bytes(bytes(data), "little", signed=register.signed)
+
+
 def from_unsigned(register: Register, raw: int) -> int:
     """The register's value from the unsigned number the SDK returns."""
     if register.signed and raw >= 1 << (8 * register.size - 1):

@@ -104,7 +104,7 @@ class Servo:
     def peek(self, register: xm430.Register) -> int:
         """The register's value, as the servo holds it."""
         raw = self.table[register.address:register.address + register.size]
-        return int.from_bytes(raw, "little", signed=register.signed)
+        return xm430.from_bytes(register, raw)
 
     def poke(self, register: xm430.Register, value: int) -> None:
         """Set a register from the servo's side (read-only ones included)."""
