@@ -284,7 +284,6 @@ class Dynamixel(Agent):
 
     publishes = (keys.MOTOR_STATE,)
     chain: ServoChain | None = None
-    ready = False
     estop_reason: str | None = None
     failures_in_a_row = 0
     failures = 0
@@ -304,14 +303,11 @@ class Dynamixel(Agent):
             return
         self.goal_ticks = self.written_ticks = self.zero_ticks
         self.hw_error = np.zeros(len(motors.ids), np.int64)
-        self.ready = True
         self.log.info("servos %s on %s at %d baud, torque on; zero (taut rest) at ticks %s",
                       list(motors.ids), motors.port, motors.baudrate, self.zero_ticks.tolist())
 
     @on(keys.MOTOR_GOAL)
     def goal(self, goal: MotorGoal) -> None:
-        if not self.ready:
-            return
         if self.estop_reason is not None:
             self.ignored_goals += 1
             if self.ignored_goals == 1:
@@ -322,8 +318,6 @@ class Dynamixel(Agent):
 
     @on(keys.ESTOP)
     def estop(self, msg: Estop) -> None:
-        if not self.ready:
-            return
         self.estop_reason = msg.reason
         self.log.warning("estop (%s): torque off on every servo, the springs straighten the arm;"
                          " goals are ignored until the driver restarts", msg.reason)
@@ -335,8 +329,6 @@ class Dynamixel(Agent):
     @every(lambda cfg: 1.0 / cfg.motors.state_rate_hz)
     def cycle(self) -> None:
         """One bus cycle: the newest goal out if it changed, every servo read, motor/state."""
-        if not self.ready:
-            return
         try:
             if self.estop_reason is None and not np.array_equal(self.goal_ticks,
                                                                  self.written_ticks):
