@@ -31,7 +31,7 @@ class Arbiter(Agent):
     last_t: float | None = None
     estop: str | None = None
 
-    @on(keys.ESTOP)
+    @on(keys.ESTOP, immediate=True)
     def stop_motion(self, msg: Estop) -> None:
         self.estop = msg.reason
         self.log.warning("estop: %s; holding the goal", msg.reason)

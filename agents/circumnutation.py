@@ -45,7 +45,6 @@ class Circumnutation(Agent):
     @on(keys.SENSOR_PROXIMITY)
     def circular_shift(self, reading: Proximity) -> None:
         if not self.exploring:
-            self.publish(keys.PHASE, self.ended)  # the phase stays reach: say so every tick
             return
         c = self.cfg.controller
         if self.ticks == 0:
@@ -57,8 +56,7 @@ class Circumnutation(Agent):
         if step is None or self.passed_minimum(reading.sensed_mm):
             self.exploring = False
             self.log.info("exploration done after %d ticks", self.ticks - 1)
-            self.ended = Phase(t=self.now(), tick=self.tick, phase="reach")
-            self.publish(keys.PHASE, self.ended)
+            self.publish(keys.PHASE, Phase(phase="reach"))
             self.publish(keys.BEND_CMD, self.last)  # hold it: the reaching starts next tick
             return
         direction, amplitude = step

@@ -11,22 +11,24 @@ base to find the configuration that has the least distance with the external sti
 Every `sensor/proximity` reading becomes one KnowledgeRecord: the reading's ranges and
 their least valid one (`Proximity.sensed_mm`), with the bend command (`bend/cmd`), the
 resistance mode (`resist/mode`), each behaviour's pull (`pull/*`), the motors' pulls
-(`motor/state`) and the phase (`phase`) in effect when it was taken (`in_effect`). The
-messages of different keys can reach the agent in either order, a few milliseconds
-apart (they come from different processes, over different links), so a lockstep
-reading is stored 0.2 s after it came, when everything behind
-it has been heard; a tick the simulator sends again is stored once. A realtime reading
-(tick -1) is stored at once, with the newest of everything. The agent only listens and
-answers: it publishes nothing in the control loop and takes no part in the lockstep join.
+(`motor/state`) and the phase (`phase`) in effect when it was taken (`in_effect`). In
+lockstep the agent handles a tick once it has all of it (tendril.lockstep), the reading
+after the other messages of its tick (the handlers' order below), so the record of tick
+n is the same whatever order the messages came in; a tick the simulator sends again is
+stored once. A realtime reading (tick -1) is stored at once, with the newest of
+everything. The agent only listens and answers: it publishes nothing in the control
+loop, so no stage waits for it.
 
 Queryables (replies on the concrete key; a caller's time-out should exceed 2 s; Zenoh 1.x
 separates selector parameters with `;`):
 
 - `knowledge/best?phase=P;until=N` (both optional): the record of least `sensed_mm`, the
   earliest of equals, among the records of phase P and of tick <= N. Until the newest
-  record has reached tick N the reply waits for it, up to 2 s, so that a caller asking
-  as exploration ends gets every record up to that tick. With no sensed record it
-  replies an error starting "no target sensed yet"; a bad parameter is an error too.
+  record has reached tick N the reply waits for it, up to UNTIL_WAIT_S, so that a caller
+  asking as exploration ends gets every record up to that tick; after that it replies an
+  error starting "not recorded yet", never a best of fewer records. With no sensed
+  record it replies an error starting "no target sensed yet"; a bad parameter is an
+  error too.
 - `knowledge/history?from=A;to=B;skip=K` (all optional): KnowledgeHistory of the
   records of ticks A to B inclusive, in the order stored, without the first K of them,
   at most 5000. To page: ask again with skip increased by the records received, until
@@ -44,7 +46,6 @@ import io
 import logging
 import os
 import threading
-import time
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -54,7 +55,7 @@ import msgpack
 import zenoh
 
 from tendril import keys
-from tendril.agent import Agent, every, on
+from tendril.agent import Agent, on
 from tendril.messages import (
     MOTORS,
     BadPayload,
@@ -71,15 +72,15 @@ from tendril.messages import (
     encode,
 )
 
-UNTIL_WAIT_S = 2.0
-"""How long `knowledge/best?until=N` waits for tick N to be recorded."""
+UNTIL_WAIT_S = 10.0
+"""How long `knowledge/best?until=N` waits for tick N to be recorded: long enough for a
+loaded machine, since an answer from fewer records would change the episode."""
 HISTORY_PAGE = 5000
 """The most records one `knowledge/history` reply holds."""
-SETTLE_S = 0.2
-"""How long a lockstep reading waits for the messages behind it before it is stored."""
-HEARD = 2048
-"""Messages kept per input key to pair with the readings: more ticks than pass in SETTLE_S."""
+HEARD = 64
+"""Messages kept per input key to pair with the readings: the last few ticks' suffice."""
 NO_TARGET = "no target sensed yet"
+NOT_RECORDED = "not recorded yet"
 
 M = TypeVar("M", bound=Message)
 
@@ -163,8 +164,6 @@ class Knowledge(Agent):
 
     def setup(self) -> None:
         self.heard: defaultdict[str, deque[Message]] = defaultdict(lambda: deque(maxlen=HEARD))
-        self.pending: deque[tuple[float, Proximity]] = deque()
-        """Lockstep readings, with when they came, waiting for what was behind them."""
         self.path = Path(self.args.run_dir) / f"knowledge.{self.arm}.msgpack"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.records = load(self.path, self.log)
@@ -180,7 +179,6 @@ class Knowledge(Agent):
         ]
 
     def teardown(self) -> None:
-        self.settle(everything=True)
         self.file.close()
 
     # what the arm does, heard as it happens
@@ -207,27 +205,10 @@ class Knowledge(Agent):
 
     @on(keys.SENSOR_PROXIMITY)
     def sense(self, reading: Proximity) -> None:
-        """Store the reading with the configuration behind it, once that has been heard."""
-        if reading.tick >= 0 and reading.tick == self.newest_tick():
+        """Store the reading with the configuration behind it."""
+        if reading.tick >= 0 and self.records and reading.tick == self.records[-1].tick:
             return  # the simulator sends tick n again until its goal arrives
-        if reading.tick >= 0:
-            self.pending.append((time.monotonic(), reading))
-        else:
-            self.settle(everything=True)
-            self.store(self.record_of(reading))
-
-    @every(SETTLE_S / 4)
-    def settle(self, everything: bool = False) -> None:
-        """Store the pending readings that came SETTLE_S ago (all of them if `everything`)."""
-        now = time.monotonic()
-        while self.pending and (everything or now - self.pending[0][0] >= SETTLE_S):
-            self.store(self.record_of(self.pending.popleft()[1]))
-
-    def newest_tick(self) -> int | None:
-        """The tick of the newest reading, pending or stored."""
-        if self.pending:
-            return self.pending[-1][1].tick
-        return self.records[-1].tick if self.records else None
+        self.store(self.record_of(reading))
 
     def store(self, record: KnowledgeRecord) -> None:
         with self.changed:
@@ -282,8 +263,9 @@ class Knowledge(Agent):
         with self.changed:
             if until is not None and not self.changed.wait_for(
                     lambda: self.records and self.records[-1].tick >= until, UNTIL_WAIT_S):
-                self.log.warning("knowledge/best: tick %d not recorded after %.0f s; "
-                                 "answering with what there is", until, UNTIL_WAIT_S)
+                newest = self.records[-1].tick if self.records else None
+                raise ValueError(f"{NOT_RECORDED}: tick {until} (newest {newest}) after "
+                                 f"{UNTIL_WAIT_S:.0f} s")
             found = best(self.records, phase, until)
         if found is None:
             asked = "".join(f", {n}={v}" for n, v in (("phase", phase), ("until", until))

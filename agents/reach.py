@@ -21,6 +21,7 @@ from collections.abc import Generator
 import numpy as np
 
 from agents.bend import bend_of
+from agents.knowledge import NO_TARGET, UNTIL_WAIT_S
 from tendril import keys
 from tendril.agent import Agent, on
 from tendril.messages import (
@@ -133,8 +134,11 @@ class Reach(Agent):
     def best_known(self, until_tick: int) -> KnowledgeRecord | None:
         """The explored configuration with the least sensed distance (knowledge/best)."""
         selector = f"{keys.KNOWLEDGE_BEST.on(self.arm)}?phase=explore;until={until_tick}"
-        for reply in self.session.get(selector, timeout=5.0):
+        for reply in self.session.get(selector, timeout=UNTIL_WAIT_S + 5.0):
             if reply.ok is None:
+                why = reply.err.payload.to_string()
+                if not why.startswith(NO_TARGET):
+                    self.log.error("knowledge/best answered: %s", why)
                 return None
             try:
                 return decode(KnowledgeRecord, reply.ok.payload.to_bytes())

@@ -439,8 +439,8 @@ class Recorder:
         self.columns.add(path, scalars, self.stamp, values)
 
     def state(self, path: str, value: str) -> None:
-        """A state change, logged when the state changes, once per state and time (after
-        exploring, circumnutation says `reach` of the tick it ended again every tick)."""
+        """A state change, logged when the state changes, once per state and time (a
+        stage sends its tick again when it hears it again: the copies say nothing new)."""
         if self.states.get(path) != value and (path, value, self.stamp) not in self.said:
             self.states[path] = value
             self.said.add((path, value, self.stamp))

@@ -316,7 +316,7 @@ class Dynamixel(Agent):
         pull_mm = np.clip(goal.pull_mm, 0.0, self.cfg.motors.max_pull_mm)
         self.goal_ticks = pull_mm_to_ticks(pull_mm, self.cfg.motors, self.zero_ticks)
 
-    @on(keys.ESTOP)
+    @on(keys.ESTOP, immediate=True)
     def estop(self, msg: Estop) -> None:
         self.estop_reason = msg.reason
         self.log.warning("estop (%s): torque off on every servo, the springs straighten the arm;"

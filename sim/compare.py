@@ -16,6 +16,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,12 +45,13 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def run_trial(trial: Trial, out: Path, seed: int) -> dict:
+def run_trial(trial: Trial, out: Path, seed: int, settings: Sequence[str] = ()) -> dict:
     folder = out / f"{trial.scenario}-{trial.placement:02d}-{trial.strategy}"
     cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--quiet", "--overwrite",
            "--listen", _free_endpoint(), "--out", str(folder), "--timeout", "600",
            "--scenario", trial.scenario, "--placement", str(trial.placement),
            "--strategy", trial.strategy, "--seed", str(seed),
+           *(f"--set={item}" for item in settings),
            "--without", "rerun_bridge"]  # no recordings: the table needs only the summaries
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
@@ -65,7 +67,10 @@ def _stats(values: list[float]) -> str:
 
 
 def report(rows: list[tuple[Trial, dict]]) -> str:
-    """The markdown report of the trials."""
+    """The markdown report of the trials (of the strategies they hold)."""
+    run = {t.strategy for t, _ in rows}
+    strategies = [s for s in STRATEGIES if s in run]
+    pairs = [(a, b) for a, b in PAIRS if a in run and b in run]
     final = {(t.scenario, t.placement, t.strategy): r["final_distance_mm"] for t, r in rows}
     places = sorted({(t.scenario, t.placement, t.name, t.reachable, t.observable)
                      for t, _ in rows})
@@ -74,21 +79,21 @@ def report(rows: list[tuple[Trial, dict]]) -> str:
              "strategy; regenerate with `python -m sim.compare`. \"A vs B\": B's distance "
              "minus A's, mean ± standard deviation over the placements (negative: B closer).",
              "",
-             "| target | " + " | ".join(STRATEGIES) + " | "
-             + " | ".join(f"{a} vs {b}" for a, b in PAIRS) + " |",
-             "|---" * (1 + len(STRATEGIES) + len(PAIRS)) + "|"]
+             "| target | " + " | ".join(strategies) + " | "
+             + " | ".join(f"{a} vs {b}" for a, b in pairs) + " |",
+             "|---" * (1 + len(strategies) + len(pairs)) + "|"]
     for reachable in (False, True):
         group = [p for p in places if p[3] == reachable]
-        per = [_stats([final[(p[0], p[1], s)] for p in group]) for s in STRATEGIES]
+        per = [_stats([final[(p[0], p[1], s)] for p in group]) for s in strategies]
         diffs = [_stats([final[(p[0], p[1], b)] - final[(p[0], p[1], a)] for p in group])
-                 for a, b in PAIRS]
+                 for a, b in pairs]
         label = f"{'reachable' if reachable else 'not reachable'} ({len(group)})"
         lines.append(f"| {label} | " + " | ".join(per + diffs) + " |")
     lines += ["", "## Every trial", "",
               "| scenario | placement | reachable | observable | "
-              + " | ".join(STRATEGIES) + " |", "|---" * (4 + len(STRATEGIES)) + "|"]
+              + " | ".join(strategies) + " |", "|---" * (4 + len(strategies)) + "|"]
     for scenario, index, name, reachable, observable in places:
-        cells = [f"{final[(scenario, index, s)]:.1f}" for s in STRATEGIES]
+        cells = [f"{final[(scenario, index, s)]:.1f}" for s in strategies]
         lines.append(f"| {scenario} | {name} | {reachable} | {observable} | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -105,6 +110,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--observable-only", action="store_true",
                    help="skip placements no sensor can see (they only measure exploration)")
+    p.add_argument("--placements", metavar="INDEXES",
+                   help="only these placements of each scenario, e.g. 0,5 (default: all)")
+    p.add_argument("--strategies", default=",".join(STRATEGIES),
+                   help="comma-separated strategies (default: %(default)s)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="a config value for every episode, as launch.py --set (repeatable)")
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the report from <out>/trials.json without running episodes")
     args = p.parse_args(argv)
@@ -115,17 +126,22 @@ def main(argv: list[str] | None = None) -> int:
         write_report(Path(args.report), [(Trial(**{k: v for k, v in r.items() if k in fields}),
                                           r) for r in saved])
         return 0
+    strategies = args.strategies.split(",")
+    if unknown := set(strategies) - set(STRATEGIES):
+        p.error(f"--strategies: unknown {', '.join(sorted(unknown))} (known: "
+                f"{', '.join(STRATEGIES)})")
+    chosen = {int(i) for i in args.placements.split(",")} if args.placements else None
     trials = []
     for name in args.scenarios.split(","):
         scenario = load_scenario(name)
         for i, place in enumerate(scenario.placements):
-            if args.observable_only and not place.observable:
+            if (args.observable_only and not place.observable) or (chosen and i not in chosen):
                 continue
             trials += [Trial(name, i, place.name, place.reachable, place.observable, s)
-                       for s in STRATEGIES]
+                       for s in strategies]
     rows, start = [], time.monotonic()
     with ThreadPoolExecutor(args.jobs) as pool:
-        futures = [(t, pool.submit(run_trial, t, out, args.seed)) for t in trials]
+        futures = [(t, pool.submit(run_trial, t, out, args.seed, args.set)) for t in trials]
         for n, (trial, future) in enumerate(futures, 1):
             rows.append((trial, future.result()))
             print(f"[{n}/{len(trials)}] {trial.scenario} {trial.name} {trial.strategy}: "

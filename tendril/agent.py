@@ -2,16 +2,18 @@
 
 A behaviour declares its inputs with `@on(key)`, a rule over several inputs with
 `@each_tick(key, key, ...)`, its periodic work with `@every(seconds)`, and returns
-the message it wants published (`out=`), or calls `self.publish`. Outgoing
-messages left at the default `t` and `tick` are stamped with the agent's clock
-and the tick being handled. The base hides the rest: the session, the liveliness token
-`agents/<name>` and the `agents/<name>/info` queryable, one liveliness token per
-key it publishes, the msgpack codec, the command line, logging to stderr and to
-`log/<name>`, and a clean exit on every way out.
+the message it wants published (`out=`), or calls `self.publish`. The base hides the
+rest: the session, the liveliness token `agents/<name>` and the `agents/<name>/info`
+queryable, one liveliness token per key it publishes, the msgpack codec, the lockstep
+(`tendril.lockstep`), the command line, logging to stderr and to `log/<name>`, and a
+clean exit on every way out.
 
-Every handler runs on the agent's main thread, one message at a time, in arrival
-order, so a behaviour needs no locks. A payload that does not decode to the key's
-message is dropped, counted and logged; the handler never sees it.
+Every handler runs on the agent's main thread, so a behaviour needs no locks. In
+lockstep a stage handles one tick at a time, once it has all of it: that tick's
+messages go to the handlers in the order the handlers are written in the class, then
+the `@each_tick` rules run, and what they publish is stamped with the tick. In realtime
+(tick -1) every message is handled as it comes. A payload that does not decode to the
+key's message is dropped, counted and logged; the handler never sees it.
 
     class Echo(Agent):
         @on(keys.BEND_CMD, out=keys.pull("echo"))
@@ -26,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import math
 import os
 import queue
 import signal
@@ -43,11 +44,18 @@ from typing import Any, ClassVar
 import zenoh
 
 from tendril import bus, config, keys
-from tendril.messages import AgentInfo, BadPayload, Log, Message, decode, encode
+from tendril.lockstep import Arrival, Barrier, Join, Outbox, parse_source
+from tendril.messages import AgentInfo, BadPayload, Log, Message, TickDone, decode, encode
 
 LOG_FIRST_DROPS = 5
 """Drops on a key logged one by one; after these, one line every LOG_DROPS_EVERY."""
 LOG_DROPS_EVERY = 1000
+TICK_DONE = -1
+"""The inbox index of the `tick/*` subscription."""
+DROP_ENV = "TENDRIL_DROP"
+"""Fault injection, for the tests of loss healing: `AGENT:KEY@TICK,...` makes the agent
+AGENT leave out the first sending of its message on KEY of tick TICK, as a lossy link
+would (KEY `tick/AGENT` is its TickDone). Copies sent again are not left out."""
 
 
 @dataclass(frozen=True)
@@ -55,8 +63,12 @@ class _Input:
     key: keys.Key
     handler: str
     out: keys.Key | None
-    join: _TickJoin | None = None
+    join: Join | None = None
     slot: int = 0
+    """The input's place among all of the agent's inputs, in the order they are written."""
+    join_slot: int = 0
+    """Its place among its rule's inputs."""
+    immediate: bool = False
 
 
 @dataclass(frozen=True)
@@ -66,15 +78,17 @@ class _Timer:
     out: keys.Key | None
 
 
-def on(key: keys.Key, *, out: keys.Key | None = None) -> Callable:
+def on(key: keys.Key, *, out: keys.Key | None = None, immediate: bool = False) -> Callable:
     """Run the method on every message of `key`; publish what it returns on `out`.
 
-    A key with a wildcard (`pull/*`) passes the concrete relative key as a second
-    argument: `def compose(self, pull: Pull, key: str)`.
+    In lockstep the message is handled in its tick (module docstring); `immediate` handles
+    it the moment it comes, in lockstep too: for commands from outside the loop, such as
+    `estop`, whose senders are not waited for. A key with a wildcard (`pull/*`) passes the
+    concrete relative key as a second argument: `def compose(self, pull: Pull, key: str)`.
     """
 
     def mark(fn: Callable) -> Callable:
-        fn._tendril_input = (key, out)
+        fn._tendril_input = (key, out, immediate)
         return fn
 
     return mark
@@ -84,11 +98,10 @@ def each_tick(*inputs: keys.Key, out: keys.Key | None = None) -> Callable:
     """Run the method once per tick with that tick's message of every input, in order;
     publish what it returns on `out`.
 
-    Lockstep (DESIGN section 5): tick n runs once every live publisher of each input
-    (its `agents/*/pub/<key>` token) has delivered tick n, or after the config's
-    `arbiter.lockstep_timeout_s` with what has come (a warning names what is missing).
-    A wildcard input passes a dict {relative key: message}. Realtime (tick -1): the
-    method runs on every message, with the latest message of each other input.
+    Lockstep: once the tick has all its messages (tendril.lockstep), after the tick's `@on`
+    handlers; not at all in a tick where a single-key input has no message. A wildcard input
+    passes a dict {relative key: message}. Realtime (tick -1): the method runs on every
+    message, with the latest message of each other input.
     """
 
     def mark(fn: Callable) -> Callable:
@@ -101,7 +114,8 @@ def each_tick(*inputs: keys.Key, out: keys.Key | None = None) -> Callable:
 def every(period_s: float | Callable[[config.Config], float], *,
           out: keys.Key | None = None) -> Callable:
     """Run the method every `period_s` seconds (a number, or a function of the config,
-    e.g. `lambda cfg: cfg.sim.tick_s`); publish what it returns on `out`."""
+    e.g. `lambda cfg: cfg.sim.tick_s`); publish what it returns on `out`. A timer answers
+    no tick: what it publishes carries tick -1."""
 
     def mark(fn: Callable) -> Callable:
         fn._tendril_timer = (period_s, out)
@@ -137,37 +151,45 @@ class Agent:
         self.dropped: Counter[str] = Counter()
         self.handler_errors = 0
         self._exit_code = 0
-        self._inputs = [
-            _Input(key, attr, out) for attr, (key, out) in _marked(type(self), "_tendril_input")
-        ]
-        for attr, (inputs, out) in _marked(type(self), "_tendril_tick"):
-            join = _TickJoin(self, inputs, attr, out, cfg.arbiter.lockstep_timeout_s)
-            self._inputs += [_Input(k, attr, out, join, i) for i, k in enumerate(inputs)]
-        self._joins = list({id(i.join): i.join for i in self._inputs if i.join}.values())
+        self._inputs: list[_Input] = []
+        self._joins: list[Join] = []
+        for attr, mark, value in _marked(type(self), "_tendril_input", "_tendril_tick"):
+            if mark == "_tendril_input":
+                key, out, immediate = value
+                self._inputs.append(_Input(key, attr, out, slot=len(self._inputs),
+                                           immediate=immediate))
+            else:
+                inputs, out = value
+                join = Join(inputs, attr, out)
+                self._joins.append(join)
+                self._inputs += [_Input(k, attr, out, join, len(self._inputs) + i, i)
+                                 for i, k in enumerate(inputs)]
         self.tick = -1
         """The tick being handled; -1 outside lockstep."""
         self._tick_t: float | None = None
-        self._handled: dict[int, int] = {}
-        """Per @on input, the last tick it handled."""
-        self._sent_tick, self._sent = -1, []
-        """What was published while handling the last tick, to send again on a resend."""
-        self._resent_at = -math.inf
-        self._resend_holdoff_s = cfg.arbiter.lockstep_timeout_s / 2.0
-        """A tick is sent again at most once in this time: the simulator resends a tick
-        every lockstep timeout, and a stage that answered each copy of each input (a stage
-        of k inputs k times, the next stage as often as all of its inputs came again) would
-        multiply the copies round the loop, tick after tick, into a storm."""
+        self._waited = {spec.key.expr for spec in self._inputs if not spec.immediate}
+        self._barrier = Barrier()
+        self._lockstep = False
+        """Set once a message of a tick has come: from then on a tick -1 message on a
+        waited-for input is dropped, for it belongs to no tick."""
+        self._warned_tick = -1
+        self._to_drop = _drops(os.environ.get(DROP_ENV, ""), self.name)
         self._timers = [
             _Timer(period_s(cfg) if callable(period_s) else period_s, attr, out)
-            for attr, (period_s, out) in _marked(type(self), "_tendril_timer")
+            for attr, _, (period_s, out) in _marked(type(self), "_tendril_timer")
         ]
         outs = [i.out for i in [*self._inputs, *self._timers] if i.out] + list(self.publishes)
         self._outputs: dict[str, keys.Key] = {k.expr: k for k in outs}
+        self._outbox = Outbox(self.name, tuple(self._outputs),
+                              cfg.arbiter.lockstep_timeout_s / 2.0, keys.tick_done(self.name).expr)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stopping = threading.Event()
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._live: dict[str, set[str]] = {}
+        self._live: dict[str, set[tuple[str, str]]] = {}
+        """Per input expression, (agent, relative key) of every live publisher token."""
         self._live_lock = threading.Lock()
+        self._members: tuple[int, dict[str, frozenset[str]]] = (-1, {})
+        self._live_changes = 0
         self.session: zenoh.Session | None = None
 
     # -- what a behaviour overrides ---------------------------------------------------
@@ -185,27 +207,30 @@ class Agent:
     # -- what a behaviour calls ------------------------------------------------------
 
     def publish(self, key: keys.Key, msg: Message) -> None:
-        """Send `msg` on `key`, stamped with `now()` and `self.tick` if left at the defaults."""
+        """Send `msg` on `key`. While handling tick n a message of an earlier tick (or of
+        none, -1) is stamped with tick n: a stage answers its tick, or sends a later one
+        (the simulator's next). A `t` left at 0 is stamped with `now()`."""
         if key.expr not in self._outputs:
             raise KeyError(f"{self.name} publishes {key.expr} but did not declare it")
-        if msg.t == 0.0 and msg.tick == -1:
-            msg = dataclasses.replace(msg, t=self.now(), tick=self.tick)
+        if msg.tick < self.tick:
+            msg = dataclasses.replace(msg, tick=self.tick, t=msg.t or self.now())
+        elif msg.tick == -1 and msg.t == 0.0:
+            msg = dataclasses.replace(msg, t=self.now())
         payload = encode(msg)
-        if self.tick >= 0:
-            if self._sent_tick != self.tick:
-                self._sent_tick, self._sent, self._resent_at = self.tick, [], -math.inf
-            self._sent.append((key.expr, payload))
-        self._publishers[key.expr].put(payload)
+        if msg.tick >= 0:
+            self._outbox.add(msg.tick, key.expr, payload)  # sent when the tick is done
+        else:
+            self._publishers[key.expr].put(payload)
+
+    def send_again(self) -> None:
+        """Send again everything of the newest tick sent, its TickDone included (the
+        simulator, when the goal of its tick does not come)."""
+        self._put(self._outbox.again(self._outbox.tick, time.monotonic(), force=True))
 
     def now(self) -> float:
-        """Seconds on this agent's clock: the handled message's time in lockstep (simulated
+        """Seconds on this agent's clock: the handled tick's time in lockstep (simulated
         time), wall time otherwise (comparable across machines)."""
         return self._tick_t if self._tick_t is not None else time.time()
-
-    def live_publishers(self, key: keys.Key) -> frozenset[str]:
-        """The relative keys matching `key` that some live agent holds a publisher token for."""
-        with self._live_lock:
-            return frozenset(self._live.get(key.expr, ()))
 
     def stop(self) -> None:
         """Leave the main loop after the current handler."""
@@ -253,6 +278,7 @@ class Agent:
         try:
             self._declare()
             self.setup()
+            self._send_held(-1)  # the simulator's tick 0
             if not self._exit_code:  # live only once set up: a failed start is not a crash
                 self._tokens.append(self.session.liveliness().declare_token(
                     f"{keys.prefix(self.arm)}/{keys.agent(self.name)}"))
@@ -269,16 +295,21 @@ class Agent:
     def _declare(self) -> None:
         s, arm = self.session, self.arm
         self._tokens = []
+        # BLOCK, not zenoh's default DROP: a phase change or a tick lost to a full queue
+        # on a loaded machine stalls the controller; the rates are small.
+        block = zenoh.CongestionControl.BLOCK
         for expr, key in self._outputs.items():
-            # BLOCK, not zenoh's default DROP: a phase change or a tick lost to a full
-            # queue on a loaded machine stalls the controller; the rates are small.
-            self._publishers[expr] = s.declare_publisher(
-                key.on(arm), congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[expr] = s.declare_publisher(key.on(arm), congestion_control=block)
             token = f"{keys.prefix(arm)}/{keys.publisher_token(self.name, key)}"
             self._tokens.append(s.liveliness().declare_token(token))
-        self._subscribers = []
+        self._tick_done = s.declare_publisher(keys.tick_done(self.name).on(arm),
+                                              congestion_control=block)
+        remote = zenoh.Locality.REMOTE  # an agent does not hear itself
+        self._subscribers = [s.declare_subscriber(keys.TICK_DONE_ANY.on(arm),
+                                                  self._enqueue(TICK_DONE), allowed_origin=remote)]
         for index, spec in enumerate(self._inputs):
-            self._subscribers.append(s.declare_subscriber(spec.key.on(arm), self._enqueue(index)))
+            self._subscribers.append(s.declare_subscriber(spec.key.on(arm), self._enqueue(index),
+                                                          allowed_origin=remote))
             watch = f"{keys.prefix(arm)}/agents/*/pub/{spec.key.expr}"
             self._subscribers.append(
                 s.liveliness().declare_subscriber(watch, self._track(spec.key), history=True)
@@ -287,20 +318,40 @@ class Agent:
 
     def _enqueue(self, index: int) -> zenoh.handlers.Callback:
         put = self._inbox.put
-        return _direct(lambda sample: put((index, str(sample.key_expr),
-                                           sample.payload.to_bytes())))
+
+        def enqueue(sample: zenoh.Sample) -> None:
+            attachment = sample.attachment
+            put((index, str(sample.key_expr), sample.payload.to_bytes(),
+                 attachment.to_bytes() if attachment is not None else None))
+
+        return _direct(enqueue)
 
     def _track(self, key: keys.Key) -> zenoh.handlers.Callback:
         def update(sample: zenoh.Sample) -> None:
-            published = str(sample.key_expr).split("/pub/", 1)[1]
+            agent, published = str(sample.key_expr).split("/agents/", 1)[1].split("/pub/", 1)
             with self._live_lock:
                 live = self._live.setdefault(key.expr, set())
                 if sample.kind == zenoh.SampleKind.PUT:
-                    live.add(published)
+                    live.add((agent, published))
                 else:
-                    live.discard(published)
+                    live.discard((agent, published))
+                self._live_changes += 1
 
         return _direct(update)
+
+    def members(self) -> dict[str, frozenset[str]]:
+        """The other live agents that publish an input this agent waits for in lockstep,
+        each with the keys it publishes of them."""
+        with self._live_lock:
+            if self._members[0] != self._live_changes:
+                published: dict[str, set[str]] = {}
+                for expr in self._waited:
+                    for agent, key in self._live.get(expr, ()):
+                        if agent != self.name:
+                            published.setdefault(agent, set()).add(key)
+                self._members = (self._live_changes,
+                                 {a: frozenset(k) for a, k in published.items()})
+            return self._members[1]
 
     def _loop(self) -> None:
         start = time.monotonic()
@@ -313,58 +364,122 @@ class Agent:
             except queue.Empty:
                 item = None
             if item is not None:
-                index, full_key, payload = item
-                self._deliver(self._inputs[index], full_key[prefix_len:], payload)
+                index, full_key, payload, attachment = item
+                if index == TICK_DONE:
+                    self._heard_done(full_key.rsplit("/", 1)[1], payload)
+                else:
+                    self._deliver(self._inputs[index], full_key[prefix_len:], payload,
+                                  attachment)
+                self._run_ready_ticks()
             now = time.monotonic()
-            for join in self._joins:
-                for tick, args in join.overdue(now):
-                    self._run_tick(join, tick, args)
+            self._warn_if_waiting(now)
             for i, timer in enumerate(self._timers):
                 if now >= due[i] and not self._stopping.is_set():
                     due[i] = max(due[i] + timer.period_s, now)
                     self.tick, self._tick_t = -1, None  # a timer answers no tick
                     self._call(timer.handler, timer.out)
+                    self._send_held(-1)
 
-    def _deliver(self, spec: _Input, key: str, payload: bytes) -> None:
+    def _deliver(self, spec: _Input, key: str, payload: bytes, attachment: bytes | None) -> None:
         try:
             msg = decode(spec.key.message, payload)
         except BadPayload as e:
             self._drop(key, str(e))
             return
-        if spec.join is not None:
-            if 0 <= msg.tick <= spec.join.done:
-                self._resend(msg.tick)
-                return
-            for tick, args in spec.join.offer(spec.slot, key, msg, time.monotonic()):
-                self._run_tick(spec.join, tick, args)
+        if spec.immediate or (msg.tick < 0 and not self._lockstep):
+            self.tick, self._tick_t = -1, None
+            self._hand(spec, key, msg, run_rule=True)
             return
-        if msg.tick >= 0:
-            last = self._handled.get(id(spec), -1)
-            if msg.tick < last or (msg.tick == last and self._resend(msg.tick)):
-                return
-            self._handled[id(spec)] = msg.tick
-        extra = (key,) if "*" in spec.key.expr else ()
-        self.tick, self._tick_t = msg.tick, msg.t if msg.tick >= 0 else None
-        self._call(spec.handler, spec.out, msg, *extra)
+        if msg.tick < 0:
+            self._drop(key, "tick -1 in lockstep: a message of no tick drives no stage "
+                       "(publish it while handling a tick, which stamps it)")
+            return
+        agent, seq, total = parse_source(attachment) or ("", 0, 0)
+        if msg.tick > self._barrier.done:
+            self._lockstep = True
+            self._barrier.hold(Arrival(spec.slot, key, msg, agent, seq, total), time.monotonic())
+        elif agent in self.members():
+            self._send_again(msg.tick)
+        elif msg.tick == self._barrier.done:  # from outside the lockstep: still in its tick
+            self.tick, self._tick_t = msg.tick, msg.t
+            self._hand(spec, key, msg, run_rule=True)
+            self._send_held(msg.tick)
+        else:
+            self._drop(key, f"tick {msg.tick} came after tick {self._barrier.done} was handled")
 
-    def _resend(self, tick: int) -> bool:
-        """A tick handled before came again (the simulator resends a tick whose goal did not
-        come, DESIGN section 5): send again what was sent for it, so that a message lost on
-        the way is made good; False when nothing was sent for it."""
-        if tick != self._sent_tick or not self._sent:
-            return False
-        now = time.monotonic()
-        if now - self._resent_at >= self._resend_holdoff_s:
-            self._resent_at = now
-            for expr, payload in self._sent:
-                self._publishers[expr].put(payload)
-        return True
+    def _heard_done(self, agent: str, payload: bytes) -> None:
+        if agent not in self.members():
+            return
+        try:
+            done = decode(TickDone, payload)
+        except BadPayload as e:
+            self._drop(keys.tick_done(agent).expr, str(e))
+            return
+        if done.tick <= self._barrier.done:
+            self._send_again(done.tick)
+        else:
+            self._barrier.tick_done(agent, done, time.monotonic())
 
-    def _run_tick(self, join: _TickJoin, tick: int, args: list[Any]) -> None:
-        self.tick = tick
-        stamps = [m.t for a in args for m in (a.values() if isinstance(a, dict) else [a])]
-        self._tick_t = max(stamps) if tick >= 0 and stamps else None
-        self._call(join.handler, join.out, *args)
+    def _run_ready_ticks(self) -> None:
+        while (ready := self._barrier.next_ready(self.members())) is not None:
+            tick, t, arrivals = ready
+            self.tick, self._tick_t = tick, t
+            for join in self._joins:
+                join.begin(tick)
+            for arrival in arrivals:
+                self._hand(self._inputs[arrival.slot], arrival.key, arrival.msg)
+            for join in self._joins:
+                if (args := join.tick_args()) is not None:
+                    self._call(join.handler, join.out, *args)
+            self._send_held(tick)
+
+    def _hand(self, spec: _Input, key: str, msg: Message, *, run_rule: bool = False) -> None:
+        """Give a message of the tick being handled (or of no tick) to its handler, or to
+        its rule, which runs now if `run_rule` (otherwise at the end of the tick)."""
+        if spec.join is None:
+            extra = (key,) if "*" in spec.key.expr else ()
+            self._call(spec.handler, spec.out, msg, *extra)
+            return
+        spec.join.add(spec.join_slot, key, msg)
+        if not run_rule:
+            return
+        args = spec.join.realtime_args() if msg.tick < 0 else spec.join.tick_args()
+        if args is not None:
+            self._call(spec.join.handler, spec.join.out, *args)
+
+    def _send_held(self, tick: int) -> None:
+        """Tick `tick` is handled (-1: a setup or a timer is done): send what was published
+        for it, with its sources, and a TickDone if a key had nothing."""
+        if tick >= 0 or self._outbox.held:
+            sent = self._outbox.close(tick, self.now(), encode)
+            if self._to_drop:
+                sent = [m for m in sent if not _dropped(self._to_drop, m[0], self._outbox.tick)]
+            self._put(sent)
+
+    def _send_again(self, tick: int) -> None:
+        """A tick already handled came again (the simulator sends its tick again when the
+        goal does not come): send again what was sent for it, to make good a lost message."""
+        self._put(self._outbox.again(tick, time.monotonic()))
+
+    def _put(self, sent: list[tuple[str, bytes, bytes]]) -> None:
+        for expr, payload, attachment in sent:
+            if expr == self._outbox.done_key:
+                self._tick_done.put(payload)
+            else:
+                self._publishers[expr].put(payload, attachment=attachment)
+
+    def _warn_if_waiting(self, now: float) -> None:
+        """Say once per tick what a tick still waits for, after the lockstep time-out."""
+        waiting = self._barrier.waiting_since()
+        if waiting is None or waiting[0] == self._warned_tick:
+            return
+        tick, since = waiting
+        if now - since >= self.cfg.arbiter.lockstep_timeout_s:
+            missing = self._barrier.missing(tick, self.members())
+            if missing:
+                self._warned_tick = tick
+                self.log.warning("tick %d: waiting %.1f s for %s", tick, now - since,
+                                 ", ".join(missing))
 
     def _call(self, handler: str, out: keys.Key | None, *args: Any) -> None:
         try:
@@ -405,85 +520,6 @@ class Agent:
         self.log.addHandler(_NetworkLog(self))
 
 
-class _TickJoin:
-    """Gathers the inputs of one `@each_tick` handler and says when a tick may run."""
-
-    def __init__(self, agent: Agent, inputs: Sequence[keys.Key], handler: str,
-                 out: keys.Key | None, timeout_s: float) -> None:
-        self.agent = agent
-        self.inputs = inputs
-        self.handler = handler
-        self.out = out
-        self.timeout_s = timeout_s
-        self.wildcard = ["*" in k.expr for k in inputs]
-        self.latest: list[dict[str, Message]] = [{} for _ in inputs]
-        self.pending: dict[int, list[dict[str, Message]]] = {}
-        self.first_seen: dict[int, float] = {}
-        self.warned: set[int] = set()
-        self.done = -1
-
-    def _args(self, per_input: list[dict[str, Message]]) -> list[Any] | None:
-        """Handler arguments, or None while a single-key input has no message."""
-        args = []
-        for wildcard, got in zip(self.wildcard, per_input, strict=True):
-            if wildcard:
-                args.append(dict(sorted(got.items())))
-            elif got:
-                args.append(next(iter(got.values())))
-            else:
-                return None
-        return args
-
-    def offer(self, slot: int, key: str, msg: Message, now: float) -> list[tuple[int, list]]:
-        if msg.tick < 0:
-            self.latest[slot][key] = msg
-            args = self._args(self.latest)
-            return [] if args is None else [(-1, args)]
-        if msg.tick <= self.done:
-            return []  # a resent tick already handled
-        tick = self.pending.setdefault(msg.tick, [{} for _ in self.inputs])
-        self.first_seen.setdefault(msg.tick, now)
-        tick[slot][key] = msg
-        return self._release(self._complete)
-
-    def _complete(self, n: int) -> bool:
-        for key, got in zip(self.inputs, self.pending[n], strict=True):
-            live = self.agent.live_publishers(key)
-            if not live <= got.keys() or not (got or "*" in key.expr):
-                return False
-        return True
-
-    def overdue(self, now: float) -> list[tuple[int, list]]:
-        def late(n: int) -> bool:
-            if now - self.first_seen[n] < self.timeout_s:
-                return False
-            if n not in self.warned:
-                self.warned.add(n)
-                missing = [k.expr for k, got in zip(self.inputs, self.pending[n], strict=True)
-                           if not self.agent.live_publishers(k) <= got.keys()]
-                self.agent.log.warning("tick %d: nothing on %s after %.1f s; going on without",
-                                       n, ", ".join(missing), self.timeout_s)
-            return self._args(self.pending[n]) is not None
-
-        return self._release(late)
-
-    def _release(self, ready: Callable[[int], bool]) -> list[tuple[int, list]]:
-        """The oldest pending tick, if ready, else the newest ready one (older ones are
-        abandoned: they will not complete once a later tick has)."""
-        for n in sorted(self.pending, reverse=True):
-            if ready(n):
-                args = self._args(self.pending[n])
-                if args is None:
-                    continue
-                for old in [m for m in self.pending if m <= n]:
-                    del self.pending[old]
-                    del self.first_seen[old]
-                    self.warned.discard(old)
-                self.done = n
-                return [(n, args)]
-        return []
-
-
 class _NetworkLog(logging.Handler):
     """Publishes the agent's log records on `log/<name>`."""
 
@@ -522,10 +558,31 @@ def _direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
     return zenoh.handlers.Callback(fn, indirect=False)
 
 
-def _marked(cls: type, mark: str) -> list[tuple[str, Any]]:
-    """(method name, mark) of every method of `cls` decorated with `on` or `every`."""
-    return [
-        (attr, getattr(fn, mark))
-        for attr in dir(cls)
-        if not attr.startswith("__") and hasattr(fn := getattr(cls, attr), mark)
-    ]
+def _drops(spec: str, agent: str) -> set[tuple[str, int]]:
+    """(key, tick) of the messages `agent` is to leave out, from a DROP_ENV value."""
+    drops = set()
+    for item in filter(None, (i.strip() for i in spec.split(","))):
+        name, _, rest = item.partition(":")
+        key, _, tick = rest.rpartition("@")
+        if name == agent and key and tick.lstrip("-").isdigit():
+            drops.add((key, int(tick)))
+    return drops
+
+
+def _dropped(drops: set[tuple[str, int]], key: str, tick: int) -> bool:
+    """Whether to leave this message out, once."""
+    if (key, tick) in drops:
+        drops.discard((key, tick))
+        return True
+    return False
+
+
+def _marked(cls: type, *marks: str) -> list[tuple[str, str, Any]]:
+    """(method name, mark, its value) of every method of `cls` decorated with one of
+    `marks`, in the order the methods are written (base classes first)."""
+    methods: dict[str, Any] = {}
+    for klass in reversed(cls.__mro__):
+        methods.update(vars(klass))
+    return [(attr, mark, getattr(fn, mark)) for attr, fn in methods.items()
+            for mark in marks if hasattr(fn, mark)]
+

@@ -45,13 +45,14 @@ PHASE = Key("phase", m.Phase)
 ESTOP = Key("estop", m.Estop)
 EPISODE_RESULT = Key("episode/result", m.EpisodeResult)
 LOG_ANY = Key("log/*", m.Log)
+TICK_DONE_ANY = Key("tick/*", m.TickDone)
 AGENT_INFO_ANY = Key("agents/*/info", m.AgentInfo)
 
 AGENTS_ANY = "agents/*"
 """Liveliness tokens of the live agents, one per agent."""
 
 ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, SIM_DISTURB, BEND_CMD,
-       PULL_ANY, RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, AGENT_INFO_ANY)
+       PULL_ANY, RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, TICK_DONE_ANY, AGENT_INFO_ANY)
 
 
 KNOWLEDGE_BEST = Key("knowledge/best", m.KnowledgeRecord)
@@ -69,6 +70,11 @@ def pull(behaviour: str) -> Key:
 
 def log(agent: str) -> Key:
     return Key(f"log/{agent}", m.Log)
+
+
+def tick_done(agent: str) -> Key:
+    """The key an agent says on that it has sent everything of a tick (tendril.lockstep)."""
+    return Key(f"tick/{agent}", m.TickDone)
 
 
 def agent(name: str) -> str:

@@ -29,7 +29,7 @@ from pathlib import Path
 import zenoh
 
 from tendril import bus, config, keys
-from tendril.messages import EpisodeResult, as_dict, decode
+from tendril.messages import Clock, EpisodeResult, Log, as_dict, decode
 
 BEHAVIOURS = ("circumnutation", "bend", "resist", "knowledge", "reach", "arbiter")
 MODES = {
@@ -88,6 +88,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--without", metavar="NAMES", help="run every agent but these")
     p.add_argument("--add", metavar="MODULES", default="",
                    help="extra agent modules to run, e.g. mylab.wiggle (comma-separated)")
+    p.add_argument("--wait-for", metavar="NAMES", default="",
+                   help="lockstep: start the simulator only once these agents, run elsewhere "
+                   "(another launcher, another machine), are live too, so that they take "
+                   "part from tick 0 (comma-separated agent names)")
     p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's values)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    help="override one config value, e.g. --set controller.rotations=4 "
@@ -108,6 +112,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    "(default: %(default)s)")
     p.add_argument("--timeout", type=float, metavar="S",
                    help="give up when no episode result arrives within S seconds")
+    p.add_argument("--stall", type=float, default=30.0, metavar="S",
+                   help="lockstep: give up when no tick passes for S seconds, naming what the "
+                   "stages wait for (default: %(default)s)")
     p.add_argument("--grace", type=float, default=2.0, metavar="S",
                    help="seconds between SIGTERM and SIGKILL on stop (default: %(default)s)")
     p.add_argument("--max-restarts", type=int, default=5,
@@ -200,6 +207,11 @@ class Launcher:
         self.clock_agent = "sim" if lockstep_sim and "sim" in agents else None
         self.results: list[EpisodeResult] = []
         self.live: set[str] = set()
+        self.wait_for = set(_split(args.wait_for))
+        self.clock = (-1, time.monotonic())
+        """The newest lockstep tick, and when it came."""
+        self.waiting: dict[str, str] = {}
+        """Per agent, its newest warning that a tick waits for something."""
         self.stopping = threading.Event()
         self.print_lock = threading.Lock()
 
@@ -224,6 +236,8 @@ class Launcher:
             session.liveliness().declare_subscriber(
                 f"{keys.prefix(self.arm)}/{keys.AGENTS_ANY}", self._on_liveliness, history=True),
             session.declare_subscriber(keys.EPISODE_RESULT.on(self.arm), self._on_result),
+            session.declare_subscriber(keys.CLOCK.on(self.arm), self._on_clock),
+            session.declare_subscriber(keys.LOG_ANY.on(self.arm), self._on_log),
         ]
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.stopping.set())
@@ -249,6 +263,18 @@ class Launcher:
             self.live.add(name)
         else:
             self.live.discard(name)
+
+    def _on_clock(self, sample: zenoh.Sample) -> None:
+        with contextlib.suppress(ValueError):
+            tick = decode(Clock, sample.payload.to_bytes()).tick
+            if tick > self.clock[0]:
+                self.clock = (tick, time.monotonic())
+
+    def _on_log(self, sample: zenoh.Sample) -> None:
+        with contextlib.suppress(ValueError):
+            log = decode(Log, sample.payload.to_bytes())
+            if log.level == "WARNING" and ": waiting " in log.msg:
+                self.waiting[str(sample.key_expr).rsplit("/", 1)[-1]] = log.msg
 
     def _on_result(self, sample: zenoh.Sample) -> None:
         try:
@@ -295,20 +321,42 @@ class Launcher:
                 all_live_said = True
                 self.say(f"tendril: all {len(self.children)} agents live")
             if self.args.episodes and len(self.results) >= self.args.episodes:
+                self._check_result(self.results[-1])
                 self._summarise(self.results[-1])
                 return 0
             if deadline is not None and now > deadline:
                 raise LaunchError(f"no episode result within {self.args.timeout:g} s; "
                                   f"see the agents' logs in {self.out / 'logs'}")
+            self._check_stall(now)
             time.sleep(POLL_S)
         self.say("tendril: stopping")
         return 0
 
     def _start_clock_when_all_live(self, clock: Child) -> None:
-        """In lockstep the simulator starts last, once every other agent is live, so that
-        tick 0 finds the whole network listening: same seed, same episode."""
-        if all(c.name in self.live for c in self.children if c is not clock):
+        """In lockstep the simulator starts last, once every other agent (and every one of
+        --wait-for) is live, so that tick 0 finds the whole network listening."""
+        others = {c.name for c in self.children if c is not clock} | self.wait_for
+        if others <= self.live:
             self._start(clock)
+            self.clock = (-1, time.monotonic())
+
+    def _check_stall(self, now: float) -> None:
+        """A lockstep that stopped ticking is an error naming what its stages wait for."""
+        clock = next((c for c in self.children if c.name == self.clock_agent), None)
+        tick, since = self.clock
+        if clock is None or clock.proc is None or now - since < self.args.stall:
+            return
+        waits = "; ".join(f"{agent}: {msg}" for agent, msg in sorted(self.waiting.items()))
+        raise LaunchError(f"the lockstep stalled: no tick for {self.args.stall:g} s after tick "
+                          f"{tick}; " + (waits or "no stage said what it waits for") +
+                          f". See the agents' logs in {self.out / 'logs'}")
+
+    def _check_result(self, result: EpisodeResult) -> None:
+        """A lockstep episode that ran no tick has no result to report."""
+        if self.clock_agent is not None and result.ticks <= 0:
+            raise LaunchError(f"the episode ended after {result.ticks} lockstep ticks: no "
+                              f"valid result ({result.strategy}); see the agents' logs in "
+                              f"{self.out / 'logs'}")
 
     def _check(self, child: Child, now: float) -> None:
         if child.restart_at is not None:

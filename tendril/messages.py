@@ -201,6 +201,20 @@ class KnowledgeRecord(Message):
     """The least valid range of the three; None when no sensor sees a target."""
 
 
+@dataclass(frozen=True)
+class Sent:
+    key: str
+    count: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class TickDone(Message):
+    """A stage's word that it has sent all it will send for `tick` (docs/protocol.md,
+    Lockstep): how many messages on each relative key, keys without a message left out."""
+
+    sent: tuple[Sent, ...]
+
+
 @dataclass(frozen=True, kw_only=True)
 class KnowledgeHistory(Message):
     """The reply of `knowledge/history`: records in the order they were stored."""

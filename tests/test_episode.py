@@ -1,6 +1,7 @@
 """Whole episodes through `python launch.py --sim`: real router, every agent a process."""
 
 import json
+import os
 import subprocess
 import sys
 from collections import Counter
@@ -63,9 +64,10 @@ def test_the_same_seed_gives_the_same_episode(tmp_path, strategy):
 
 
 def test_resent_ticks_heal_without_multiplying_into_a_storm(router, client, tmp_path):
-    """A lockstep timeout of 0.1 s makes the simulator resend many ticks, and every stage
-    answer the copies: still one goal a tick or so, and the episode ends (a stage that
-    answered every copy of every input multiplied them round the loop, tick after tick)."""
+    """Goals lost on the way and a lockstep timeout of 0.1 s make the simulator resend
+    ticks, and every stage answer the copies: still one goal a tick or so, and the episode
+    ends (a stage that answered every copy of every input multiplied them round the loop,
+    tick after tick, into a storm)."""
     goals: Counter[int] = Counter()
     subscriber = client.declare_subscriber(
         f"{keys.prefix('arm0')}/{keys.MOTOR_GOAL.expr}",
@@ -76,7 +78,9 @@ def test_resent_ticks_heal_without_multiplying_into_a_storm(router, client, tmp_
                           "--out", str(out), "--timeout", "240", "--quiet",
                           "--set", "controller.rotations=1",
                           "--set", "arbiter.lockstep_timeout_s=0.1", "--without", "rerun_bridge"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+                         cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "TENDRIL_DROP": ",".join(
+                             f"arbiter:motor/goal@{n}" for n in range(50, 550, 25))})
     subscriber.undeclare()
     assert run.returncode == 0, run.stdout + run.stderr
     ticks = json.loads((out / "summary.json").read_text())["ticks"]

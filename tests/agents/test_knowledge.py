@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from agents.knowledge import HISTORY_PAGE, UNTIL_WAIT_S, best, in_effect, load, window
+from agents.knowledge import HISTORY_PAGE, NOT_RECORDED, UNTIL_WAIT_S, best, in_effect, load, window
 from tendril import keys
 from tendril.messages import (
     BendCmd,
@@ -251,8 +251,9 @@ def test_best_until_waits_for_the_tick_to_be_stored(spawn, client, tmp_path):
     found, waited = answers
     assert found.tick == 5 and found.sensed_mm == 55.0 and waited >= 0.3
 
-    started = time.monotonic()  # a tick that does not come: after 2 s, what there is
-    assert ask(client, keys.KNOWLEDGE_BEST, "until=99").tick == 5
+    started = time.monotonic()  # a tick that does not come: an error, never a partial best
+    answer = ask(client, keys.KNOWLEDGE_BEST, "until=99", timeout_s=UNTIL_WAIT_S + 5)
+    assert answer.startswith(NOT_RECORDED) and "tick 99 (newest 5)" in answer
     assert UNTIL_WAIT_S - 0.1 <= time.monotonic() - started < UNTIL_WAIT_S + 2
 
 

@@ -109,10 +109,10 @@ def test_every_log_line_after_the_bridge_came_is_a_text_log(episode):
 def test_every_tick_of_the_episode_is_logged_at_its_simulated_time(episode):
     _, summary, rows = episode
     ticks = list(range(summary["ticks"] + 1))  # tick 0 to the tick of the result
-    readings, commands = (rb.RANGES, rb.PRESENT), (rb.BEND_AMPLITUDE, f"{rb.PULLS}/bend", rb.GOAL)
-    for path in (*readings, *commands):
+    every, commands = (rb.RANGES, rb.PRESENT, rb.GOAL), (rb.BEND_AMPLITUDE, f"{rb.PULLS}/bend")
+    for path in (*every, *commands):  # no bend answers the result's tick; the arbiter does
         logged = sorted({r["tick"] for r in rows[path] if "tick" in r})
-        assert logged == (ticks if path in readings else ticks[:-1]), path  # none answers the last
+        assert logged == (ticks if path in every else ticks[:-1]), path
     shape_ticks = ticks[::10]  # the bridge's default --shape-every
     for path in (rb.DISTANCE, rb.TIP_TRUTH, rb.TIP_MODEL, rb.CURVATURE, rb.BEND_ANGLE,
                  rb.TRUTH_BACKBONE, rb.MODEL_BACKBONE, rb.RAYS):

@@ -1,0 +1,249 @@
+"""The lockstep rule, written once (docs/protocol.md, Lockstep; DESIGN section 5).
+
+A stage handles tick n once, with every message of tick n that the agents it depends on
+sent, in an order fixed by the code: what it does cannot depend on the order messages
+come in, on the link they take, or on how loaded the machine is.
+
+- Stamping: a message published while a stage handles tick n carries tick n. What a
+  stage publishes for a tick leaves when the tick's handlers have returned, each message
+  with its source in its Zenoh attachment, `<agent>#<seq>#<total>`: its place among the
+  agent's messages of the tick, and how many of them are on its key (`Outbox`).
+- Tick done: a stage that sent nothing on one of its keys for tick n says so, with a
+  TickDone of tick n on `tick/<agent>` that counts what it sent on each key.
+- The barrier: tick n runs once every *member* (another live agent holding a publisher
+  token `agents/<agent>/pub/<key>` of one of the stage's inputs) has sent, on each such
+  key, all the messages it sent of tick n: as many as their `total` says, or as its
+  TickDone counts (`Barrier.missing`). There is no time-out: a member that is slow is
+  waited for; one that dies leaves (its tokens go).
+- Others: a message without a source, or from an agent that is not a member, cannot be
+  waited for. It joins its tick if the stage has not moved past it, and is late (dropped,
+  counted) if it has.
+- Healing: the simulator sends its tick again when its goal does not come; a stage that
+  hears again a tick it has done sends again what it sent for it, its TickDone included,
+  at most once per hold-off (`Outbox.again`). Copies are told apart by their source.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass
+
+from tendril.messages import Message, Sent, TickDone
+
+SOURCE_SEP = "#"
+
+Members = Mapping[str, Collection[str]]
+"""Member agent -> the relative keys it publishes that the stage waits for."""
+
+
+def source_attachment(agent: str, seq: int, total: int) -> bytes:
+    """The attachment of an agent's `seq`-th message of a tick, one of `total` on its key."""
+    return f"{agent}{SOURCE_SEP}{seq}{SOURCE_SEP}{total}".encode()
+
+
+def parse_source(attachment: bytes | None) -> tuple[str, int, int] | None:
+    """(agent, seq, total) of an attachment, None when it names no source."""
+    if not attachment:
+        return None
+    parts = attachment.decode(errors="replace").rsplit(SOURCE_SEP, 2)
+    if len(parts) != 3 or not parts[0] or not (parts[1].isdigit() and parts[2].isdigit()):
+        return None
+    return parts[0], int(parts[1]), int(parts[2])
+
+
+@dataclass(frozen=True)
+class Arrival:
+    """A message of a tick, with the input it came on and where it came from."""
+
+    slot: int
+    """The input's place among the agent's handlers, in the order they are written."""
+    key: str
+    msg: Message
+    source: str = ""
+    seq: int = 0
+    total: int = 0
+
+    @property
+    def order(self) -> tuple[int, str, int]:
+        return self.slot, self.source, self.seq
+
+
+class Barrier:
+    """The ticks a stage has not handled yet, and when each may run."""
+
+    def __init__(self) -> None:
+        self.done = -1
+        """The newest tick handled."""
+        self.held: dict[int, dict[tuple[str, int], Arrival]] = {}
+        self.said: dict[int, dict[str, TickDone]] = {}
+        self.first_seen: dict[int, float] = {}
+
+    def hold(self, arrival: Arrival, now: float) -> bool:
+        """Keep a message of a tick still to come; False if it is a copy already held."""
+        tick = arrival.msg.tick
+        held = self.held.setdefault(tick, {})
+        self.first_seen.setdefault(tick, now)
+        ident = (arrival.source, arrival.seq) if arrival.source else ("", len(held))
+        if ident in held:
+            return False
+        held[ident] = arrival
+        return True
+
+    def tick_done(self, agent: str, done: TickDone, now: float) -> None:
+        """`agent` has sent everything of `done.tick`, as counted."""
+        self.said.setdefault(done.tick, {})[agent] = done
+        self.first_seen.setdefault(done.tick, now)
+
+    def next_ready(self, members: Members) -> tuple[int, float, list[Arrival]] | None:
+        """The oldest tick still to come, its time (the newest `t` heard of it) and its
+        messages in handling order, if every member has sent all of it; None while one
+        has not."""
+        coming = [n for n in self.first_seen if n > self.done]
+        if not coming:
+            return None
+        tick = min(coming)
+        if self.missing(tick, members):
+            return None
+        arrivals = sorted(self.held.get(tick, {}).values(), key=lambda a: a.order)
+        said = self.said.get(tick, {}).values()
+        t = max([a.msg.t for a in arrivals] + [d.t for d in said])
+        for old in [n for n in self.first_seen if n <= tick]:
+            self.held.pop(old, None)
+            self.said.pop(old, None)
+            del self.first_seen[old]
+        self.done = tick
+        return tick, t, arrivals
+
+    def missing(self, tick: int, members: Members) -> list[str]:
+        """What tick `tick` still waits for: one phrase per member and key."""
+        said = self.said.get(tick, {})
+        came: Counter[tuple[str, str]] = Counter()
+        totals: dict[tuple[str, str], int] = {}
+        for a in self.held.get(tick, {}).values():
+            came[a.source, a.key] += 1
+            totals[a.source, a.key] = a.total
+        waits = []
+        for agent in sorted(members):
+            counted = {s.key: s.count for s in said[agent].sent} if agent in said else None
+            for key in sorted(members[agent]):
+                total = counted.get(key, 0) if counted is not None else totals.get((agent, key))
+                if total is None:
+                    waits.append(f"{agent} on {key} (nothing yet)")
+                elif came[agent, key] < total:
+                    waits.append(f"{agent} on {key} ({came[agent, key]} of {total})")
+        return waits
+
+    def waiting_since(self) -> tuple[int, float] | None:
+        """(tick, when the first of it came) of the oldest tick still to come."""
+        coming = [n for n in self.first_seen if n > self.done]
+        return (min(coming), self.first_seen[min(coming)]) if coming else None
+
+
+Outgoing = tuple[str, bytes, bytes]
+"""(relative key, payload, attachment) of a message to put."""
+
+
+class Outbox:
+    """What a stage sends for a tick: held until the tick's handlers have returned, then
+    sent with their sources; kept, for the newest tick, to send again."""
+
+    def __init__(self, agent: str, outputs: Collection[str], holdoff_s: float,
+                 done_key: str) -> None:
+        self.agent = agent
+        self.outputs = outputs
+        """The keys the agent may send in a tick: one without a message calls for a TickDone."""
+        self.holdoff_s = holdoff_s
+        self.done_key = done_key
+        self.held: list[tuple[int, str, bytes]] = []
+        self.tick = -1
+        """The newest tick sent."""
+        self.sent: list[Outgoing] = []
+        self.resent_at = -math.inf
+
+    def add(self, tick: int, expr: str, payload: bytes) -> None:
+        """Hold a message of `tick` until the tick is done."""
+        self.held.append((tick, expr, payload))
+
+    def close(self, tick: int, t: float, encode: Callable[[TickDone], bytes]) -> list[Outgoing]:
+        """Everything to send now that the stage has handled `tick`, or sent what it had
+        for a later one (the simulator sends tick n+1 in answer to the goal of tick n):
+        the held messages with their sources, and a TickDone if a key had no message."""
+        ticks = {n for n, _, _ in self.held}
+        if len(ticks) > 1:
+            raise ValueError(f"{self.agent}: messages of ticks {sorted(ticks)} in one tick")
+        tick = max([tick, *ticks])
+        counts = Counter(expr for _, expr, _ in self.held)
+        out = [(expr, payload, source_attachment(self.agent, seq, counts[expr]))
+               for seq, (_, expr, payload) in enumerate(self.held)]
+        self.held = []
+        if any(counts[k] == 0 for k in self.outputs):
+            done = TickDone(t=t, tick=tick, sent=tuple(Sent(key=k, count=c)
+                                                       for k, c in sorted(counts.items())))
+            out.append((self.done_key, encode(done), b""))
+        if tick != self.tick:
+            self.tick, self.sent, self.resent_at = tick, [], -math.inf
+        self.sent += out
+        return out
+
+    def again(self, tick: int, now: float, *, force: bool = False) -> list[Outgoing]:
+        """The messages to send again because `tick` came again: all of that tick's, unless
+        it is not the newest or was sent again less than a hold-off ago (`force` skips the
+        hold-off). A stage that answered every copy of every input would multiply copies
+        round the loop, tick after tick, into a storm."""
+        if tick != self.tick or not self.sent:
+            return []
+        if not force and now - self.resent_at < self.holdoff_s:
+            return []
+        self.resent_at = now
+        return list(self.sent)
+
+
+class Join:
+    """The inputs of one `@each_tick` rule, gathered per tick (or, in realtime, the newest
+    of each), and whether the rule may run: once per tick, when every single-key input has
+    its message; a wildcard input passes {relative key: message}, sorted."""
+
+    def __init__(self, inputs: tuple, handler: str, out) -> None:
+        self.wildcard = ["*" in k.expr for k in inputs]
+        self.handler = handler
+        self.out = out
+        self.latest: list[dict[str, Message]] = [{} for _ in inputs]
+        self.tick = -1
+        self.gathered: list[dict[str, Message]] = [{} for _ in inputs]
+        self.ran = False
+
+    def begin(self, tick: int) -> None:
+        """Gather for `tick` from now on."""
+        if tick != self.tick:
+            self.tick, self.ran = tick, False
+            self.gathered = [{} for _ in self.wildcard]
+
+    def add(self, slot: int, key: str, msg: Message) -> None:
+        """A message for the rule: of the tick being gathered, or of tick -1 (realtime)."""
+        if msg.tick < 0:
+            self.latest[slot][key] = msg
+            return
+        self.begin(msg.tick)
+        self.gathered[slot].setdefault(key, msg)
+
+    def realtime_args(self) -> list | None:
+        return self._args(self.latest)
+
+    def tick_args(self) -> list | None:
+        """The rule's arguments for the gathered tick, once: None if it ran or cannot."""
+        args = None if self.ran else self._args(self.gathered)
+        self.ran |= args is not None
+        return args
+
+    def _args(self, per_input: list[dict[str, Message]]) -> list | None:
+        args = []
+        for wildcard, got in zip(self.wildcard, per_input, strict=True):
+            if wildcard:
+                args.append(dict(sorted(got.items())))
+            elif got:
+                args.append(next(iter(got.values())))
+            else:
+                return None
+        return args

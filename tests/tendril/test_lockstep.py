@@ -1,0 +1,136 @@
+"""The lockstep rule's parts alone: the barrier, the outbox, the rule's gathering."""
+
+import itertools
+
+import pytest
+
+from tendril import keys
+from tendril.lockstep import Arrival, Barrier, Join, Outbox, parse_source, source_attachment
+from tendril.messages import BendCmd, Pull, ResistMode, Sent, TickDone, decode, encode
+
+MEMBERS = {"bend": {"pull/bend"}, "reach": {"resist/mode", "bend/cmd"}}
+
+
+def pull(tick: int, mm: float = 1.0) -> Pull:
+    return Pull(t=0.02 * tick, tick=tick, pull_mm=(mm,) * 9)
+
+
+def mode(tick: int) -> ResistMode:
+    return ResistMode(t=0.02 * tick, tick=tick, mode="constant", restore_mm=2.0)
+
+
+def tick_7() -> list:
+    """What bend and reach send of tick 7: bend its pull; reach a mode and no bend/cmd,
+    so it says what it sent."""
+    return [
+        ("msg", Arrival(0, "pull/bend", pull(7), "bend", 0, 1)),
+        ("msg", Arrival(1, "resist/mode", mode(7), "reach", 0, 1)),
+        ("done", "reach", TickDone(t=0.14, tick=7, sent=(Sent(key="resist/mode", count=1),))),
+    ]
+
+
+def feed(barrier: Barrier, events) -> list:
+    ran = []
+    for event in events:
+        if event[0] == "msg":
+            barrier.hold(event[1], 0.0)
+        else:
+            barrier.tick_done(event[1], event[2], 0.0)
+        while (ready := barrier.next_ready(MEMBERS)) is not None:
+            ran.append(ready)
+    return ran
+
+
+@pytest.mark.parametrize("order", list(itertools.permutations(range(3))))
+def test_a_tick_runs_once_whole_in_one_order_whatever_order_its_messages_come_in(order):
+    events = tick_7()
+    ran = feed(Barrier(), [events[i] for i in order])
+    assert len(ran) == 1
+    tick, t, arrivals = ran[0]
+    assert (tick, t) == (7, pytest.approx(0.14))
+    assert [a.key for a in arrivals] == ["pull/bend", "resist/mode"]
+
+
+def test_a_tick_waits_for_every_member_and_says_what_it_misses():
+    barrier = Barrier()
+    events = tick_7()
+    assert feed(barrier, events[:2]) == []
+    assert barrier.missing(7, MEMBERS) == ["reach on bend/cmd (nothing yet)"]
+    barrier2 = Barrier()
+    assert feed(barrier2, [events[0], events[2]]) == []
+    assert barrier2.missing(7, MEMBERS) == ["reach on resist/mode (0 of 1)"]
+    assert feed(barrier2, [events[1]])[0][0] == 7
+
+
+def test_copies_are_held_once_and_a_member_that_sends_all_needs_no_tick_done():
+    barrier = Barrier()
+    first = Arrival(0, "pull/bend", pull(3), "bend", 0, 1)
+    assert barrier.hold(first, 0.0) and not barrier.hold(first, 0.0)
+    members = {"bend": {"pull/bend"}}
+    tick, _, arrivals = barrier.next_ready(members)
+    assert tick == 3 and arrivals == [first]
+    assert barrier.next_ready(members) is None and barrier.done == 3
+
+
+def test_ticks_run_in_order_and_a_later_one_waits_for_the_earlier():
+    barrier = Barrier()
+    members = {"bend": {"pull/bend"}}
+    barrier.hold(Arrival(0, "pull/bend", pull(5), "bend", 0, 1), 0.0)
+    barrier.hold(Arrival(0, "pull/bend", pull(4), "bend", 0, 2), 0.0)  # one of two of tick 4
+    assert barrier.next_ready(members) is None
+    barrier.hold(Arrival(0, "pull/bend", pull(4, 2.0), "bend", 1, 2), 0.0)
+    assert [barrier.next_ready(members)[0] for _ in range(2)] == [4, 5]
+
+
+def test_without_members_a_tick_runs_with_what_came():
+    barrier = Barrier()
+    barrier.hold(Arrival(0, "motor/goal", pull(0)), 0.0)
+    assert barrier.next_ready({})[0] == 0
+
+
+def test_the_outbox_stamps_sources_counts_what_it_sent_and_sends_it_again_once_a_holdoff():
+    box = Outbox("reach", ("bend/cmd", "resist/mode", "phase"), 1.0, "tick/reach")
+    cmd = encode(BendCmd(tick=9, direction_rad=0.0, amplitude_mm=1.0, source="reach"))
+    box.add(9, "bend/cmd", cmd)
+    box.add(9, "resist/mode", encode(mode(9)))
+    sent = box.close(9, 0.18, encode)
+    assert [(k, parse_source(a)) for k, _, a in sent] == [
+        ("bend/cmd", ("reach", 0, 1)), ("resist/mode", ("reach", 1, 1)), ("tick/reach", None)]
+    done = decode(TickDone, sent[-1][1])
+    assert done.tick == 9 and done.sent == (Sent(key="bend/cmd", count=1),
+                                            Sent(key="resist/mode", count=1))
+    assert box.again(9, 10.0) == sent
+    assert box.again(9, 10.5) == []  # within the hold-off
+    assert box.again(8, 20.0) == []  # not the newest tick
+    assert box.again(9, 10.5, force=True) == sent
+
+
+def test_a_stage_that_sends_every_key_sends_no_tick_done_and_one_that_sends_none_does():
+    box = Outbox("bend", ("pull/bend",), 1.0, "tick/bend")
+    box.add(3, "pull/bend", encode(pull(3)))
+    assert [k for k, _, _ in box.close(3, 0.06, encode)] == ["pull/bend"]
+    (only,) = box.close(4, 0.08, encode)
+    assert only[0] == "tick/bend" and decode(TickDone, only[1]).sent == ()
+
+
+def test_the_simulator_closes_its_next_tick():
+    box = Outbox("sim", ("clock",), 1.0, "tick/sim")
+    box.add(11, "clock", b"x")
+    box.close(10, 0.2, encode)  # the goal of tick 10 handled: tick 11 sent
+    assert box.tick == 11
+
+
+def test_sources_that_are_not_ours_name_nothing():
+    assert parse_source(source_attachment("my#agent", 4, 2)) == ("my#agent", 4, 2)
+    for junk in (None, b"", b"bend", b"bend#x#1", b"#1#1", b"\xff\xfe"):
+        assert parse_source(junk) is None
+
+
+def test_a_rule_runs_once_per_tick_and_a_wildcard_may_be_empty():
+    compose = Join((keys.PULL_ANY,), "compose", keys.MOTOR_GOAL)
+    compose.begin(2)
+    assert compose.tick_args() == [{}] and compose.tick_args() is None
+    restore = Join((keys.pull("bend"), keys.MOTOR_STATE), "restore", None)
+    restore.begin(2)
+    restore.add(0, "pull/bend", pull(2))
+    assert restore.tick_args() is None  # no motor state of tick 2
