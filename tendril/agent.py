@@ -189,6 +189,7 @@ class Agent:
         """Per input expression, (agent, relative key) of every live publisher token."""
         self._live_lock = threading.Lock()
         self._members: tuple[int, dict[str, frozenset[str]]] = (-1, {})
+        self._done_subscribers: dict[str, zenoh.Subscriber] = {}
         self._live_changes = 0
         self.session: zenoh.Session | None = None
 
@@ -304,16 +305,17 @@ class Agent:
             self._tokens.append(s.liveliness().declare_token(token))
         self._tick_done = s.declare_publisher(keys.tick_done(self.name).on(arm),
                                               congestion_control=block)
-        remote = zenoh.Locality.REMOTE  # an agent does not hear itself
-        self._subscribers = [s.declare_subscriber(keys.TICK_DONE_ANY.on(arm),
-                                                  self._enqueue(TICK_DONE), allowed_origin=remote)]
+        self._subscribers = []
         for index, spec in enumerate(self._inputs):
             self._subscribers.append(s.declare_subscriber(spec.key.on(arm), self._enqueue(index),
-                                                          allowed_origin=remote))
+                                                          allowed_origin=zenoh.Locality.REMOTE))
             watch = f"{keys.prefix(arm)}/agents/*/pub/{spec.key.expr}"
-            self._subscribers.append(
-                s.liveliness().declare_subscriber(watch, self._track(spec.key), history=True)
-            )
+            track = self._track(spec.key)
+            self._subscribers.append(s.liveliness().declare_subscriber(watch, track))
+            for reply in s.liveliness().get(watch):  # the live ones, before the first tick
+                if reply.ok is not None:
+                    track.callback(reply.ok)
+        self.members()
         self._queryable = s.declare_queryable(keys.agent_info(self.name).on(arm), self._answer_info)
 
     def _enqueue(self, index: int) -> zenoh.handlers.Callback:
@@ -341,17 +343,21 @@ class Agent:
 
     def members(self) -> dict[str, frozenset[str]]:
         """The other live agents that publish an input this agent waits for in lockstep,
-        each with the keys it publishes of them."""
+        each with the keys it publishes of them. From the main thread only: it subscribes
+        to the TickDone of each new member."""
         with self._live_lock:
-            if self._members[0] != self._live_changes:
-                published: dict[str, set[str]] = {}
-                for expr in self._waited:
-                    for agent, key in self._live.get(expr, ()):
-                        if agent != self.name:
-                            published.setdefault(agent, set()).add(key)
-                self._members = (self._live_changes,
-                                 {a: frozenset(k) for a, k in published.items()})
-            return self._members[1]
+            if self._members[0] == self._live_changes:
+                return self._members[1]
+            published: dict[str, set[str]] = {}
+            for expr in self._waited:
+                for agent, key in self._live.get(expr, ()):
+                    if agent != self.name:
+                        published.setdefault(agent, set()).add(key)
+            self._members = (self._live_changes, {a: frozenset(k) for a, k in published.items()})
+        for agent in self._members[1].keys() - self._done_subscribers.keys():
+            self._done_subscribers[agent] = self.session.declare_subscriber(
+                keys.tick_done(agent).on(self.arm), self._enqueue(TICK_DONE))
+        return self._members[1]
 
     def _loop(self) -> None:
         start = time.monotonic()
@@ -371,6 +377,7 @@ class Agent:
                     self._deliver(self._inputs[index], full_key[prefix_len:], payload,
                                   attachment)
                 self._run_ready_ticks()
+            self.members()  # subscribes to the TickDone of a member that just came
             now = time.monotonic()
             self._warn_if_waiting(now)
             for i, timer in enumerate(self._timers):
