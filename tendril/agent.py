@@ -52,6 +52,10 @@ LOG_FIRST_DROPS = 5
 LOG_DROPS_EVERY = 1000
 TICK_DONE = -1
 """The inbox index of the `tick/*` subscription."""
+MEMBERS_QUIET_S = 0.1
+"""Before going live, an agent waits until no liveliness token has come for this long..."""
+MEMBERS_WAIT_S = 2.0
+"""...or this long in all."""
 DROP_ENV = "TENDRIL_DROP"
 """Fault injection, for the tests of loss healing: `AGENT:KEY@TICK,...` makes the agent
 AGENT leave out the first sending of its message on KEY of tick TICK, as a lossy link
@@ -278,6 +282,7 @@ class Agent:
             return 1
         try:
             self._declare()
+            self._await_members()
             self.setup()
             self._send_held(-1)  # the simulator's tick 0
             if not self._exit_code:  # live only once set up: a failed start is not a crash
@@ -310,12 +315,8 @@ class Agent:
             self._subscribers.append(s.declare_subscriber(spec.key.on(arm), self._enqueue(index),
                                                           allowed_origin=zenoh.Locality.REMOTE))
             watch = f"{keys.prefix(arm)}/agents/*/pub/{spec.key.expr}"
-            track = self._track(spec.key)
-            self._subscribers.append(s.liveliness().declare_subscriber(watch, track))
-            for reply in s.liveliness().get(watch):  # the live ones, before the first tick
-                if reply.ok is not None:
-                    track.callback(reply.ok)
-        self.members()
+            self._subscribers.append(
+                s.liveliness().declare_subscriber(watch, self._track(spec.key), history=True))
         self._queryable = s.declare_queryable(keys.agent_info(self.name).on(arm), self._answer_info)
 
     def _enqueue(self, index: int) -> zenoh.handlers.Callback:
@@ -340,6 +341,22 @@ class Agent:
                 self._live_changes += 1
 
         return _direct(update)
+
+    def _await_members(self) -> None:
+        """Let the liveliness history (who publishes what) come in before the agent goes
+        live, and so before its first tick: a stage that ran a tick without knowing of a
+        member would not have waited for it. Done once no token came for a while."""
+        if not self._waited:
+            return
+        end = time.monotonic() + MEMBERS_WAIT_S
+        seen, quiet_since = -1, time.monotonic()
+        while (now := time.monotonic()) < end and not self._stopping.is_set():
+            if self._live_changes != seen:
+                seen, quiet_since = self._live_changes, now
+            elif now - quiet_since >= MEMBERS_QUIET_S:
+                break
+            time.sleep(0.01)
+        self.members()
 
     def members(self) -> dict[str, frozenset[str]]:
         """The other live agents that publish an input this agent waits for in lockstep,

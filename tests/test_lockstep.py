@@ -80,8 +80,11 @@ class Goals:
 
 
 def episode(network, tmp_path, name: str, *args: str, env: dict | None = None,
-            hog: bool = False) -> tuple[dict, str, str]:
-    """(summary without wall_s, digest of the goal stream, launcher output) of one episode."""
+            hog: bool = False, clean: bool = True) -> tuple[dict, str, str]:
+    """(summary without wall_s, digest of the goal stream, launcher output) of one episode.
+    A `clean` one (nothing lost, no stray message) needs no tick sent again, and no stage
+    ever drops a message for coming after its tick: each knew all its members from the
+    first tick."""
     endpoint, client = network
     goals = Goals(client)
     out = tmp_path / name
@@ -93,6 +96,11 @@ def episode(network, tmp_path, name: str, *args: str, env: dict | None = None,
     assert run.returncode == 0, run.stdout + run.stderr
     summary = json.loads((out / "summary.json").read_text())
     summary.pop("wall_s")
+    if clean:
+        logs = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
+        assert "sending it again" not in logs["sim"], logs["sim"]
+        for agent, text in logs.items():
+            assert "dropped payload" not in text, (agent, text)
     return summary, goals.digest(summary["ticks"]), run.stdout
 
 
@@ -132,7 +140,7 @@ def test_messages_lost_on_the_way_heal_into_the_same_episode(network, tmp_path):
     clean, clean_goals = BASELINES["proportional"]
     lossy, lossy_goals, _ = episode(
         network, tmp_path, "lossy", *SHORT, "--set", "arbiter.lockstep_timeout_s=0.3",
-        env={"TENDRIL_DROP": LOSSES})
+        env={"TENDRIL_DROP": LOSSES}, clean=False)
     logs = (tmp_path / "lossy" / "logs")
     assert "sending it again" in (logs / "sim.log").read_text()  # the losses were made
     waited = "".join(p.read_text() for p in logs.glob("*.log"))
@@ -209,7 +217,7 @@ def test_a_goal_of_no_tick_never_drives_the_lockstep(network, tmp_path):
     thread = threading.Thread(target=spam, daemon=True)
     thread.start()
     try:
-        summary, goals, _ = episode(network, tmp_path, "stray", *SHORT)
+        summary, goals, _ = episode(network, tmp_path, "stray", *SHORT, clean=False)
     finally:
         stop.set()
         thread.join()
