@@ -26,7 +26,6 @@ key's message is dropped, counted and logged; the handler never sees it.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import queue
@@ -44,7 +43,7 @@ from typing import Any, ClassVar
 import zenoh
 
 from tendril import bus, config, keys
-from tendril.lockstep import Arrival, Barrier, Join, Outbox, parse_source
+from tendril.lockstep import Arrival, Join, Route, Stage, parse_source
 from tendril.messages import AgentInfo, BadPayload, Log, Message, TickDone, decode, encode
 
 LOG_FIRST_DROPS = 5
@@ -56,11 +55,6 @@ MEMBERS_QUIET_S = 0.1
 """Before going live, an agent waits until no liveliness token has come for this long..."""
 MEMBERS_WAIT_S = 2.0
 """...or this long in all."""
-DROP_ENV = "TENDRIL_DROP"
-"""Fault injection, for the tests of loss healing: `AGENT:KEY@TICK,...` makes the agent
-AGENT leave out the first sending of its message on KEY of tick TICK, as a lossy link
-would (KEY `tick/AGENT` is its TickDone). Copies sent again are not left out."""
-
 
 @dataclass(frozen=True)
 class _Input:
@@ -172,20 +166,13 @@ class Agent:
         """The tick being handled; -1 outside lockstep."""
         self._tick_t: float | None = None
         self._waited = {spec.key.expr for spec in self._inputs if not spec.immediate}
-        self._barrier = Barrier()
-        self._lockstep = False
-        """Set once a message of a tick has come: from then on a tick -1 message on a
-        waited-for input is dropped, for it belongs to no tick."""
-        self._warned_tick = -1
-        self._to_drop = _drops(os.environ.get(DROP_ENV, ""), self.name)
         self._timers = [
             _Timer(period_s(cfg) if callable(period_s) else period_s, attr, out)
             for attr, _, (period_s, out) in _marked(type(self), "_tendril_timer")
         ]
         outs = [i.out for i in [*self._inputs, *self._timers] if i.out] + list(self.publishes)
         self._outputs: dict[str, keys.Key] = {k.expr: k for k in outs}
-        self._outbox = Outbox(self.name, tuple(self._outputs),
-                              cfg.arbiter.lockstep_timeout_s / 2.0, keys.tick_done(self.name).expr)
+        self._stage = Stage(self.name, tuple(self._outputs), cfg.arbiter.lockstep_timeout_s)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stopping = threading.Event()
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -217,20 +204,18 @@ class Agent:
         (the simulator's next). A `t` left at 0 is stamped with `now()`."""
         if key.expr not in self._outputs:
             raise KeyError(f"{self.name} publishes {key.expr} but did not declare it")
-        if msg.tick < self.tick:
-            msg = dataclasses.replace(msg, tick=self.tick, t=msg.t or self.now())
-        elif msg.tick == -1 and msg.t == 0.0:
-            msg = dataclasses.replace(msg, t=self.now())
+        msg = self._stage.stamp(msg, self.tick, self.now)
         payload = encode(msg)
         if msg.tick >= 0:
-            self._outbox.add(msg.tick, key.expr, payload)  # sent when the tick is done
+            self._stage.outbox.add(msg.tick, key.expr, payload)  # sent when the tick is done
         else:
             self._publishers[key.expr].put(payload)
 
     def send_again(self) -> None:
         """Send again everything of the newest tick sent, its TickDone included (the
         simulator, when the goal of its tick does not come)."""
-        self._put(self._outbox.again(self._outbox.tick, time.monotonic(), force=True))
+        outbox = self._stage.outbox
+        self._put(outbox.again(outbox.tick, time.monotonic(), force=True))
 
     def now(self) -> float:
         """Seconds on this agent's clock: the handled tick's time in lockstep (simulated
@@ -410,26 +395,19 @@ class Agent:
         except BadPayload as e:
             self._drop(key, str(e))
             return
-        if spec.immediate or (msg.tick < 0 and not self._lockstep):
-            self.tick, self._tick_t = -1, None
-            self._hand(spec, key, msg, run_rule=True)
-            return
-        if msg.tick < 0:
-            self._drop(key, "tick -1 in lockstep: a message of no tick drives no stage "
-                       "(publish it while handling a tick, which stamps it)")
-            return
         agent, seq, total = parse_source(attachment) or ("", 0, 0)
-        if msg.tick > self._barrier.done:
-            self._lockstep = True
-            self._barrier.hold(Arrival(spec.slot, key, msg, agent, seq, total), time.monotonic())
-        elif agent in self.members():
+        route = self._stage.route(msg, immediate=spec.immediate, member=agent in self.members())
+        if route is Route.HOLD:
+            self._stage.barrier.hold(Arrival(spec.slot, key, msg, agent, seq, total),
+                                     time.monotonic())
+        elif route is Route.AGAIN:
             self._send_again(msg.tick)
-        elif msg.tick == self._barrier.done:  # from outside the lockstep: still in its tick
-            self.tick, self._tick_t = msg.tick, msg.t
+        elif route in (Route.NOW, Route.IN_TICK):
+            self.tick, self._tick_t = (msg.tick, msg.t) if route is Route.IN_TICK else (-1, None)
             self._hand(spec, key, msg, run_rule=True)
-            self._send_held(msg.tick)
+            self._send_held(self.tick)
         else:
-            self._drop(key, f"tick {msg.tick} came after tick {self._barrier.done} was handled")
+            self._drop(key, f"tick {msg.tick} {route.value}")
 
     def _heard_done(self, agent: str, payload: bytes) -> None:
         if agent not in self.members():
@@ -439,13 +417,11 @@ class Agent:
         except BadPayload as e:
             self._drop(keys.tick_done(agent).expr, str(e))
             return
-        if done.tick <= self._barrier.done:
+        if self._stage.heard_done(agent, done, time.monotonic()):
             self._send_again(done.tick)
-        else:
-            self._barrier.tick_done(agent, done, time.monotonic())
 
     def _run_ready_ticks(self) -> None:
-        while (ready := self._barrier.next_ready(self.members())) is not None:
+        while (ready := self._stage.barrier.next_ready(self.members())) is not None:
             tick, t, arrivals = ready
             self.tick, self._tick_t = tick, t
             for join in self._joins:
@@ -474,36 +450,24 @@ class Agent:
     def _send_held(self, tick: int) -> None:
         """Tick `tick` is handled (-1: a setup or a timer is done): send what was published
         for it, with its sources, and a TickDone if a key had nothing."""
-        if tick >= 0 or self._outbox.held:
-            sent = self._outbox.close(tick, self.now(), encode)
-            if self._to_drop:
-                sent = [m for m in sent if not _dropped(self._to_drop, m[0], self._outbox.tick)]
-            self._put(sent)
+        if tick >= 0 or self._stage.outbox.held:
+            self._put(self._stage.close(tick, self.now(), encode))
 
     def _send_again(self, tick: int) -> None:
         """A tick already handled came again (the simulator sends its tick again when the
         goal does not come): send again what was sent for it, to make good a lost message."""
-        self._put(self._outbox.again(tick, time.monotonic()))
+        self._put(self._stage.outbox.again(tick, time.monotonic()))
 
     def _put(self, sent: list[tuple[str, bytes, bytes]]) -> None:
         for expr, payload, attachment in sent:
-            if expr == self._outbox.done_key:
+            if expr == self._stage.outbox.done_key:
                 self._tick_done.put(payload)
             else:
                 self._publishers[expr].put(payload, attachment=attachment)
 
     def _warn_if_waiting(self, now: float) -> None:
-        """Say once per tick what a tick still waits for, after the lockstep time-out."""
-        waiting = self._barrier.waiting_since()
-        if waiting is None or waiting[0] == self._warned_tick:
-            return
-        tick, since = waiting
-        if now - since >= self.cfg.arbiter.lockstep_timeout_s:
-            missing = self._barrier.missing(tick, self.members())
-            if missing:
-                self._warned_tick = tick
-                self.log.warning("tick %d: waiting %.1f s for %s", tick, now - since,
-                                 ", ".join(missing))
+        if (waiting := self._stage.waiting(now, self.members())) is not None:
+            self.log.warning("%s", waiting)
 
     def _call(self, handler: str, out: keys.Key | None, *args: Any) -> None:
         try:
@@ -580,25 +544,6 @@ def _direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
     link delivered them (zenoh's default runs every subscriber on a thread of its own,
     which reorders messages of different keys, even from one sender)."""
     return zenoh.handlers.Callback(fn, indirect=False)
-
-
-def _drops(spec: str, agent: str) -> set[tuple[str, int]]:
-    """(key, tick) of the messages `agent` is to leave out, from a DROP_ENV value."""
-    drops = set()
-    for item in filter(None, (i.strip() for i in spec.split(","))):
-        name, _, rest = item.partition(":")
-        key, _, tick = rest.rpartition("@")
-        if name == agent and key and tick.lstrip("-").isdigit():
-            drops.add((key, int(tick)))
-    return drops
-
-
-def _dropped(drops: set[tuple[str, int]], key: str, tick: int) -> bool:
-    """Whether to leave this message out, once."""
-    if (key, tick) in drops:
-        drops.discard((key, tick))
-        return True
-    return False
 
 
 def _marked(cls: type, *marks: str) -> list[tuple[str, str, Any]]:

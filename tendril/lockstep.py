@@ -25,14 +25,22 @@ come in, on the link they take, or on how loaded the machine is.
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import math
+import os
 from collections import Counter
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 
+from tendril import keys
 from tendril.messages import Message, Sent, TickDone
 
 SOURCE_SEP = "#"
+DROP_ENV = "TENDRIL_DROP"
+"""Fault injection, for the tests of healing: `AGENT:KEY@TICK,...` makes AGENT leave out
+the first sending of its message on KEY of tick TICK, as a lossy link would (KEY
+`tick/AGENT` is its TickDone). Copies sent again are not left out."""
 
 Members = Mapping[str, Collection[str]]
 """Member agent -> the relative keys it publishes that the stage waits for."""
@@ -247,3 +255,98 @@ class Join:
             else:
                 return None
         return args
+
+
+class Route(enum.Enum):
+    """What a stage does with a message that came."""
+
+    NOW = "handled at once: of no tick outside lockstep, or an immediate input"
+    HOLD = "held for its tick"
+    AGAIN = "a member's copy of a tick handled: send that tick again"
+    IN_TICK = "from outside the lockstep, in the tick just handled: handled at once"
+    LATE = "came after its tick was handled"
+    NO_TICK = "tick -1 in lockstep: a message of no tick drives no stage (publish it " \
+              "while handling a tick, which stamps it)"
+
+
+class Stage:
+    """One agent's part in the lockstep: the rule applied to what it hears and sends."""
+
+    def __init__(self, agent: str, outputs: Collection[str], timeout_s: float) -> None:
+        self.barrier = Barrier()
+        self.outbox = Outbox(agent, outputs, timeout_s / 2.0, keys.tick_done(agent).expr)
+        self.timeout_s = timeout_s
+        self.running = False
+        """Set once a message of a tick has come: the agent is in lockstep from then on."""
+        self.warned = -1
+        self.to_drop = _drops(os.environ.get(DROP_ENV, ""), agent)
+
+    @staticmethod
+    def stamp(msg: Message, tick: int, now: Callable[[], float]) -> Message:
+        """`msg` as sent while handling `tick`: a message of an earlier tick (or of none)
+        carries `tick`, a later one (the simulator's next) keeps its own; a `t` left at
+        0 is `now()`."""
+        if msg.tick < tick:
+            return dataclasses.replace(msg, tick=tick, t=msg.t or now())
+        if msg.tick == -1 and msg.t == 0.0:
+            return dataclasses.replace(msg, t=now())
+        return msg
+
+    def route(self, msg: Message, *, immediate: bool, member: bool) -> Route:
+        """What to do with `msg`, from a member or not, on an immediate input or not."""
+        if immediate or (msg.tick < 0 and not self.running):
+            return Route.NOW
+        if msg.tick < 0:
+            return Route.NO_TICK
+        if msg.tick > self.barrier.done:
+            self.running = True
+            return Route.HOLD
+        if member:
+            return Route.AGAIN
+        return Route.IN_TICK if msg.tick == self.barrier.done else Route.LATE
+
+    def heard_done(self, agent: str, done: TickDone, now: float) -> bool:
+        """A member's TickDone; True if it is a copy of a tick handled (send it again)."""
+        if done.tick <= self.barrier.done:
+            return True
+        self.barrier.tick_done(agent, done, now)
+        return False
+
+    def close(self, tick: int, t: float, encode: Callable[[TickDone], bytes]) -> list[Outgoing]:
+        """What to send now that `tick` is handled (Outbox.close), less what DROP_ENV
+        leaves out."""
+        sent = self.outbox.close(tick, t, encode)
+        if self.to_drop:
+            sent = [m for m in sent if not _dropped(self.to_drop, m[0], self.outbox.tick)]
+        return sent
+
+    def waiting(self, now: float, members: Members) -> str | None:
+        """Once per tick, after the time-out: what the oldest tick still waits for."""
+        waiting = self.barrier.waiting_since()
+        if waiting is None or waiting[0] == self.warned or now - waiting[1] < self.timeout_s:
+            return None
+        tick, since = waiting
+        missing = self.barrier.missing(tick, members)
+        if not missing:
+            return None
+        self.warned = tick
+        return f"tick {tick}: waiting {now - since:.1f} s for {', '.join(missing)}"
+
+
+def _drops(spec: str, agent: str) -> set[tuple[str, int]]:
+    """(key, tick) of the messages `agent` is to leave out, from a DROP_ENV value."""
+    drops = set()
+    for item in filter(None, (i.strip() for i in spec.split(","))):
+        name, _, rest = item.partition(":")
+        key, _, tick = rest.rpartition("@")
+        if name == agent and key and tick.lstrip("-").isdigit():
+            drops.add((key, int(tick)))
+    return drops
+
+
+def _dropped(drops: set[tuple[str, int]], key: str, tick: int) -> bool:
+    """Whether to leave this message out, once."""
+    if (key, tick) in drops:
+        drops.discard((key, tick))
+        return True
+    return False

@@ -5,7 +5,16 @@ import itertools
 import pytest
 
 from tendril import keys
-from tendril.lockstep import Arrival, Barrier, Join, Outbox, parse_source, source_attachment
+from tendril.lockstep import (
+    Arrival,
+    Barrier,
+    Join,
+    Outbox,
+    Route,
+    Stage,
+    parse_source,
+    source_attachment,
+)
 from tendril.messages import BendCmd, Pull, ResistMode, Sent, TickDone, decode, encode
 
 MEMBERS = {"bend": {"pull/bend"}, "reach": {"resist/mode", "bend/cmd"}}
@@ -134,3 +143,38 @@ def test_a_rule_runs_once_per_tick_and_a_wildcard_may_be_empty():
     restore.begin(2)
     restore.add(0, "pull/bend", pull(2))
     assert restore.tick_args() is None  # no motor state of tick 2
+
+
+def test_stamping_answers_the_tick_being_handled():
+    now = lambda: 0.5  # noqa: E731
+    wiggle = Pull(t=0.5, pull_mm=(1.0,) * 9)  # the README's: t set, tick left at -1
+    assert Stage.stamp(wiggle, 25, now).tick == 25 and Stage.stamp(wiggle, 25, now).t == 0.5
+    assert Stage.stamp(pull(3), 25, now).tick == 25  # nobody answers into the past
+    assert Stage.stamp(pull(26), 25, now).tick == 26  # the simulator's next tick
+    assert Stage.stamp(Pull(pull_mm=(0.0,) * 9), -1, now).t == 0.5
+    assert Stage.stamp(pull(0), -1, now) == pull(0)  # tick 0 at t 0: the simulator's first
+
+
+def test_a_stage_routes_each_message_by_its_tick_and_its_sender():
+    stage = Stage("resist", ("pull/resist",), 2.0)
+    realtime = ResistMode(mode="off", restore_mm=0.0)
+    assert stage.route(realtime, immediate=False, member=True) is Route.NOW
+    assert stage.route(mode(4), immediate=False, member=True) is Route.HOLD
+    assert stage.running
+    assert stage.route(realtime, immediate=False, member=True) is Route.NO_TICK
+    assert stage.route(realtime, immediate=True, member=False) is Route.NOW
+    stage.barrier.hold(Arrival(1, "resist/mode", mode(4), "reach", 0, 1), 0.0)
+    stage.barrier.next_ready({"reach": {"resist/mode"}})
+    assert stage.route(mode(4), immediate=False, member=True) is Route.AGAIN
+    assert stage.route(mode(4), immediate=False, member=False) is Route.IN_TICK
+    assert stage.route(mode(3), immediate=False, member=False) is Route.LATE
+
+
+def test_the_drop_hook_leaves_out_one_sending_of_the_named_message(monkeypatch):
+    monkeypatch.setenv("TENDRIL_DROP", "bend:pull/bend@3, reach:tick/reach@3")
+    stage = Stage("bend", ("pull/bend",), 2.0)
+    stage.outbox.add(3, "pull/bend", encode(pull(3)))
+    assert stage.close(3, 0.06, encode) == []
+    assert [k for k, _, _ in stage.outbox.again(3, 10.0)] == ["pull/bend"]
+    stage.outbox.add(4, "pull/bend", encode(pull(4)))
+    assert len(stage.close(4, 0.08, encode)) == 1
