@@ -19,7 +19,7 @@ stored once. A realtime reading (tick -1) is stored at once, with the newest of
 everything. The agent only listens and answers: it publishes nothing in the control
 loop, so no stage waits for it.
 
-Queryables (replies on the concrete key; a caller's time-out should exceed 2 s; Zenoh 1.x
+Queryables (replies on the concrete key; a caller's time-out should exceed UNTIL_WAIT_S; Zenoh 1.x
 separates selector parameters with `;`):
 
 - `knowledge/best?phase=P;until=N` (both optional): the record of least `sensed_mm`, the

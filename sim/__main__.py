@@ -74,8 +74,8 @@ class Simulator(Agent):
 
     @every(lambda cfg: cfg.arbiter.lockstep_timeout_s / 4)
     def resend(self) -> None:
-        """Tick n again when its goal has not come within the lockstep timeout (an agent
-        may have joined late)."""
+        """Tick n again when its goal has not come within the lockstep timeout: every stage
+        that hears it again sends again what it sent, and a message lost on the way comes."""
         waited_s = time.monotonic() - self.sent_at
         if self.lockstep and not self.over and waited_s >= self.cfg.arbiter.lockstep_timeout_s:
             self.log.info("no goal for tick %d after %.1f s; sending it again", self.sim_tick,
