@@ -20,7 +20,7 @@ import zenoh
 
 from agents.knowledge import load
 from tendril import bus, keys
-from tendril.messages import MotorGoal, encode
+from tendril.messages import EpisodeResult, MotorGoal, encode
 from tests.conftest import ROOT, free_endpoint, python
 
 pytestmark = pytest.mark.timeout(900)
@@ -223,3 +223,22 @@ def test_a_goal_of_no_tick_never_drives_the_lockstep(network, tmp_path):
         thread.join()
         stray.undeclare()
     assert summary == clean and goals == clean_goals
+
+
+def test_a_result_of_no_tick_is_no_valid_episode(launch, tmp_path):
+    """A lockstep episode whose result says 0 ticks (here sent from outside, as a reach
+    that never got a tick would) is an error: exit 1, no summary."""
+    endpoint = free_endpoint()
+    launcher = launch("--sim", "--listen", endpoint, "--out", str(tmp_path / "none"),
+                      "--without", "reach,rerun_bridge", "--quiet")
+    launcher.wait_line("agents live", timeout_s=60)
+    session = bus.open_session(endpoint, "client")
+    try:
+        session.put(keys.EPISODE_RESULT.on("arm0"), encode(EpisodeResult(
+            strategy="proportional", reached=True, best_sensed_mm=None,
+            final_distance_mm=None, ticks=0, wall_s=0.0)))
+        assert launcher.wait(30) == 1
+    finally:
+        session.close()
+    assert "the episode ended after 0 lockstep ticks: no valid result" in launcher.output()
+    assert not (tmp_path / "none" / "summary.json").exists()
