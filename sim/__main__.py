@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from sim.world import Reading, World, placement_of
+from sim.world import Reading, placement_of, world_for
 from tendril import keys
 from tendril.agent import LOG_DROPS_EVERY, LOG_FIRST_DROPS, Agent, every, on
 from tendril.journal import JournalError
@@ -51,7 +51,8 @@ MAX_RADIUS_MM = 1000.0
 
 
 class Simulator(Agent):
-    """Kinematic simulator of the tendon-driven continuum arm: servos, shape, ToF sensors."""
+    """Simulator of the tendon-driven continuum arm: servos, shape, ToF sensors; the arm
+    kinematic or physical (sim.physics)."""
 
     publishes = (keys.MOTOR_STATE, keys.SENSOR_PROXIMITY, keys.SIM_TRUTH, keys.CLOCK)
 
@@ -61,11 +62,11 @@ class Simulator(Agent):
                                "the journal holds: it cannot be resumed, and the episode "
                                "cannot go on; start a new one")
         placement = placement_of(self.cfg)
-        self.log.info("scenario %s, placement %s (reachable %s, observable %s), %s",
-                      self.cfg.sim.scenario, placement.name, placement.reachable,
+        self.log.info("scenario %s, placement %s (reachable %s, observable %s), %s, %s "
+                      "physics", self.cfg.sim.scenario, placement.name, placement.reachable,
                       placement.observable,
-                      "lockstep" if self.cfg.sim.lockstep else "realtime")
-        self.world = World(self.cfg, placement.targets)
+                      "lockstep" if self.cfg.sim.lockstep else "realtime", self.cfg.sim.physics)
+        self.world = world_for(self.cfg, placement.targets)
         self.goal_mm = np.zeros(MOTORS)
         """The goal the motors follow, taken through `limited`..."""
         self.wanted_mm = np.zeros(MOTORS)

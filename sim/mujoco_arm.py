@@ -3,22 +3,24 @@
 The model is built from the config (`build_mjcf`), not written by hand. Inside MuJoCo
 everything is in metres, kilograms and seconds; the `PhysicalArm` API takes and gives
 millimetres (docs/protocol.md, Conventions), the pulls in motor order m = 3*section + route.
+Its parameters beyond the robot's are the config's [mujoco] table (docs/physics.md).
 
-Per activation unit, `links_per_unit` rigid links, each a body whose ball joint at its
-middle (the midpoint rule of the arc, whose polygon then meets the plates on the arc)
+Per activation unit, `mujoco.links_per_unit` rigid links, each a body whose ball joint at
+its middle (the midpoint rule of the arc, whose polygon then meets the plates on the arc)
 has the rotational stiffness EI / l of the backbone over its length l
-(robot.bending_stiffness_nmm2, EI of the section), and damping. The first link of a unit
-also slides along its axis: the unit's compression spring, of stiffness
-units_per_section * robot.axial_stiffness_n_per_mm (the units of a section in series),
-pushing with robot.spring_preload_n at rest length, stopped at rest length and at its
-solid length (robot.solid_length_ratio). At each unit's top a plate carries the tendon
+(robot.bending_stiffness_nmm2, EI of the section), viscous damping and dry friction. The
+first link of a unit also slides along its axis: the unit's compression spring, of
+stiffness units_per_section * robot.axial_stiffness_n_per_mm (the units of a section in
+series), pushing with robot.spring_preload_n at rest length, stopped at rest length and at
+its solid length (robot.solid_length_ratio). At each unit's top a plate carries the tendon
 holes, sites at the section's robot.tendon_offset_mm and robot.route_angle_rad. Tendon m
 runs from its hole in the base through every plate up to the top plate of its section;
 at a section's top plate it crosses from that section's offset to the next one's, as in
 tendril.kinematics (K1). One position actuator per tendon sets its length to the taut
 rest length minus the pull, and can only pull: force in [-F, 0], F the servo's torque at
 motors.current_limit_ma on motors.spool_radius_mm (sim.servo_model's XM430-W210-R torque
-constant). The targets are fixed rigid spheres the arm's links collide with.
+constant). The targets are fixed rigid spheres the arm's links collide with; the three
+VL53L0X are bundles of rays that see only the targets (`ranges_mm`).
 """
 
 from __future__ import annotations
@@ -30,31 +32,26 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from sim.servo_model import TORQUE_CONSTANT_NM_PER_A, ServoBank
+from sim.scenarios import target_arrays
+from sim.servo_model import TORQUE_CONSTANT_NM_PER_A
 from tendril.config import ROUTES, Config
+from tendril.messages import Target
 
 MM = 1e-3
 """Metres per millimetre: the API is in mm, MuJoCo in m."""
-UNIT_MASS_KG = 0.010
-"""Assumption: a printed PLA plate of 50 mm (about 7 g) with its unit of spring (3 g)."""
-TENDON_STIFFNESS_N_PER_M = 5e4
-"""Assumption: a 0.5 mm Dyneema line over the arm's length (EA / L about 8e4 N/m) in series
-with the servo's position loop: the position actuator's gain."""
-BEND_DAMPING_NMS = 0.02
-"""Assumption: damping of each ball joint, N m s / rad, chosen so that a step of the
-explored largest bend settles (joints slower than 1e-3) in about 1 s; a tenth of it
-leaves the arm ringing for seconds."""
-AXIAL_DAMPING_NS_PER_M = 5.0
-"""Assumption: damping of each unit's spring slide, about critical for the units' 1 N/mm
-against one another (a mode the tendons, constant in length, do not damp)."""
-TENDON_FRICTION_N = 0.3
-"""Assumption: friction loss of a tendon through its plates' holes, for the hysteresis."""
-LINKS_PER_UNIT = 2
-"""Rigid links per activation unit: 2 runs about 9x realtime (benchmarks/bench_physics.py)
-with the tip within 0.9 mm of the kinematic model's; 3 within 0.45 mm at about 4x."""
-TIMESTEP_S = 5e-4
-"""MuJoCo's step, 40 per tick of the kinematic simulator (sim.tick_s): the longest at which
-the tendons' stiffness on the 3 g links stays stable with the implicit damping."""
+TARGETS_GROUP = 1
+"""The targets' geom group, the only one the sensors' rays see (the arm's links are 0)."""
+FRICTION_TIMECONST_STEPS = 4
+"""The joints' dry friction is a stiff constraint (time constant of this many MuJoCo steps,
+impedance 0.999): with MuJoCo's default softness it creeps, and a held bend slides back to
+the frictionless shape within a second, leaving no hysteresis."""
+CONTACT_TIMECONST_STEPS = 4
+"""Contacts with the targets are as stiff: a bend pressing the arm into a sphere sinks less
+than a millimetre."""
+RAMP_STEPS = 5
+"""MuJoCo steps between two updates of the pulls in `ramp`: 8 a tick at the defaults."""
+FAR_M = 10.0
+"""Beyond every gap on the bench: the largest distance asked of MuJoCo's geom distance."""
 
 
 def tendon_force_limit_n(cfg: Config) -> float:
@@ -68,26 +65,21 @@ def _vec(values: Sequence[float]) -> str:
     return " ".join(f"{v:.9g}" for v in values)
 
 
-def build_mjcf(cfg: Config, targets: Sequence[tuple[ArrayLike, float]] = (),
-               links_per_unit: int = LINKS_PER_UNIT, unit_mass_kg: float = UNIT_MASS_KG,
-               bend_damping_nms: float = BEND_DAMPING_NMS,
-               axial_damping_ns_per_m: float = AXIAL_DAMPING_NS_PER_M,
-               tendon_stiffness_n_per_m: float = TENDON_STIFFNESS_N_PER_M,
-               tendon_friction_n: float = TENDON_FRICTION_N,
-               timestep_s: float = TIMESTEP_S) -> str:
-    """The MJCF of the arm of `cfg.robot` with spheres `targets` ((centre_mm, radius_mm))."""
-    r = cfg.robot
-    link = r.unit_length_mm * MM / links_per_unit
+def build_mjcf(cfg: Config, targets: Sequence[Target] = ()) -> str:
+    """The MJCF of the arm of `cfg.robot` with the spheres `targets`."""
+    r, p = cfg.robot, cfg.mujoco
+    link = r.unit_length_mm * MM / p.links_per_unit
     k_unit = r.axial_stiffness_n_per_mm / MM * r.units_per_section
     preload_q = r.spring_preload_n / k_unit
     solid_q = -(1.0 - r.solid_length_ratio) * r.unit_length_mm * MM
-    beta = r.route_angle_rad
+    friction_solref = f'solreffriction="{FRICTION_TIMECONST_STEPS * p.timestep_s:.9g} 1" ' \
+                      'solimpfriction="0.999 0.999 0.001"'
 
     def holes(section: int, z: float, unit: int) -> list[str]:
         d = r.tendon_offset_mm[section] * MM
         return [f'<site name="h{unit}_{section}_{k}" size="0.001" '
                 f'pos="{_vec((d * math.cos(b), d * math.sin(b), z))}"/>'
-                for k, b in enumerate(beta)]
+                for k, b in enumerate(r.route_angle_rad)]
 
     body: list[str] = holes(0, 0.0, -1)
     closing: list[str] = []
@@ -96,18 +88,21 @@ def build_mjcf(cfg: Config, targets: Sequence[tuple[ArrayLike, float]] = (),
         section = unit // r.units_per_section
         radius = r.outer_diameter_mm[section] / 2 * MM
         ei = r.bending_stiffness_nmm2[section] * MM**2  # N mm^2 -> N m^2
-        for i in range(links_per_unit):
+        for i in range(p.links_per_unit):
             pos = (0.0, 0.0, 0.0 if unit == i == 0 else link)
             body.append(f'<body name="l{unit}_{i}" pos="{_vec(pos)}">')
             body.append(f'<joint name="b{unit}_{i}" type="ball" pos="0 0 {link / 2:.9g}" '
-                        f'stiffness="{ei / link:.9g}" damping="{bend_damping_nms:.9g}"/>')
+                        f'stiffness="{ei / link:.9g}" '
+                        f'damping="{p.bend_damping_nms_per_rad:.9g}" '
+                        f'frictionloss="{p.bend_friction_nm:.9g}" {friction_solref}/>')
             if i == 0:
                 body.append(f'<joint name="s{unit}" type="slide" axis="0 0 1" '
                             f'stiffness="{k_unit:.9g}" springref="{preload_q:.9g}" '
-                            f'damping="{axial_damping_ns_per_m:.9g}" '
+                            f'damping="{p.axial_damping_ns_per_mm / MM:.9g}" '
                             f'limited="true" range="{solid_q:.9g} 0"/>')
-            body.append(f'<geom type="capsule" fromto="0 0 0 0 0 {link:.9g}" '
-                        f'size="{radius:.9g}" mass="{unit_mass_kg / links_per_unit:.9g}"/>')
+            body.append(f'<geom name="g{unit}_{i}" type="capsule" '
+                        f'fromto="0 0 0 0 0 {link:.9g}" size="{radius:.9g}" '
+                        f'mass="{p.unit_mass_kg / p.links_per_unit:.9g}"/>')
             closing.append("</body>")
         body += holes(section, link, unit)
         if unit % r.units_per_section == r.units_per_section - 1 and section + 1 < r.sections:
@@ -127,18 +122,20 @@ def build_mjcf(cfg: Config, targets: Sequence[tuple[ArrayLike, float]] = (),
                 if unit % r.units_per_section == r.units_per_section - 1 and j < section:
                     sites.append(f"h{unit}_{j + 1}_{k}")
             m = ROUTES * section + k
-            tendons.append(f'<spatial name="t{m}" frictionloss="{tendon_friction_n:.9g}" '
-                           f'width="0.0005">'
+            tendons.append(f'<spatial name="t{m}" width="0.0005">'
                            + "".join(f'<site site="{s}"/>' for s in sites) + "</spatial>")
             actuators.append(f'<position name="a{m}" tendon="t{m}" '
-                             f'kp="{tendon_stiffness_n_per_m:.9g}" dampratio="1" '
+                             f'kp="{p.tendon_stiffness_n_per_mm / MM:.9g}" dampratio="1" '
                              f'forcelimited="true" forcerange="{-force:.9g} 0"/>')
-    spheres = [f'<geom name="target{i}" type="sphere" size="{radius_mm * MM:.9g}" '
-               f'pos="{_vec(np.asarray(centre, float) * MM)}" contype="0" conaffinity="1" '
-               f'rgba="0.9 0.3 0.2 1"/>' for i, (centre, radius_mm) in enumerate(targets)]
+    spheres = [f'<geom name="target{i}" type="sphere" size="{t.radius_mm * MM:.9g}" '
+               f'pos="{_vec(np.asarray(t.center_mm) * MM)}" contype="0" conaffinity="1" '
+               f'group="{TARGETS_GROUP}" rgba="0.9 0.3 0.2 1"/>'
+               for i, t in enumerate(targets)]
+    contact = f"{CONTACT_TIMECONST_STEPS * p.timestep_s:.9g} 1"
+    gravity = "0 0 -9.81" if p.gravity else "0 0 0"
     return f"""<mujoco model="tendril">
-  <option timestep="{timestep_s:.9g}" gravity="0 0 -9.81" integrator="implicitfast"/>
-  <default><geom contype="1" conaffinity="0" friction="0.5"/></default>
+  <option timestep="{p.timestep_s:.9g}" gravity="{gravity}" integrator="implicitfast"/>
+  <default><geom contype="1" conaffinity="0" friction="0.5" solref="{contact}"/></default>
   <worldbody>
     {"".join(spheres)}
     {"".join(body)}
@@ -148,60 +145,135 @@ def build_mjcf(cfg: Config, targets: Sequence[tuple[ArrayLike, float]] = (),
 </mujoco>"""
 
 
-class PhysicalArm:
-    """The arm in MuJoCo, driven by tendon pulls in mm from the taut rest (motor order)."""
+def cone_rays(half_angle_rad: float, rings: int) -> NDArray[np.float64]:
+    """(1 + 3 rings (rings + 1), 3) unit directions sampling a cone about +z: its axis, and
+    ring k of 6k rays at k / rings of the half angle, the last on the cone's edge."""
+    rays = [(0.0, 0.0, 1.0)]
+    for k in range(1, rings + 1):
+        theta = half_angle_rad * k / rings
+        rays += [(math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi),
+                  math.cos(theta)) for phi in np.arange(6 * k) * 2 * math.pi / (6 * k)]
+    return np.array(rays)
 
-    def __init__(self, cfg: Config, targets: Sequence[tuple[ArrayLike, float]] = (),
-                 gravity: bool = True, friction: bool = True,
-                 links_per_unit: int = LINKS_PER_UNIT,
-                 bend_damping_nms: float = BEND_DAMPING_NMS,
-                 tendon_friction_n: float = TENDON_FRICTION_N,
-                 timestep_s: float = TIMESTEP_S) -> None:
-        """`friction` False sets the tendons' friction to 0, else to `tendon_friction_n`;
-        `bend_damping_nms` and `tendon_friction_n` as in `build_mjcf`."""
+
+class PhysicalArm:
+    """The arm in MuJoCo, its tendons held `pull_mm` shorter than their taut rest paths
+    (motor order), with the spheres `targets` on the bench."""
+
+    def __init__(self, cfg: Config, targets: Sequence[Target] = ()) -> None:
         self.cfg = cfg
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(
-            cfg, targets, links_per_unit, bend_damping_nms=bend_damping_nms,
-            tendon_friction_n=tendon_friction_n if friction else 0.0, timestep_s=timestep_s))
-        if not gravity:
-            self.model.opt.gravity[:] = 0.0
-        self.data = mujoco.MjData(self.model)
+        self._build(targets)
         mujoco.mj_forward(self.model, self.data)
         self.rest_length_m = self.data.ten_length.copy()
         """(9,) each tendon's path with the arm straight at rest length."""
-        self.model.actuator_ctrlrange[:, 0] = self.rest_length_m - cfg.motors.max_pull_mm * MM
-        self.model.actuator_ctrlrange[:, 1] = self.rest_length_m
-        self.servos = ServoBank(cfg.motors)
-        self._links = [self.model.body(f"l{u}_{i}").id
-                       for u in range(cfg.robot.sections * cfg.robot.units_per_section)
-                       for i in range(links_per_unit)]
-        self._tip = self.model.site("tip").id
+        self._sensor_frames()
         self.set_pulls(np.zeros(cfg.robot.motor_count))
         self.settle(1.0)  # the tendons take up the springs' preload
         self.data.time = 0.0
+
+    def _build(self, targets: Sequence[Target]) -> None:
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.cfg, targets))
+        self.data = mujoco.MjData(self.model)
+        r, lpu = self.cfg.robot, self.cfg.mujoco.links_per_unit
+        links = [(u, i) for u in range(r.sections * r.units_per_section) for i in range(lpu)]
+        self._links = [self.model.body(f"l{u}_{i}").id for u, i in links]
+        self._link_geoms = [self.model.geom(f"g{u}_{i}").id for u, i in links]
+        self._targets = [self.model.geom(f"target{i}").id for i in range(len(targets))]
+        centres_mm, radii_mm = target_arrays(targets)
+        self._centres_m, self._radii_m = centres_mm * MM, radii_mm * MM
+        self._tip = self.model.site("tip").id
+        self._link_m = r.unit_length_mm * MM / lpu
+        self._slides = [self.model.joint(f"s{u}").qposadr[0]
+                        for u in range(r.sections * r.units_per_section)]
+
+    def move_targets(self, targets: Sequence[Target]) -> None:
+        """Put the spheres `targets` on the bench instead, the arm's motion going on as it
+        was: the model is built again and the state carried over."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        self._build(targets)
+        mujoco.mj_setState(self.model, self.data, state, spec)
+        mujoco.mj_forward(self.model, self.data)  # the new data's forces, too
+
+    def _sensor_frames(self) -> None:
+        """Each sensor's link, origin in that link's frame and ray directions in it
+        (sensors.along_section_mm on the distal section; the azimuth, mount radius and
+        tilt as in tendril.kinematics.sensor_poses)."""
+        r, s = self.cfg.robot, self.cfg.sensors
+        lpu = self.cfg.mujoco.links_per_unit
+        link_mm = r.unit_length_mm / lpu
+        at = min(int(s.along_section_mm // link_mm), r.units_per_section * lpu - 1)
+        self._sensor_link = self._links[(r.sections - 1) * r.units_per_section * lpu + at]
+        z = s.along_section_mm - at * link_mm
+        rays = cone_rays(math.radians(s.cone_deg) / 2, self.cfg.mujoco.ray_rings)
+        origins, directions = [], []
+        for azimuth, tilt in zip(s.azimuth_deg, s.tilt_deg, strict=True):
+            a, t = math.radians(azimuth), math.radians(tilt)
+            radial = np.array([math.cos(a), math.sin(a), 0.0])
+            axis = math.sin(t) * radial + np.array([0.0, 0.0, math.cos(t)])
+            across = np.cross(axis, radial)
+            across /= np.linalg.norm(across)
+            basis = np.column_stack([np.cross(across, axis), across, axis])
+            origins.append(s.mount_radius_mm * radial * MM + [0.0, 0.0, z * MM])
+            directions.append(rays @ basis.T)
+        self._sensor_origin_local = np.array(origins)
+        self._ray_local = np.array(directions)  # (sensors, rays, 3)
 
     @property
     def t_s(self) -> float:
         return float(self.data.time)
 
     def set_pulls(self, pull_mm: ArrayLike) -> None:
-        """Hold each tendon `pull_mm` (9,) shorter than its taut rest path (the spools'
-        positions, directly: `drive` moves them with the servo model instead)."""
+        """Hold each tendon `pull_mm` (9,) shorter than its taut rest path; a negative pull
+        pays it out, and it goes slack."""
         self.data.ctrl[:] = self.rest_length_m - np.asarray(pull_mm, float) * MM
+
+    def pulls_mm(self) -> NDArray[np.float64]:
+        """(9,) the pulls the tendons are held at."""
+        return (self.rest_length_m - self.data.ctrl) / MM
 
     def step(self, dt_s: float) -> None:
         """Advance `dt_s` (rounded to whole MuJoCo steps) with the pulls held."""
-        mujoco.mj_step(self.model, self.data, nstep=max(round(dt_s / self.model.opt.timestep), 1))
+        mujoco.mj_step(self.model, self.data, nstep=self._steps(dt_s))
+        self._positions()
 
-    def drive(self, goal_pull_mm: ArrayLike, dt_s: float) -> None:
-        """Advance `dt_s` with the servos (sim.servo_model) turning toward `goal_pull_mm`
-        under the tendons' present tensions, as `sim.world.World.step` does."""
-        self.set_pulls(self.servos.step(goal_pull_mm, dt_s, self.tension_n()))
-        self.step(dt_s)
+    def _positions(self) -> None:
+        """The bodies, sites, tendons and contacts of the state reached (mj_step leaves
+        them as they were at the start of its last step)."""
+        mujoco.mj_fwdPosition(self.model, self.data)
+
+    def ramp(self, pull_mm: ArrayLike, dt_s: float) -> None:
+        """Advance `dt_s`, the pulls moving at a constant speed to `pull_mm` in steps of
+        RAMP_STEPS MuJoCo steps, as the spools turn through a tick (a jump would jerk the
+        tendons by up to a tick's travel times their 50 N/mm)."""
+        start, end = self.data.ctrl.copy(), self.rest_length_m - np.asarray(pull_mm, float) * MM
+        steps = self._steps(dt_s)
+        for done in range(0, steps, RAMP_STEPS):
+            n = min(RAMP_STEPS, steps - done)
+            self.data.ctrl[:] = start + (end - start) * ((done + n) / steps)
+            mujoco.mj_step(self.model, self.data, nstep=n)
+        self._positions()
+
+    def _steps(self, dt_s: float) -> int:
+        return max(round(dt_s / self.model.opt.timestep), 1)
 
     def tension_n(self) -> NDArray[np.float64]:
         """(9,) each tendon's tension: the actuator's pull, >= 0."""
         return -self.data.actuator_force.copy()
+
+    def slack(self) -> NDArray[np.bool_]:
+        """(9,) tendons whose path is shorter than their spools allow (1 um): no tension."""
+        return self.data.ten_length < self.data.ctrl - 1e-6
+
+    def clamped(self) -> NDArray[np.bool_]:
+        """(sections,) sections whose every unit's spring is at its rest or solid stop
+        (within 10 um)."""
+        r = self.cfg.robot
+        q = self.data.qpos[self._slides]
+        solid = -(1.0 - r.solid_length_ratio) * r.unit_length_mm * MM
+        stopped = (q > -1e-5) | (q < solid + 1e-5)
+        return stopped.reshape(r.sections, r.units_per_section).all(axis=1)
 
     def settle(self, max_s: float = 3.0, tip_speed_mm_s: float = 0.1) -> float:
         """Step until the tip moves slower than `tip_speed_mm_s` over 10 ms, or `max_s`
@@ -218,6 +290,48 @@ class PhysicalArm:
         """(3,) centre of the tip plate."""
         return self.data.site_xpos[self._tip] / MM  # a new array
 
+    def tip_axis(self) -> NDArray[np.float64]:
+        """(3,) unit tangent of the arm at its tip."""
+        return self.data.site_xmat[self._tip].reshape(3, 3)[:, 2].copy()
+
     def backbone_mm(self) -> NDArray[np.float64]:
-        """(links + 1, 3) the base of every link, then the tip plate's centre."""
-        return np.vstack([self.data.xpos[self._links], self.data.site_xpos[self._tip]]) / MM
+        """(links + 1, 3) the base, then the top of every link: a unit's last is its plate,
+        the arm's last the tip plate's centre."""
+        tops = self.data.xpos[self._links] + self.data.xmat[self._links][:, 6:9] * self._link_m
+        return np.vstack([np.zeros(3), tops]) / MM
+
+    def sensor_poses_mm(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Origins (3, 3) in mm and unit optical axes (3, 3) of the sensors."""
+        rotation = self.data.xmat[self._sensor_link].reshape(3, 3)
+        origins = self.data.xpos[self._sensor_link] + self._sensor_origin_local @ rotation.T
+        return origins / MM, self._ray_local[:, 0] @ rotation.T
+
+    def ranges_mm(self) -> NDArray[np.float64]:
+        """(3,) each sensor's distance to the nearest target surface any of its rays meets
+        (mm; inf for none, 0 with the sensor inside a target)."""
+        rotation = self.data.xmat[self._sensor_link].reshape(3, 3)
+        origins = self.data.xpos[self._sensor_link] + self._sensor_origin_local @ rotation.T
+        groups = np.zeros(mujoco.mjNGROUP, np.uint8)
+        groups[TARGETS_GROUP] = 1
+        rays = self._ray_local.shape[1]
+        geom, dist = np.empty(rays, np.int32), np.empty(rays)
+        ranges = np.full(len(origins), np.inf)
+        for i, origin in enumerate(origins):
+            if len(self._radii_m) and np.any(np.linalg.norm(self._centres_m - origin, axis=1)
+                                             <= self._radii_m):
+                ranges[i] = 0.0
+                continue
+            vectors = (self._ray_local[i] @ rotation.T).ravel()
+            mujoco.mj_multiRay(self.model, self.data, origin, vectors, groups, True, -1, geom,
+                               dist, None, rays, FAR_M)
+            hit = dist[geom >= 0]
+            if hit.size:
+                ranges[i] = hit.min() / MM
+        return ranges
+
+    def gap_mm(self) -> float:
+        """Signed distance between the arm's surface and the nearest target's (mm): below 0
+        the arm sinks into it; inf with no targets."""
+        gaps = [mujoco.mj_geomDistance(self.model, self.data, link, target, FAR_M, None)
+                for target in self._targets for link in self._link_geoms]
+        return min(gaps, default=math.inf) / MM

@@ -13,6 +13,7 @@ driver. The targets are spheres (paper, section IV.B).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -92,6 +93,14 @@ class ProximityModel:
         """Ranges (mm, or None) and RangeStatus codes of the sensors posed at (n, 3)
         `origins` looking along `axes`, with spheres `centres` (T, 3), `radii` (T,), at time
         `t_s`."""
+        return self.sample(lambda: cone_sphere_range(origins, axes, self.half_angle_rad,
+                                                     centres, radii), t_s)
+
+    def sample(self, exact_mm: Callable[[], ArrayLike], t_s: float
+               ) -> tuple[list[float | None], list[int]]:
+        """`read` with the exact ranges (mm, inf for nothing) of another model of the cone
+        (the MuJoCo arm's rays, sim/mujoco_arm.py); `exact_mm` is called only when a
+        measurement completes."""
         if self._epoch_s is None:
             self._epoch_s = t_s
         budgets = (t_s - self._epoch_s) / self.sensors.timing_budget_s
@@ -99,7 +108,7 @@ class ProximityModel:
         if measurement > self._measurement:
             self._measurement = measurement
             readings = [reading_from_device_mm(raw, STATUS_VALID, self.sensors)
-                        for raw in self.measure(origins, axes, centres, radii)]
+                        for raw in self.report(exact_mm())]
             self._last = ([r for r, _ in readings], [s for _, s in readings])
         return list(self._last[0]), list(self._last[1])
 
@@ -109,8 +118,12 @@ class ProximityModel:
         """One measurement of every sensor now, as the devices report it: a range in mm,
         noise included, or `sensors.no_target_mm` (8190) for nothing in range; not held to
         the device rate (the digital twin, sim/twin.py, hands these to emulated devices)."""
-        exact = cone_sphere_range(origins, axes, self.half_angle_rad, centres, radii)
-        return [self._raw_mm(r) for r in exact]
+        return self.report(cone_sphere_range(origins, axes, self.half_angle_rad, centres,
+                                             radii))
+
+    def report(self, exact_mm: ArrayLike) -> list[float]:
+        """What the devices report for surfaces at `exact_mm` (inf: none), noise included."""
+        return [self._raw_mm(r) for r in np.asarray(exact_mm, float)]
 
     def _raw_mm(self, exact_mm: float) -> float:
         """What the device would report for a surface at `exact_mm` (inf: none)."""

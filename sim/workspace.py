@@ -49,12 +49,19 @@ class Workspace:
                              cfg.controller.contact_mm, cfg.sensors.max_range_mm)
 
 
+def sample_pulls(cfg: Config, directions: int = 120, amplitudes: int = 29
+                 ) -> NDArray[np.float64]:
+    """(directions * amplitudes, 9) the pulls of bends toward `directions` azimuths at
+    `amplitudes` levels from 0 to the reach's largest, the azimuth the slower index."""
+    levels = np.linspace(0.0, cfg.controller.reach_amplitude_max_mm, amplitudes)
+    return np.array([agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
+                     for i in range(directions) for a in levels])
+
+
 @cache
 def sample(cfg: Config, directions: int = 120, amplitudes: int = 29) -> Workspace:
-    """Bends toward `directions` azimuths at `amplitudes` levels from 0 to the largest."""
-    levels = np.linspace(0.0, cfg.controller.reach_amplitude_max_mm, amplitudes)
-    pulls = np.array([agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
-                      for i in range(directions) for a in levels])
+    """The arm in the bends of `sample_pulls`."""
+    pulls = sample_pulls(cfg, directions, amplitudes)
     arm = kinematics.forward(pulls, cfg.robot, cfg.sensors, POINTS_PER_SECTION)
     return Workspace(arm.backbone_mm, arm.sensor_origin_mm, arm.sensor_axis)
 

@@ -232,6 +232,45 @@ class Sim:
     """A name in sim/scenarios/ or a path to a scenario TOML file."""
     placement: int = 0
     """Which placement of the scenario this episode uses."""
+    physics: Literal["kinematic", "mujoco"] = "kinematic"
+    """The simulated arm: the quasi-static kinematic model (tendril.kinematics, fast) or
+    the physical one in MuJoCo, with gravity, dynamics, friction and contact
+    (sim/mujoco_arm.py, parameters in [mujoco], docs/physics.md)."""
+
+
+@dataclass(frozen=True)
+class Mujoco:
+    """The physical arm's parameters beyond the robot's geometry and stiffness (sim.physics
+    = "mujoco"; sources and the fit in docs/physics.md, `python -m sim.fit_physics`)."""
+
+    links_per_unit: int = 2
+    """Rigid links per activation unit: 2 keeps the tip within 0.9 mm of the kinematic
+    model at about 9x realtime, 3 within 0.45 mm at about 4x (benchmarks/bench_physics.py)."""
+    timestep_s: float = 5e-4
+    """MuJoCo's step, 40 per sim.tick_s: the longest at which the tendons' stiffness on
+    the 5 g links stays stable."""
+    unit_mass_kg: float = 0.010
+    """Assumption: an acrylic plate of 50 mm (about 7 g) with its unit of spring (3 g)."""
+    tendon_stiffness_n_per_mm: float = 50.0
+    """Assumption: a fibre tendon over the arm's length (EA / L about 80 N/mm) in series
+    with the servo's position loop: the gain of each tendon's position actuator."""
+    bend_damping_nms_per_rad: float = 0.02
+    """Assumption: viscous damping of each ball joint; a step of the explored largest bend
+    then settles in about 0.3 s (damping ratio 0.28 in the dominant mode)."""
+    axial_damping_ns_per_mm: float = 0.005
+    """Assumption: damping of each unit's spring slide, about critical for the units'
+    stiffness against one another (a mode the tendons, fixed in length, do not damp)."""
+    bend_friction_nm: float = 0.075
+    """Dry friction of each ball joint: the tendons rubbing in the plates' holes and the
+    rubber bands, lumped where the arm bends. Fitted by `python -m sim.fit_physics` to a
+    loop of the stated width in a slow back-and-forth sweep (the paper's "low
+    hysteresis", docs/physics.md)."""
+    gravity: bool = True
+    """Gravity along -z, the arm standing vertically upward as in the paper."""
+    ray_rings: int = 6
+    """Each VL53L0X's 25 degree cone is sampled by one ray on its axis and rings of 6, 12,
+    ... rays out to its edge: 6 rings are 127 rays a sensor, 2 degrees apart, which range
+    within half the device's noise of the exact cone (tests/sim/test_mujoco_arm.py)."""
 
 
 @dataclass(frozen=True)
@@ -272,6 +311,7 @@ class Config:
     controller: Controller = field(default_factory=Controller)
     arbiter: Arbiter = field(default_factory=Arbiter)
     sim: Sim = field(default_factory=Sim)
+    mujoco: Mujoco = field(default_factory=Mujoco)
     network: Network = field(default_factory=Network)
     security: Security = field(default_factory=Security)
     logging: Logging = field(default_factory=Logging)
@@ -411,10 +451,18 @@ def _checked(cfg: Config, where: str) -> Config:
         "controller.step_s": cfg.controller.step_s,
         "arbiter.lockstep_window": cfg.arbiter.lockstep_window,
         "network.max_payload_bytes": cfg.network.max_payload_bytes,
+        "mujoco.links_per_unit": cfg.mujoco.links_per_unit,
+        "mujoco.timestep_s": cfg.mujoco.timestep_s,
+        "mujoco.unit_mass_kg": cfg.mujoco.unit_mass_kg,
+        "mujoco.tendon_stiffness_n_per_mm": cfg.mujoco.tendon_stiffness_n_per_mm,
     }
     for key, value in positive.items():
         if value <= 0:
             raise ConfigError(f"{where}: '{key}' must be positive, got {value}")
+    for key in ("bend_damping_nms_per_rad", "axial_damping_ns_per_mm", "bend_friction_nm",
+                "ray_rings"):
+        if getattr(cfg.mujoco, key) < 0:
+            raise ConfigError(f"{where}: 'mujoco.{key}' must not be negative")
     if cfg.motors.max_pull_mm >= 2.0 * math.pi * cfg.motors.spool_radius_mm:
         raise ConfigError(f"{where}: 'motors.max_pull_mm' ({cfg.motors.max_pull_mm}) must be "
                           "less than one spool turn (2 pi motors.spool_radius_mm): the driver "

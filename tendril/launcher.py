@@ -128,6 +128,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--scenario", help="sim: scenario name in sim/scenarios/ or a TOML path")
     p.add_argument("--placement", type=int, help="sim: which placement of the scenario")
     p.add_argument("--seed", type=int, help="sim: random seed (sensor noise)")
+    p.add_argument("--physics", choices=("kinematic", "mujoco"),
+                   help="sim: the arm's model, kinematic (default, fast) or physical in MuJoCo "
+                        "(gravity, dynamics, friction, contact; docs/physics.md)")
     p.add_argument("--strategy", choices=("off", "constant", "proportional"),
                    help="antagonist resistance while reaching (default: proportional)")
     p.add_argument("--realtime", action="store_true",
@@ -196,7 +199,8 @@ def _settings(args: argparse.Namespace) -> dict[str, object]:
         except tomllib.TOMLDecodeError:
             settings[key.strip()] = value  # a bare word is a string
     shortcuts = {"sim.scenario": args.scenario, "sim.placement": args.placement,
-                 "sim.seed": args.seed, "controller.strategy": args.strategy,
+                 "sim.seed": args.seed, "sim.physics": args.physics,
+                 "controller.strategy": args.strategy,
                  "sim.lockstep": False if args.realtime else None,
                  "security.enabled": True if args.secure else None}
     settings.update({k: v for k, v in shortcuts.items() if v is not None})

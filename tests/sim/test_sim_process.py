@@ -36,9 +36,10 @@ def bench(tmp_path):
         f'name = "front"\ntargets = [{{center_mm = {centre.tolist()}, radius_mm = 50.0}}]\n'
         "reachable = false\nobservable = true\n")
 
-    def write(lockstep: bool):
-        path = tmp_path / f"sim-{lockstep}.toml"
+    def write(lockstep: bool, physics: str = "kinematic"):
+        path = tmp_path / f"sim-{lockstep}-{physics}.toml"
         path.write_text(f'[sim]\nscenario = "{scenario}"\nlockstep = {str(lockstep).lower()}\n'
+                        f'physics = "{physics}"\n'
                         "[sensors]\nnoise_mm = 0.0\nnoise_fraction = 0.0\n")
         return str(path)
 
@@ -120,6 +121,44 @@ def test_disturbances_move_the_target_and_offset_a_tendon(spawn, client, bench):
     assert listen[keys.SENSOR_PROXIMITY][-1].range_mm == (None, None, None)
     truth = listen[keys.SIM_TRUTH][-1]
     assert truth.tip_mm[0] > 5.0  # the shortened tendon bends the arm toward route 0
+
+
+def test_the_physical_arm_answers_on_the_same_keys_and_takes_disturbances(spawn, client,
+                                                                          bench):
+    """`sim.physics = "mujoco"`: the same keys and lockstep. The sensor's rays see the sphere
+    250 mm ahead (within a millimetre: they sample the cone); after 60 ticks of the goal the
+    servos stand at it, the pulled distal tendon carries the bend's tension (its current), the
+    tip stands within 3 mm of the kinematic model's (the joints' friction holds it up to
+    the 3.8 mm of the fitted loop, docs/physics.md); a `sim/disturb` moves the
+    target out of sight and shortens a tendon, which bends the arm further."""
+    listen = Listen(client, keys.CLOCK, keys.MOTOR_STATE, keys.SENSOR_PROXIMITY,
+                    keys.SIM_TRUTH)
+    spawn("sim", "--config", bench(lockstep=True, physics="mujoco"))
+    wait_for(lambda: all(listen[k] for k in (keys.CLOCK, keys.SENSOR_PROXIMITY, keys.SIM_TRUTH)),
+             30, "tick 0 of the physical simulator")
+    reading = listen[keys.SENSOR_PROXIMITY][-1]
+    assert reading.range_mm[0] == pytest.approx(250.0, abs=1.0)
+    assert reading.range_mm[1:] == (None, None) and reading.status == (0, 4, 4)
+    assert listen[keys.SIM_TRUTH][-1].tip_mm == pytest.approx((0.0, 0.0, 252.0), abs=0.5)
+    lockstep_ticks(client, listen, GOAL, 60)
+    state = next(s for s in listen[keys.MOTOR_STATE] if s.tick == 60)
+    assert state.pull_mm == pytest.approx(GOAL)
+    print(f"currents {np.round(state.current_ma, 1)} mA")
+    assert state.current_ma[6] > 10.0 + max(state.current_ma[7:])  # the pulled distal tendon
+    truth = next(s for s in listen[keys.SIM_TRUTH] if s.tick == 60)
+    model = kinematics.forward(np.asarray(state.pull_mm), config.load().robot)
+    assert np.linalg.norm(np.subtract(truth.tip_mm, model.tip_mm)) < 3.0
+    assert len(truth.backbone_mm) == 13 and not truth.contact
+    far = Target(center_mm=(0.0, 0.0, -900.0), radius_mm=50.0)
+    client.put(keys.SIM_DISTURB.on("arm0"), encode(SimDisturb(
+        tendon_offset_mm=(0.0,) * 6 + (6.0, 0.0, 0.0), targets=(far,))))
+    time.sleep(0.5)  # an immediate input: taken before the next tick
+    lockstep_ticks(client, listen, GOAL, 120)
+    truth = next(s for s in listen[keys.SIM_TRUTH] if s.tick == 120)
+    assert truth.targets == (far,)
+    assert next(s for s in listen[keys.SENSOR_PROXIMITY] if s.tick == 120).range_mm == (
+        None, None, None)
+    assert truth.tip_mm[0] > model.tip_mm[0] + 5.0
 
 
 def lockstep_ticks(client, listen: Listen, goal_mm: tuple[float, ...], ticks: int) -> None:
