@@ -245,10 +245,12 @@ class Mujoco:
 
     links_per_unit: int = 2
     """Rigid links per activation unit: 2 keeps the tip within 0.9 mm of the kinematic
-    model at about 9x realtime, 3 within 0.45 mm at about 4x (benchmarks/bench_physics.py)."""
+    model at about 7x realtime, 1 within 3 mm at 15x, 3 within 0.45 mm at 4.5x
+    (`python -m benchmarks.bench_physics --resolutions`)."""
     timestep_s: float = 5e-4
-    """MuJoCo's step, 40 per sim.tick_s: the longest at which the tendons' stiffness on
-    the 5 g links stays stable."""
+    """MuJoCo's step, 40 per sim.tick_s. 1 ms runs faster (9x against 7x realtime) with the
+    same statics, but the contacts' and the friction's time constants are 4 steps: a bend
+    pressed into a target sinks 0.5 mm at 1 ms against 0.06 mm at 0.5 ms."""
     unit_mass_kg: float = 0.010
     """Assumption: an acrylic plate of 50 mm (about 7 g) with its unit of spring (3 g)."""
     tendon_stiffness_n_per_mm: float = 50.0
