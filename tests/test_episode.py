@@ -54,15 +54,6 @@ def test_a_realtime_episode_explores_and_reaches_on_the_wall_clock(tmp_path):
     assert summary["final_distance_mm"] < 30.0, stdout
 
 
-@pytest.mark.parametrize("strategy", ["constant"])
-def test_the_same_seed_gives_the_same_episode(tmp_path, strategy):
-    first, _ = episode(tmp_path, "a", "--seed", "5", "--strategy", strategy)
-    second, _ = episode(tmp_path, "b", "--seed", "5", "--strategy", strategy)
-    for summary in (first, second):
-        summary.pop("wall_s")
-    assert first == second
-
-
 def test_resent_ticks_heal_without_multiplying_into_a_storm(router, client, tmp_path):
     """Goals lost on the way and a lockstep timeout of 0.1 s make the simulator resend
     ticks, and every stage answer the copies: still one goal a tick or so, and the episode

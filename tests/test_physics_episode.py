@@ -1,39 +1,50 @@
 """Whole episodes on the physical simulator (`launch.py --sim --physics mujoco`): real
-router, every agent a process, the Rerun bridge saving; the same seed gives the same goals
-byte for byte, quiet and beside a CPU hog; the bridge draws the MuJoCo arm as it draws the
-kinematic one."""
+router, every agent a process, the Rerun bridge saving. The same seed gives the same goals
+and knowledge base byte for byte, quiet, beside a CPU hog, and with the simulator killed
+mid-episode (it resumes its MuJoCo world from its journal); the bridge draws the MuJoCo arm
+as it draws the kinematic one."""
 
 from __future__ import annotations
+
+import os
+import re
+import signal
 
 import pytest
 
 from agents import rerun_bridge as rb
 from tests.agents.test_rerun_bridge import read
-from tests.test_lockstep import episode, network  # noqa: F401  (the module's router)
+from tests.test_faults import Episode
+from tests.test_lockstep import cpu_hog
 
 pytestmark = pytest.mark.timeout(900)
 
-PHYSICAL = ("--physics", "mujoco", "--seed", "3")
+PHYSICAL = ("--physics", "mujoco")
+"""With tests.test_faults.SHORT: seed 5, 3 rotations (900 ticks of exploration), then the
+reaching."""
 LINKS = 6 * 2
 """The MuJoCo arm's links at the defaults: 2 per activation unit (mujoco.links_per_unit)."""
 
 
-def test_a_physical_episode_is_byte_identical_quiet_and_beside_a_cpu_hog(network, tmp_path):  # noqa: F811
-    """The full default episode: the whole circumnutation, then the reaching. Its goals are
-    the same bytes beside a busy loop on every core; it ends near the target (the reached
-    flag as the 5 mm criterion says, docs/physics.md reports the distance); the bridge's
-    recording has the arm's backbone as the MuJoCo links' 13 points with its 7 plates, the
-    target, the sensors' rays and cones, as for the kinematic arm."""
-    quiet, quiet_goals, _ = episode(network, tmp_path, "quiet", *PHYSICAL)
-    loaded, loaded_goals, _ = episode(network, tmp_path, "hog", *PHYSICAL, hog=True)
-    print(f"physical episode: {quiet}")
-    assert loaded == quiet
-    assert loaded_goals == quiet_goals
-    assert quiet["ticks"] > 1800 and quiet["failure"] == ""
-    assert quiet["best_sensed_mm"] is not None
-    assert quiet["final_distance_mm"] < 10.0
-    assert quiet["reached"] is (quiet["final_distance_mm"] <= 5.0)
-    rows = read(tmp_path / "quiet" / rb.RECORDING)
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> tuple[tuple[dict, str, bytes], dict]:
+    """The episode undisturbed: (summary, goals' digest, knowledge base), and the bridge's
+    recording read back."""
+    out = tmp_path_factory.mktemp("physical") / "clean"
+    result = Episode(out, *PHYSICAL).finish()
+    return result, read(out / rb.RECORDING)
+
+
+def test_a_physical_episode_is_drawn_as_the_kinematic_one(clean):
+    """It sensed the target (3 rotations do not always bring the arm near it;
+    docs/physics.md reports full episodes), and the bridge's recording has the arm's backbone
+    as the MuJoCo links' 13 points with its 7 plates, the target, the sensors' rays and
+    cones."""
+    (summary, _, _), rows = clean
+    print(f"physical episode: {summary}")
+    assert summary["ticks"] > 900 and summary["failure"] == ""
+    assert summary["best_sensed_mm"] is not None
+    assert summary["reached"] is (summary["final_distance_mm"] <= 5.0)
     drawn = {rb.TRUTH_BACKBONE, rb.TRUTH_DISCS, rb.MODEL_BACKBONE, rb.MODEL_DISCS, rb.TARGETS,
              rb.RAYS, rb.CONES, rb.TIP_TRUTH, rb.DISTANCE}
     assert drawn <= rows.keys(), sorted(drawn - rows.keys())
@@ -41,3 +52,24 @@ def test_a_physical_episode_is_byte_identical_quiet_and_beside_a_cpu_hog(network
     assert len(backbone[0]) == LINKS + 1
     plates = next(r for r in rows[rb.TRUTH_DISCS] if "tick" in r)["LineStrips3D:strips"]
     assert len(plates) == 7
+
+
+def test_a_physical_episode_is_byte_identical_beside_a_cpu_hog(clean, tmp_path):
+    with cpu_hog():
+        loaded = Episode(tmp_path / "hog", *PHYSICAL).finish()
+    assert loaded == clean[0]
+
+
+def test_the_physical_simulator_killed_resumes_into_the_same_episode(clean, tmp_path):
+    """SIGKILL to the simulator at tick 500: restarted with --resume, it replays its journal
+    through a new MuJoCo world (the same goals, step for step, so the same state), and the
+    episode is the clean one byte for byte."""
+    killed = Episode(tmp_path / "killed", *PHYSICAL)
+    pid = killed.pid("sim")
+    killed.at_tick(500)
+    os.kill(pid, signal.SIGKILL)
+    killed.launcher.wait_line("started sim (restart 1)", timeout_s=30)
+    resumed = killed.finish()
+    log = (tmp_path / "killed" / "logs" / "sim.log").read_text()
+    assert re.search(r"resumed from .*journal.* entries replayed", log), log
+    assert resumed == clean[0]

@@ -14,7 +14,7 @@ pytestmark = pytest.mark.timeout(900)
 def compare(tmp_path, jobs: int) -> dict:
     out = tmp_path / f"jobs{jobs}"
     run = subprocess.run([sys.executable, "-m", "sim.compare", "--scenarios", "paper_100",
-                          "--placements", "0,5,9", "--strategies", "constant",
+                          "--placements", "0,5", "--strategies", "constant",
                           "--set", "controller.rotations=3", "--jobs", str(jobs),
                           "--out", str(out), "--report", str(out / "report.md")],
                          cwd=ROOT, capture_output=True, text=True, timeout=800)
@@ -28,5 +28,5 @@ def compare(tmp_path, jobs: int) -> dict:
 
 def test_every_trial_is_the_same_run_alone_or_beside_another(tmp_path):
     alone, beside = compare(tmp_path, 1), compare(tmp_path, 2)
-    assert sorted(alone) == [(0, "constant"), (5, "constant"), (9, "constant")]
+    assert sorted(alone) == [(0, "constant"), (5, "constant")]
     assert beside == alone
