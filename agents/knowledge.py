@@ -68,6 +68,7 @@ from tendril.frames import read_frames
 from tendril.messages import (
     MOTORS,
     BendCmd,
+    EpisodeResult,
     KnowledgeHistory,
     KnowledgeRecord,
     Message,
@@ -160,6 +161,8 @@ class Knowledge(Agent):
     resistance configuration behind it; answer knowledge/best and knowledge/history."""
 
     publishes = (keys.KNOWLEDGE_RECORD,)
+    ended_at = -1
+    """The tick of the episode's result, in lockstep; -1 before it."""
 
     def setup(self) -> None:
         self.heard: defaultdict[str, deque[Message]] = defaultdict(lambda: deque(maxlen=HEARD))
@@ -220,12 +223,23 @@ class Knowledge(Agent):
         self.heard[keys.PHASE.expr].append(phase)
         self.sync()
 
+    @on(keys.EPISODE_RESULT)
+    def over(self, result: EpisodeResult) -> None:
+        """In lockstep the episode ends at the result's tick, and that tick's reading is not
+        stored: handled before it (handlers run in the order written), the result makes
+        the knowledge base the same whether this agent is stopped before that tick's
+        reading comes or after."""
+        if result.tick >= 0:
+            self.ended_at = result.tick
+
     @on(keys.SENSOR_PROXIMITY, out=keys.KNOWLEDGE_RECORD)
-    def sense(self, reading: Proximity) -> KnowledgeRecord:
+    def sense(self, reading: Proximity) -> KnowledgeRecord | None:
         """Store the reading with the configuration behind it, once. In lockstep a tick
-        is stored once (a copy, or a tick replayed after a restart, is not stored again);
-        on the wall clock a resumed agent's replay skips as many readings as its
-        predecessor stored."""
+        is stored once (a copy, or a tick replayed after a restart, is not stored again),
+        and none from the tick of the episode's result on; on the wall clock a resumed
+        agent's replay skips as many readings as its predecessor stored."""
+        if 0 <= self.ended_at <= reading.tick:
+            return None
         record = self.record_of(reading)
         if record.tick < 0:
             self.realtime_readings += 1

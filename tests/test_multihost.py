@@ -90,8 +90,10 @@ def start_episode(r: netns.Host, k: netns.Host, w: netns.Host,
 def assert_the_reference_episode(reference: tuple[dict, bytes], out: Path,
                                  launchers: list[Launch]) -> None:
     """Every launcher ends with the reference's summary; K's knowledge file is the
-    reference's, byte for byte."""
+    reference's, byte for byte, its last record the tick before the result's (however soon
+    after the result each launcher stops its agents)."""
     expected, knowledge = reference
+    assert records(knowledge)[-1]["tick"] == expected["tick"] - 1  # not the result's tick
     for host, launcher in zip("RKW", launchers, strict=True):
         code = launcher.wait(360)
         assert code == 0, f"{host}'s launcher exited {code}:\n{launcher.output()}"
