@@ -314,7 +314,8 @@ def goal_ticks(pull_mm) -> list[int]:
             for zero, d, p in zip(ZERO_TICKS, DIRECTION, pull_mm, strict=True)]
 
 
-STREAM_S = 20.0
+STREAM_S = 10.0
+"""The backlog this guards against had goals 26 s late after 10 s of the stream."""
 
 
 @BAUD_RATES
