@@ -41,6 +41,8 @@ MM = 1e-3
 """Metres per millimetre: the API is in mm, MuJoCo in m."""
 TARGETS_GROUP = 1
 """The targets' geom group, the only one the sensors' rays see (the arm's links are 0)."""
+SEEN_GROUPS = np.eye(mujoco.mjNGROUP, dtype=np.uint8)[TARGETS_GROUP]
+"""The geom groups mj_multiRay looks at: the targets' only."""
 FRICTION_TIMECONST_STEPS = 4
 """The joints' dry friction is a stiff constraint (time constant of this many MuJoCo steps,
 impedance 0.999): with MuJoCo's default softness it creeps, and a held bend slides back to
@@ -300,19 +302,20 @@ class PhysicalArm:
         tops = self.data.xpos[self._links] + self.data.xmat[self._links][:, 6:9] * self._link_m
         return np.vstack([np.zeros(3), tops]) / MM
 
+    def _sensor_frame(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The sensors' origins (3, 3) in m, and the rotation of their link."""
+        rotation = self.data.xmat[self._sensor_link].reshape(3, 3)
+        return self.data.xpos[self._sensor_link] + self._sensor_origin_local @ rotation.T, rotation
+
     def sensor_poses_mm(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Origins (3, 3) in mm and unit optical axes (3, 3) of the sensors."""
-        rotation = self.data.xmat[self._sensor_link].reshape(3, 3)
-        origins = self.data.xpos[self._sensor_link] + self._sensor_origin_local @ rotation.T
+        origins, rotation = self._sensor_frame()
         return origins / MM, self._ray_local[:, 0] @ rotation.T
 
     def ranges_mm(self) -> NDArray[np.float64]:
         """(3,) each sensor's distance to the nearest target surface any of its rays meets
         (mm; inf for none, 0 with the sensor inside a target)."""
-        rotation = self.data.xmat[self._sensor_link].reshape(3, 3)
-        origins = self.data.xpos[self._sensor_link] + self._sensor_origin_local @ rotation.T
-        groups = np.zeros(mujoco.mjNGROUP, np.uint8)
-        groups[TARGETS_GROUP] = 1
+        origins, rotation = self._sensor_frame()
         rays = self._ray_local.shape[1]
         geom, dist = np.empty(rays, np.int32), np.empty(rays)
         ranges = np.full(len(origins), np.inf)
@@ -322,7 +325,7 @@ class PhysicalArm:
                 ranges[i] = 0.0
                 continue
             vectors = (self._ray_local[i] @ rotation.T).ravel()
-            mujoco.mj_multiRay(self.model, self.data, origin, vectors, groups, True, -1, geom,
+            mujoco.mj_multiRay(self.model, self.data, origin, vectors, SEEN_GROUPS, True, -1, geom,
                                dist, None, rays, FAR_M)
             hit = dist[geom >= 0]
             if hit.size:

@@ -20,9 +20,9 @@ import numpy as np
 from sim.mujoco_arm import PhysicalArm
 from sim.proximity_model import ProximityModel
 from sim.servo_model import ServoBank
-from sim.world import Reading
+from sim.world import Reading, bench_reading
 from tendril.config import Config
-from tendril.messages import MOTORS, MotorState, Proximity, SimTruth, Target
+from tendril.messages import MOTORS, SimTruth, Target
 
 
 class PhysicalWorld:
@@ -48,16 +48,11 @@ class PhysicalWorld:
             pull_mm = self.servos.step(goal_pull_mm, dt_s, self.arm.tension_n())
             self.arm.ramp(pull_mm + self.tendon_offset_mm, dt_s)
             self.t_s += dt_s
-        t, s, arm = self.t_s, self.servos, self.arm
+        t, arm = self.t_s, self.arm
         ranges, status = self.sensors.sample(arm.ranges_mm, t)
         gap_mm = arm.gap_mm()
         distance_mm = max(gap_mm, 0.0) if math.isfinite(gap_mm) else self.cfg.sensors.max_range_mm
-        return Reading(
-            state=MotorState(t=t, tick=tick, pull_mm=s.pull_mm, current_ma=s.current_ma,
-                             temperature_c=s.temperature_c, hw_error=s.hw_error,
-                             torque_on=s.torque_on),
-            proximity=Proximity(t=t, tick=tick, range_mm=tuple(ranges), status=tuple(status)),
-            truth=SimTruth(t=t, tick=tick, backbone_mm=arm.backbone_mm(), tip_mm=arm.tip_mm(),
-                           targets=self.targets, distance_mm=distance_mm,
-                           contact=gap_mm <= 0.0, slack=arm.slack(), clamped=arm.clamped()),
-        )
+        return bench_reading(self.servos, ranges, status, SimTruth(
+            t=t, tick=tick, backbone_mm=arm.backbone_mm(), tip_mm=arm.tip_mm(),
+            targets=self.targets, distance_mm=distance_mm, contact=gap_mm <= 0.0,
+            slack=arm.slack(), clamped=arm.clamped()))

@@ -41,6 +41,20 @@ class Reading:
     truth: SimTruth
 
 
+def bench_reading(servos: ServoBank, range_mm: list[float | None], status: list[int],
+                  truth: SimTruth) -> Reading:
+    """The messages of the bench at `truth`'s time and tick: the servos' state, the
+    sensors' readings, the truth (the kinematic and the physical bench alike)."""
+    t, tick, s = truth.t, truth.tick, servos
+    return Reading(
+        state=MotorState(t=t, tick=tick, pull_mm=s.pull_mm, current_ma=s.current_ma,
+                         temperature_c=s.temperature_c, hw_error=s.hw_error,
+                         torque_on=s.torque_on),
+        proximity=Proximity(t=t, tick=tick, range_mm=tuple(range_mm), status=tuple(status)),
+        truth=truth,
+    )
+
+
 def placement_of(cfg: Config) -> Placement:
     """The placement of the config's scenario that this episode uses."""
     scenario = load_scenario(cfg.sim.scenario)
@@ -124,12 +138,5 @@ class World(Scene):
             self.servos.step(goal_pull_mm, dt_s, arm.shape.tension_n)
             self.t_s += dt_s
             arm = self.arm(self.servos.pull_mm)
-        t, s = self.t_s, self.servos
-        ranges, status = self.read_sensors(arm, t)
-        return Reading(
-            state=MotorState(t=t, tick=tick, pull_mm=s.pull_mm, current_ma=s.current_ma,
-                             temperature_c=s.temperature_c, hw_error=s.hw_error,
-                             torque_on=s.torque_on),
-            proximity=Proximity(t=t, tick=tick, range_mm=tuple(ranges), status=tuple(status)),
-            truth=self.truth(arm, t, tick),
-        )
+        ranges, status = self.read_sensors(arm, self.t_s)
+        return bench_reading(self.servos, ranges, status, self.truth(arm, self.t_s, tick))
