@@ -3,9 +3,14 @@ enabling/disabling it (paper III.A-B, Fig. 2).
 
 "For each configuration in (i), there will always be an antagonistic tendon
 configuration available whose activation will tend to bend the system in a
-direction opposite to (i)." The antagonists of a section are its routes the bend
-leaves unpulled; they are shortened by a restoring length, in one of two modes:
-constant, `restore_mm`, or proportional, `alpha_j * agonist`, with
+direction opposite to (i)." The antagonist configuration of a section is the bending
+primitive's pattern of the opposite direction (`agents.bend.bend_pattern`): at the six
+principal directions the routes the bend leaves unpulled, equally; in between, a blend
+that may share a route with the agonists, so that the restoring bend is exactly
+opposite to the agonists' and the bend keeps its direction. Its length, the restoring
+length, is set in one of two modes: constant, `restore_mm`, or proportional,
+`alpha_j * agonist`, with agonist the section's bend amplitude (the length of its bend
+vector, the largest agonist shortening at a principal direction),
 `alpha_j = clip(kappa_j / kappa_max_j, 0, 1)` and kappa_j the curvature of section j
 from its own tendon lengths, equation (1) (DESIGN section 2). With alpha = 0 nothing
 is restored; with alpha = 1 the section shortens instead of bending.
@@ -13,32 +18,36 @@ is restored; with alpha = 1 the section shortens instead of bending.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
+from agents.bend import bend_pattern, bend_vector
 from tendril import keys, kinematics
 from tendril.agent import Agent, each_tick, on
 from tendril.config import Robot
 from tendril.messages import MotorState, Pull, ResistMode, ResistModeName
 
-AGONIST_MM = 1e-9
-"""A segment shortened by more than this is an agonist of the bend."""
+BENT_MM = 1e-9
+"""A section whose bend vector is longer than this is bent, and has antagonists."""
 
 
 def antagonist_shortening(agonist: np.ndarray, mode: ResistModeName, restore_mm: float,
-                          alpha: np.ndarray) -> np.ndarray:
-    """(S, 3) restoring shortenings of the antagonists of the agonist shortenings (S, 3).
+                          alpha: np.ndarray, route_angle_rad: Sequence[float]) -> np.ndarray:
+    """(S, 3) restoring shortenings of the antagonists of the agonist shortenings (S, 3):
+    each bent section's restoring length times the pattern of its opposite direction.
 
     A section that is not bent has no antagonists and is left alone."""
-    is_agonist = agonist > AGONIST_MM
-    bent = is_agonist.any(axis=1, keepdims=True)
-    antagonist = bent & ~is_agonist
+    bend = bend_vector(agonist, route_angle_rad)
+    amplitude = np.hypot(bend[:, 0], bend[:, 1])
     if mode == "constant":
-        restore = np.full_like(agonist, restore_mm)
+        restore = np.full_like(amplitude, restore_mm)
     elif mode == "proportional":
-        restore = alpha[:, None] * agonist.max(axis=1, keepdims=True)
+        restore = alpha * amplitude
     else:
-        restore = np.zeros_like(agonist)
-    return np.where(antagonist, restore, 0.0)
+        restore = np.zeros_like(amplitude)
+    opposite = bend_pattern(np.arctan2(-bend[:, 1], -bend[:, 0]), route_angle_rad)
+    return np.where((amplitude > BENT_MM)[:, None], restore[:, None] * opposite, 0.0)
 
 
 def antagonist_pulls(agonist_pull_mm: np.ndarray, present_pull_mm: np.ndarray,
@@ -48,7 +57,7 @@ def antagonist_pulls(agonist_pull_mm: np.ndarray, present_pull_mm: np.ndarray,
     length = robot.section_length_mm
     agonist = length - kinematics.segment_lengths(agonist_pull_mm, robot)
     alpha = kinematics.alpha(present_pull_mm, robot)
-    restore = antagonist_shortening(agonist, mode, restore_mm, alpha)
+    restore = antagonist_shortening(agonist, mode, restore_mm, alpha, robot.route_angle_rad)
     return kinematics.pulls_for_segments(length - restore, robot)
 
 

@@ -38,7 +38,8 @@ def test_the_default_episode_reaches_the_target_with_proportional_resistance(tmp
 
 
 def test_an_unobservable_target_ends_not_reached(tmp_path):
-    summary, _ = episode(tmp_path, "unobservable", "--scenario", "unobservable")
+    summary, _ = episode(tmp_path, "unobservable", "--scenario", "unobservable",
+                         "--set", "controller.rotations=2")
     assert summary["reached"] is False
     assert summary["best_sensed_mm"] is None
     assert summary["final_distance_mm"] > 50.0

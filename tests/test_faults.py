@@ -122,16 +122,17 @@ def test_each_agent_killed_in_turn_resumes_into_the_same_episode(baseline, tmp_p
     assert not (tmp_path / "run" / "journal").exists()  # the episode over, none is needed
 
 
-def test_a_knowledge_agent_paused_for_15_s_changes_nothing(baseline, tmp_path):
-    """SIGSTOP for 15 s in the exploration: the simulator waits for its records, and reach's
-    question comes after; the episode is the clean one."""
+def test_a_knowledge_agent_paused_for_8_s_changes_nothing(baseline, tmp_path):
+    """SIGSTOP for 8 s in the exploration (four lockstep time-outs, so the stages send their
+    ticks again meanwhile): the simulator waits for its records, and reach's question comes
+    after; the episode is the clean one."""
     episode = Episode(tmp_path / "run", "--without", "rerun_bridge")
     pid = episode.pid("knowledge")
     episode.at_tick(400)
     os.kill(pid, signal.SIGSTOP)
     time.sleep(0.5)  # the ticks already on their way
     paused_at = episode.tick
-    time.sleep(14.5)
+    time.sleep(7.5)
     assert episode.tick == paused_at, "the world moved on without the knowledge base"
     os.kill(pid, signal.SIGCONT)
     summary, goals, knowledge = episode.finish()

@@ -1,8 +1,8 @@
 """Whole episodes on the physical simulator (`launch.py --sim --physics mujoco`): real
-router, every agent a process, the Rerun bridge saving. The same seed gives the same goals
-and knowledge base byte for byte, quiet, beside a CPU hog, and with the simulator killed
-mid-episode (it resumes its MuJoCo world from its journal); the bridge draws the MuJoCo arm
-as it draws the kinematic one."""
+router, every agent a process, the Rerun bridge saving. The default episode reaches the
+default target; the same seed gives the same goals and knowledge base byte for byte, quiet
+and beside a CPU hog with the simulator killed mid-episode (it resumes its MuJoCo world
+from its journal); the bridge draws the MuJoCo arm as it draws the kinematic one."""
 
 from __future__ import annotations
 
@@ -19,9 +19,9 @@ from tests.test_lockstep import cpu_hog
 
 pytestmark = pytest.mark.timeout(900)
 
-PHYSICAL = ("--physics", "mujoco")
-"""With tests.test_faults.SHORT: seed 5, 3 rotations (900 ticks of exploration), then the
-reaching."""
+PHYSICAL = ("--physics", "mujoco", "--seed", "0", "--set", "controller.rotations=6")
+"""The default episode (over tests.test_faults.SHORT): seed 0, 6 rotations (1800 ticks of
+exploration), then the reaching."""
 LINKS = 6 * 2
 """The MuJoCo arm's links at the defaults: 2 per activation unit (mujoco.links_per_unit)."""
 
@@ -35,16 +35,16 @@ def clean(tmp_path_factory) -> tuple[tuple[dict, str, bytes], dict]:
     return result, read(out / rb.RECORDING)
 
 
-def test_a_physical_episode_is_drawn_as_the_kinematic_one(clean):
-    """It sensed the target (3 rotations do not always bring the arm near it;
-    docs/physics.md reports full episodes), and the bridge's recording has the arm's backbone
-    as the MuJoCo links' 13 points with its 7 plates, the target, the sensors' rays and
-    cones."""
+def test_a_physical_episode_reaches_the_default_target_and_is_drawn_as_the_kinematic_one(clean):
+    """The default episode reaches the default target (the arm's surface within
+    controller.contact_mm of it, in MuJoCo's truth), and the bridge's recording has the arm's
+    backbone as the MuJoCo links' 13 points with its 7 plates, the target, the sensors' rays
+    and cones."""
     (summary, _, _), rows = clean
     print(f"physical episode: {summary}")
-    assert summary["ticks"] > 900 and summary["failure"] == ""
+    assert summary["ticks"] > 1800 and summary["failure"] == ""
     assert summary["best_sensed_mm"] is not None
-    assert summary["reached"] is (summary["final_distance_mm"] <= 5.0)
+    assert summary["reached"] is True and summary["final_distance_mm"] <= 5.0, summary
     drawn = {rb.TRUTH_BACKBONE, rb.TRUTH_DISCS, rb.MODEL_BACKBONE, rb.MODEL_DISCS, rb.TARGETS,
              rb.RAYS, rb.CONES, rb.TIP_TRUTH, rb.DISTANCE}
     assert drawn <= rows.keys(), sorted(drawn - rows.keys())
@@ -54,22 +54,18 @@ def test_a_physical_episode_is_drawn_as_the_kinematic_one(clean):
     assert len(plates) == 7
 
 
-def test_a_physical_episode_is_byte_identical_beside_a_cpu_hog(clean, tmp_path):
+def test_the_physical_simulator_killed_beside_a_cpu_hog_resumes_into_the_same_episode(
+        clean, tmp_path):
+    """Beside a busy loop on every core, SIGKILL to the simulator at tick 500: restarted with
+    --resume, it replays its journal through a new MuJoCo world (the same goals, step for
+    step, so the same state), and the episode is the clean, quiet one byte for byte."""
     with cpu_hog():
-        loaded = Episode(tmp_path / "hog", *PHYSICAL).finish()
-    assert loaded == clean[0]
-
-
-def test_the_physical_simulator_killed_resumes_into_the_same_episode(clean, tmp_path):
-    """SIGKILL to the simulator at tick 500: restarted with --resume, it replays its journal
-    through a new MuJoCo world (the same goals, step for step, so the same state), and the
-    episode is the clean one byte for byte."""
-    killed = Episode(tmp_path / "killed", *PHYSICAL)
-    pid = killed.pid("sim")
-    killed.at_tick(500)
-    os.kill(pid, signal.SIGKILL)
-    killed.launcher.wait_line("started sim (restart 1)", timeout_s=30)
-    resumed = killed.finish()
+        killed = Episode(tmp_path / "killed", *PHYSICAL)
+        pid = killed.pid("sim")
+        killed.at_tick(500)
+        os.kill(pid, signal.SIGKILL)
+        killed.launcher.wait_line("started sim (restart 1)", timeout_s=30)
+        resumed = killed.finish()
     log = (tmp_path / "killed" / "logs" / "sim.log").read_text()
     assert re.search(r"resumed from .*journal.* entries replayed", log), log
     assert resumed == clean[0]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from agents.arbiter import composed
-from agents.bend import agonist_pulls, agonist_shortening
+from agents.bend import agonist_pulls, agonist_shortening, bend_vector
 from agents.circumnutation import SweepClock, schedule
 from agents.reach import towards
 from agents.resist import antagonist_pulls, antagonist_shortening
@@ -79,14 +79,15 @@ def test_no_amplitude_no_pull():
 # ---- resist: primitive (ii)
 
 AGONIST = np.array([[6.0, 0.0, 0.0], [5.4, 0.0, 0.0], [4.8, 0.0, 0.0]])
+ROUTES = ROBOT.route_angle_rad
 
 
 def test_resistance_off_restores_nothing():
-    assert antagonist_shortening(AGONIST, "off", 2.0, np.ones(3)) == pytest.approx(0.0)
+    assert antagonist_shortening(AGONIST, "off", 2.0, np.ones(3), ROUTES) == pytest.approx(0.0)
 
 
 def test_constant_resistance_pulls_every_antagonist_by_the_restoring_length():
-    r = antagonist_shortening(AGONIST, "constant", 2.0, np.zeros(3))
+    r = antagonist_shortening(AGONIST, "constant", 2.0, np.zeros(3), ROUTES)
     assert r == pytest.approx(np.array([[0, 2.0, 2.0]] * 3))
     pulls = antagonist_pulls(agonist_pulls(0.0, 6.0, ROBOT), np.zeros(9), "constant", 2.0, ROBOT)
     assert pulls == pytest.approx([0, 2, 2, 0, 4, 4, 0, 6, 6])  # routed: 2 mm per section
@@ -94,18 +95,34 @@ def test_constant_resistance_pulls_every_antagonist_by_the_restoring_length():
 
 def test_proportional_resistance_is_alpha_times_the_agonist():
     alpha = np.array([0.5, 0.25, 1.0])
-    r = antagonist_shortening(AGONIST, "proportional", 99.0, alpha)
+    r = antagonist_shortening(AGONIST, "proportional", 99.0, alpha, ROUTES)
     assert r == pytest.approx(np.array([[0, 3.0, 3.0], [0, 1.35, 1.35], [0, 4.8, 4.8]]))
     # alpha = 1: every segment of the section shortens alike; the section shortens, unbent
     seg = ROBOT.section_length_mm - (AGONIST + antagonist_shortening(
-        AGONIST, "proportional", 0.0, np.ones(3)))
+        AGONIST, "proportional", 0.0, np.ones(3), ROUTES))
     assert kinematics.curvature_from_lengths(seg, D) == pytest.approx(np.zeros(3), abs=1e-12)
 
 
 def test_two_agonists_leave_one_antagonist():
     agonist = np.array([[3.0, 3.0, 0.0]] * 3)
-    r = antagonist_shortening(agonist, "proportional", 0.0, np.full(3, 0.5))
+    r = antagonist_shortening(agonist, "proportional", 0.0, np.full(3, 0.5), ROUTES)
     assert r == pytest.approx(np.array([[0, 0, 1.5]] * 3))
+
+
+@pytest.mark.parametrize("direction_deg", [10, 37, 95.8, 145, 222, 300])
+@pytest.mark.parametrize("mode", ["constant", "proportional"])
+def test_between_principal_directions_the_restoring_bend_is_opposite_and_keeps_the_direction(
+        direction_deg, mode):
+    """The antagonists pull the bend straight back: the section's bend vector shrinks by
+    the restoring length and keeps its direction; the routes only shorten."""
+    agonist = agonist_shortening(math.radians(direction_deg), 6.0, ROBOT)
+    alpha = np.array([0.5, 0.25, 1.0])
+    restore = antagonist_shortening(agonist, mode, 2.0, alpha, ROUTES)
+    assert (restore >= 0).all() and (restore == 0).any(axis=1).all()
+    amplitude = 6.0 * D / D[0]
+    left = amplitude - (2.0 if mode == "constant" else alpha * amplitude)
+    unit = np.array([math.cos(math.radians(direction_deg)), math.sin(math.radians(direction_deg))])
+    assert bend_vector(agonist + restore, ROUTES) == pytest.approx(left[:, None] * unit)
 
 
 def test_proportional_alpha_comes_from_the_curvature_of_the_present_pulls():
@@ -200,3 +217,23 @@ def test_bend_of_reads_a_bend_back_from_its_pulls(direction_deg):
     assert math.remainder(direction - math.radians(direction_deg), 2 * math.pi) == (
         pytest.approx(0.0, abs=1e-12))
     assert amplitude == pytest.approx(7.5)
+
+
+def test_bend_of_reads_where_the_tip_was_while_the_distal_sections_lagged():
+    """Pulls caught mid-sweep: the proximal section at 96 deg, the distal ones still behind
+    at 80 and 65 deg (their tendons pull more and the servos follow late). The bend read
+    back puts the tip within 0.5 mm of where those pulls put it; the proximal section's
+    own bend would put it over 10 mm away."""
+    from agents.bend import bend_of, proximal_bend_of
+
+    sections = [agonist_shortening(math.radians(d), 10.3, ROBOT)[j]
+                for j, d in enumerate((96, 80, 65))]
+    pulls = kinematics.pulls_for_segments(ROBOT.section_length_mm - np.array(sections), ROBOT)
+    tip = kinematics.forward(pulls, ROBOT).tip_mm
+
+    def miss_mm(bend: tuple[float, float]) -> float:
+        return float(np.linalg.norm(kinematics.forward(agonist_pulls(*bend, ROBOT), ROBOT).tip_mm
+                                    - tip))
+
+    assert miss_mm(bend_of(pulls, ROBOT)) < 0.5
+    assert miss_mm(proximal_bend_of(pulls, ROBOT)) > 10.0

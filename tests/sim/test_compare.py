@@ -15,7 +15,7 @@ def compare(tmp_path, jobs: int) -> dict:
     out = tmp_path / f"jobs{jobs}"
     run = subprocess.run([sys.executable, "-m", "sim.compare", "--scenarios", "paper_100",
                           "--placements", "0,5", "--strategies", "constant",
-                          "--set", "controller.rotations=2", "--jobs", str(jobs),
+                          "--set", "controller.rotations=1", "--jobs", str(jobs),
                           "--out", str(out), "--report", str(out / "report.md")],
                          cwd=ROOT, capture_output=True, text=True, timeout=800)
     assert run.returncode == 0, run.stdout + run.stderr

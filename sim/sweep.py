@@ -1,0 +1,230 @@
+"""Sweep the workspace: single targets all round the arm, each run as an episode.
+
+    python -m sim.sweep [--azimuths 12] [--sizes 100,160] [--jobs 2] [--reachable-only]
+
+Generates one single-target placement per azimuth, distance and height for each target
+diameter, tags each as the scenarios are tagged (`sim.workspace`: reachable, observable by
+the arm model), runs one `launch.py --sim` episode per placement (as `sim.compare` does)
+and writes to a new folder under runs/: the generated scenario (`sweep.toml`), one row per
+episode (`sweep.csv`), a report (`sweep.md`: the fraction of the reachable and observable
+placements reached, and every failure) and the map (`sweep.png`: final distance over the
+workspace, one panel per height and size). `--docs` copies the report and the map to
+docs/sweep*.{md,png}; nothing else under docs/ changes.
+
+Distances are of the target's surface from the arm's axis (the centre stands one radius
+further out), so that the two sizes meet the arm's workspace alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from sim.compare import ROOT, Trial, run_trial
+from sim.scenarios import load_scenario
+from sim.workspace import sample
+from tendril.config import Config
+from tendril.messages import Target
+
+SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
+"""The target surface's distance from the arm's axis: at the tip's reach of bends of about
+35, 50 and 70 degrees (the default target's is 98 mm)."""
+HEIGHTS_MM = (220.0, 260.0)
+"""Target centres' heights: below and above the straight arm's tip (252 mm)."""
+FIELDS = ("name", "diameter_mm", "azimuth_deg", "surface_distance_mm", "height_mm",
+          "reachable", "observable", "reached", "final_distance_mm", "best_sensed_mm",
+          "ticks")
+
+
+@dataclass(frozen=True)
+class SweepPlacement:
+    name: str
+    diameter_mm: float
+    azimuth_deg: float
+    surface_distance_mm: float
+    height_mm: float
+
+    @property
+    def target(self) -> Target:
+        radius = self.diameter_mm / 2
+        r = self.surface_distance_mm + radius
+        a = math.radians(self.azimuth_deg)
+        return Target(center_mm=(round(r * math.cos(a), 1), round(r * math.sin(a), 1),
+                                 self.height_mm), radius_mm=radius)
+
+
+def placements(azimuths: int, diameters_mm: Sequence[float],
+               distances_mm: Sequence[float] = SURFACE_DISTANCES_MM,
+               heights_mm: Sequence[float] = HEIGHTS_MM,
+               first_azimuth_deg: float = 0.0) -> list[SweepPlacement]:
+    """Every combination, `azimuths` azimuths evenly round from `first_azimuth_deg`."""
+    return [SweepPlacement(f"d{d:03.0f}-az{az:05.1f}-s{s:03.0f}-z{z:03.0f}", d, az, s, z)
+            for d in diameters_mm for z in heights_mm for s in distances_mm
+            for az in (first_azimuth_deg + 360.0 * i / azimuths for i in range(azimuths))]
+
+
+def scenario_text(sweep: Sequence[SweepPlacement], cfg: Config) -> str:
+    """The placements as a scenario file, tagged by the arm model."""
+    lines = ['name = "sweep"', 'description = "Single targets all round the arm '
+             '(python -m sim.sweep)."', ""]
+    workspace = sample(cfg)
+    for p in sweep:
+        tags = workspace.tags((p.target,), cfg)
+        centre = ", ".join(f"{c:.1f}" for c in p.target.center_mm)
+        lines += ["[[placements]]", f'name = "{p.name}"',
+                  f"targets = [{{center_mm = [{centre}], radius_mm = {p.target.radius_mm}}}]",
+                  f"reachable = {str(tags.reachable).lower()}",
+                  f"observable = {str(tags.observable).lower()}", ""]
+    return "\n".join(lines)
+
+
+def report(rows: list[dict], settings: Sequence[str]) -> str:
+    """Markdown: the fraction reached of the reachable and observable placements, per size,
+    and every placement of those not reached."""
+    tagged = [r for r in rows if r["reachable"] and r["observable"]]
+    lines = ["# Workspace sweep", "",
+             f"`python -m sim.sweep` {' '.join(f'--set {s}' for s in settings)}".rstrip(), "",
+             "| diameter | placements | reachable and observable | run | reached | fraction |",
+             "|---|---|---|---|---|---|"]
+    for d in sorted({r["diameter_mm"] for r in rows}):
+        group = [r for r in tagged if r["diameter_mm"] == d]
+        run = [r for r in group if r["reached"] is not None]
+        reached = sum(bool(r["reached"]) for r in run)
+        lines.append(f"| {d:.0f} mm | {sum(r['diameter_mm'] == d for r in rows)} | "
+                     f"{len(group)} | {len(run)} | {reached} | "
+                     f"{100 * reached / len(run) if run else 0:.0f}% |")
+    run = [r for r in tagged if r["reached"] is not None]
+    reached = sum(bool(r["reached"]) for r in run)
+    lines += ["", f"**Reached {reached} of {len(run)} reachable and observable placements "
+              f"({100 * reached / len(run) if run else 0:.0f}%).**", "",
+              "## Not reached", "",
+              "| placement | final distance | best sensed |", "|---|---|---|"]
+    for r in run:
+        if not r["reached"]:
+            lines.append(f"| {r['name']} | {r['final_distance_mm']:.1f} mm | "
+                         f"{_mm(r['best_sensed_mm'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _mm(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f} mm"
+
+
+def draw(rows: list[dict], path: Path) -> None:
+    """The map: a polar panel per height (rows) and size (columns), azimuth round and the
+    surface distance out; each placement coloured by its final distance, a dot where
+    reached, a cross where not, grey where the arm model says it cannot reach or see it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sizes = sorted({r["diameter_mm"] for r in rows})
+    heights = sorted({r["height_mm"] for r in rows}, reverse=True)
+    fig, axes = plt.subplots(len(heights), len(sizes), subplot_kw={"projection": "polar"},
+                             figsize=(4.2 * len(sizes), 3.9 * len(heights)), squeeze=False)
+    norm = matplotlib.colors.Normalize(0.0, 20.0)
+    for i, z in enumerate(heights):
+        for j, d in enumerate(sizes):
+            ax = axes[i][j]
+            group = [r for r in rows if r["height_mm"] == z and r["diameter_mm"] == d]
+            for r in group:
+                theta, rho = math.radians(r["azimuth_deg"]), r["surface_distance_mm"]
+                if not (r["reachable"] and r["observable"]) or r["reached"] is None:
+                    ax.scatter(theta, rho, s=18, c="0.75", marker="s")
+                    continue
+                colour = plt.cm.viridis_r(norm(min(r["final_distance_mm"], 20.0)))
+                ax.scatter(theta, rho, s=60, color=colour, marker="o" if r["reached"] else "X",
+                           edgecolors="k", linewidths=0.5)
+            ax.set_rlim(0, max(SURFACE_DISTANCES_MM) * 1.15)
+            ax.set_title(f"{d:.0f} mm target, centre at z = {z:.0f} mm", fontsize=9)
+            ax.tick_params(labelsize=7)
+    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap="viridis_r"), ax=axes, shrink=0.6,
+                 label="final distance (mm; dot reached, cross not, grey untagged or not run)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim.sweep", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--azimuths", type=int, default=12, help="azimuths round the arm "
+                   "(default: %(default)s)")
+    p.add_argument("--first-azimuth", type=float, default=0.0, metavar="DEG",
+                   help="the first azimuth (default: %(default)s, route 0)")
+    p.add_argument("--sizes", default="100,160",
+                   help="target diameters in mm, comma-separated (default: %(default)s)")
+    p.add_argument("--reachable-only", action="store_true",
+                   help="run only the placements tagged reachable and observable")
+    p.add_argument("--strategy", default="proportional", help="as launch.py --strategy")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=2, help="episodes at once (default: %(default)s)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="a config value for every episode, as launch.py --set (repeatable)")
+    p.add_argument("--out", help="run folder (default: runs/sweep-<time>)")
+    p.add_argument("--docs", action="store_true", help="copy the report and the map to docs/")
+    args = p.parse_args(argv)
+    if args.azimuths < 1:
+        p.error("--azimuths: at least 1")
+    try:
+        sizes = [float(s) for s in args.sizes.split(",")]
+    except ValueError:
+        p.error(f"--sizes: diameters in mm, comma-separated, not {args.sizes!r}")
+    out = Path(args.out or ROOT / "runs" / time.strftime("sweep-%Y%m%d-%H%M%S"))
+    out.mkdir(parents=True, exist_ok=True)
+    sweep = placements(args.azimuths, sizes, first_azimuth_deg=args.first_azimuth)
+    (out / "sweep.toml").write_text(scenario_text(sweep, Config()))
+    scenario = load_scenario(out / "sweep.toml")
+    trials = [(i, Trial(str(out / "sweep.toml"), i, pl.name, pl.reachable, pl.observable,
+                        args.strategy))
+              for i, pl in enumerate(scenario.placements)
+              if not args.reachable_only or (pl.reachable and pl.observable)]
+    print(f"sim.sweep: {len(trials)} episodes of {len(sweep)} placements into {out}",
+          flush=True)
+    results: dict[int, dict] = {}
+    start = time.monotonic()
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = [(i, t, pool.submit(run_trial, t, out / "episodes", args.seed, args.set))
+                   for i, t in trials]
+        for n, (i, trial, future) in enumerate(futures, 1):
+            results[i] = future.result()
+            elapsed = time.monotonic() - start
+            print(f"[{n}/{len(trials)}] {trial.name}: {results[i]['final_distance_mm']:.1f} mm"
+                  f"{'' if results[i]['reached'] else ' NOT reached'} ({elapsed:.0f} s, about "
+                  f"{elapsed / n * (len(trials) - n):.0f} s left)", flush=True)
+    rows = []
+    for i, (pl, sp) in enumerate(zip(scenario.placements, sweep, strict=True)):
+        result = results.get(i, {})
+        rows.append({"name": pl.name, "diameter_mm": sp.diameter_mm,
+                     "azimuth_deg": sp.azimuth_deg,
+                     "surface_distance_mm": sp.surface_distance_mm, "height_mm": sp.height_mm,
+                     "reachable": pl.reachable, "observable": pl.observable,
+                     "reached": result.get("reached"),
+                     "final_distance_mm": result.get("final_distance_mm"),
+                     "best_sensed_mm": result.get("best_sensed_mm"),
+                     "ticks": result.get("ticks")})
+    with (out / "sweep.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    text = report(rows, args.set)
+    (out / "sweep.md").write_text(text)
+    draw(rows, out / "sweep.png")
+    print(text)
+    if args.docs:
+        for name in ("sweep.md", "sweep.png"):
+            shutil.copy(out / name, ROOT / "docs" / name)
+        print("copied sweep.md and sweep.png to docs/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
