@@ -61,6 +61,24 @@ def antagonist_pulls(agonist_pull_mm: np.ndarray, present_pull_mm: np.ndarray,
     return kinematics.pulls_for_segments(length - restore, robot)
 
 
+SETTLE_ROUNDS = 30
+"""Rounds of the fixed point in `resisted_pulls`: each contracts it by about alpha (at
+most 0.22 within the reach's bends), so that 30 leave no measurable residue."""
+
+
+def resisted_pulls(agonist_pull_mm: np.ndarray, mode: ResistModeName, restore_mm: float,
+                   robot: Robot, max_pull_mm: float) -> np.ndarray:
+    """(9,) the goal the arm comes to rest at under `agonist_pull_mm` and its resistance:
+    the fixed point p = clip(agonist + antagonist(agonist, p), 0, max_pull_mm), alpha
+    taken from the arm's own pulls p as `Resist` takes it from motor/state, and the sum
+    clipped as the arbiter clips it."""
+    pull = np.asarray(agonist_pull_mm, float)
+    for _ in range(SETTLE_ROUNDS):
+        restore = antagonist_pulls(agonist_pull_mm, pull, mode, restore_mm, robot)
+        pull = np.clip(agonist_pull_mm + restore, 0.0, max_pull_mm)
+    return pull
+
+
 class Resist(Agent):
     """Primitive + abstract: pull the antagonists of the current bend (pull/resist)."""
 

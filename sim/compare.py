@@ -46,7 +46,7 @@ def _free_endpoint() -> str:
 
 
 def run_trial(trial: Trial, out: Path, seed: int, settings: Sequence[str] = ()) -> dict:
-    folder = out / f"{trial.scenario}-{trial.placement:02d}-{trial.strategy}"
+    folder = out / f"{Path(trial.scenario).stem}-{trial.placement:02d}-{trial.strategy}"
     cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--quiet", "--overwrite",
            "--listen", _free_endpoint(), "--out", str(folder), "--timeout", "600",
            "--scenario", trial.scenario, "--placement", str(trial.placement),
@@ -155,9 +155,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def write_report(path: Path, rows: list[tuple[Trial, dict]]) -> str:
     """Write the report to `path`, keeping the notes below its NOTES line."""
+    return write_keeping_notes(path, report(rows))
+
+
+def write_keeping_notes(path: Path, text: str) -> str:
+    """Write `text` to `path`, followed by the notes below the NOTES line of the file there."""
     old = path.read_text() if path.exists() else ""
     notes = old[old.index(NOTES):] if NOTES in old else ""
-    text = report(rows)
     path.write_text(text + ("\n" + notes if notes else ""))
     return text
 

@@ -4,12 +4,15 @@
 
 Generates one single-target placement per azimuth, distance and height for each target
 diameter, tags each as the scenarios are tagged (`sim.workspace`: reachable, observable by
-the arm model), runs one `launch.py --sim` episode per placement (as `sim.compare` does)
-and writes to a new folder under runs/: the generated scenario (`sweep.toml`), one row per
-episode (`sweep.csv`), a report (`sweep.md`: the fraction of the reachable and observable
-placements reached, and every failure) and the map (`sweep.png`: final distance over the
-workspace, one panel per height and size). `--docs` copies the report and the map to
-docs/sweep*.{md,png}; nothing else under docs/ changes.
+the arm model) and also as reachable or not under the strategy's resistance (the arm
+bent and resisting at rest: proportional resistance shortens its reach), runs one
+`launch.py --sim` episode per placement (as `sim.compare` does) and writes to a new folder
+under runs/: the generated scenario (`sweep.toml`), one row per placement (`sweep.csv`),
+a report (`sweep.md`: the fraction reached of the placements the strategy can reach and
+observe, and every failure) and the map (`sweep.png`: final distance over the workspace,
+one panel per height and size). `--report-only` redraws both from a folder's sweep.csv;
+`--docs` writes them to docs/sweep.{md,png}, keeping the notes at the end of
+docs/sweep.md; nothing else under docs/ changes.
 
 Distances are of the target's surface from the arm's axis (the centre stands one radius
 further out), so that the two sizes meet the arm's workspace alike.
@@ -28,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.compare import ROOT, Trial, run_trial
+from sim.compare import ROOT, Trial, run_trial, write_keeping_notes
 from sim.scenarios import load_scenario
 from sim.workspace import sample
 from tendril.config import Config
@@ -40,8 +43,8 @@ SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
 HEIGHTS_MM = (220.0, 260.0)
 """Target centres' heights: below and above the straight arm's tip (252 mm)."""
 FIELDS = ("name", "diameter_mm", "azimuth_deg", "surface_distance_mm", "height_mm",
-          "reachable", "observable", "reached", "final_distance_mm", "best_sensed_mm",
-          "ticks")
+          "reachable", "strategy_reachable", "observable", "strategy", "reached",
+          "final_distance_mm", "best_sensed_mm", "ticks")
 
 
 @dataclass(frozen=True)
@@ -75,9 +78,8 @@ def scenario_text(sweep: Sequence[SweepPlacement], cfg: Config) -> str:
     """The placements as a scenario file, tagged by the arm model."""
     lines = ['name = "sweep"', 'description = "Single targets all round the arm '
              '(python -m sim.sweep)."', ""]
-    workspace = sample(cfg)
     for p in sweep:
-        tags = workspace.tags((p.target,), cfg)
+        tags = sample(cfg).tags((p.target,), cfg)
         centre = ", ".join(f"{c:.1f}" for c in p.target.center_mm)
         lines += ["[[placements]]", f'name = "{p.name}"',
                   f"targets = [{{center_mm = [{centre}], radius_mm = {p.target.radius_mm}}}]",
@@ -87,31 +89,45 @@ def scenario_text(sweep: Sequence[SweepPlacement], cfg: Config) -> str:
 
 
 def report(rows: list[dict], settings: Sequence[str]) -> str:
-    """Markdown: the fraction reached of the reachable and observable placements, per size,
-    and every placement of those not reached."""
-    tagged = [r for r in rows if r["reachable"] and r["observable"]]
+    """Markdown: per size, the fraction reached of the placements the strategy can reach
+    and observe, and every one of those not reached."""
+    strategy = rows[0]["strategy"]
+    tagged = [r for r in rows if r["strategy_reachable"] and r["observable"]]
     lines = ["# Workspace sweep", "",
-             f"`python -m sim.sweep` {' '.join(f'--set {s}' for s in settings)}".rstrip(), "",
-             "| diameter | placements | reachable and observable | run | reached | fraction |",
-             "|---|---|---|---|---|---|"]
+             f"`python -m sim.sweep --strategy {strategy}"
+             f"{''.join(f' --set {s}' for s in settings)}`: one episode per placement, "
+             "seed 0, the kinematic simulator unless set otherwise. Reachable: the arm model "
+             f"comes within contact of the target in some bend; with {strategy}: in some bend "
+             "held against that resistance (it shortens the arm's reach).", "",
+             "| diameter | placements | reachable | reachable with "
+             f"{strategy}, observable | run | reached | fraction |",
+             "|---|---|---|---|---|---|---|"]
     for d in sorted({r["diameter_mm"] for r in rows}):
         group = [r for r in tagged if r["diameter_mm"] == d]
         run = [r for r in group if r["reached"] is not None]
         reached = sum(bool(r["reached"]) for r in run)
         lines.append(f"| {d:.0f} mm | {sum(r['diameter_mm'] == d for r in rows)} | "
-                     f"{len(group)} | {len(run)} | {reached} | "
-                     f"{100 * reached / len(run) if run else 0:.0f}% |")
+                     f"{sum(r['diameter_mm'] == d and r['reachable'] for r in rows)} | "
+                     f"{len(group)} | {len(run)} | {reached} | {_percent(reached, len(run))} |")
     run = [r for r in tagged if r["reached"] is not None]
     reached = sum(bool(r["reached"]) for r in run)
-    lines += ["", f"**Reached {reached} of {len(run)} reachable and observable placements "
-              f"({100 * reached / len(run) if run else 0:.0f}%).**", "",
-              "## Not reached", "",
+    beyond = [r for r in rows if r["reachable"] and not r["strategy_reachable"]
+              and r["reached"] is not None]
+    lines += ["", f"**Reached {reached} of {len(run)} placements reachable with {strategy} "
+              f"and observable ({_percent(reached, len(run))}).** Of the {len(beyond)} run "
+              f"that only the unresisted arm can reach, {sum(bool(r['reached']) for r in beyond)}"
+              " reached.", "",
+              "## Not reached, though reachable and observable", "",
               "| placement | final distance | best sensed |", "|---|---|---|"]
     for r in run:
         if not r["reached"]:
             lines.append(f"| {r['name']} | {r['final_distance_mm']:.1f} mm | "
                          f"{_mm(r['best_sensed_mm'])} |")
     return "\n".join(lines) + "\n"
+
+
+def _percent(part: int, whole: int) -> str:
+    return f"{100 * part / whole:.0f}%" if whole else "-"
 
 
 def _mm(value: float | None) -> str:
@@ -130,7 +146,8 @@ def draw(rows: list[dict], path: Path) -> None:
     sizes = sorted({r["diameter_mm"] for r in rows})
     heights = sorted({r["height_mm"] for r in rows}, reverse=True)
     fig, axes = plt.subplots(len(heights), len(sizes), subplot_kw={"projection": "polar"},
-                             figsize=(4.2 * len(sizes), 3.9 * len(heights)), squeeze=False)
+                             figsize=(4.8 * len(sizes) + 1.2, 4.0 * len(heights)), squeeze=False)
+    fig.subplots_adjust(wspace=0.45, hspace=0.3, right=0.82, top=0.88)
     norm = matplotlib.colors.Normalize(0.0, 20.0)
     for i, z in enumerate(heights):
         for j, d in enumerate(sizes):
@@ -138,19 +155,77 @@ def draw(rows: list[dict], path: Path) -> None:
             group = [r for r in rows if r["height_mm"] == z and r["diameter_mm"] == d]
             for r in group:
                 theta, rho = math.radians(r["azimuth_deg"]), r["surface_distance_mm"]
-                if not (r["reachable"] and r["observable"]) or r["reached"] is None:
+                if not (r["strategy_reachable"] and r["observable"]) or r["reached"] is None:
                     ax.scatter(theta, rho, s=18, c="0.75", marker="s")
                     continue
                 colour = plt.cm.viridis_r(norm(min(r["final_distance_mm"], 20.0)))
                 ax.scatter(theta, rho, s=60, color=colour, marker="o" if r["reached"] else "X",
                            edgecolors="k", linewidths=0.5)
             ax.set_rlim(0, max(SURFACE_DISTANCES_MM) * 1.15)
+            ax.set_rlabel_position(112.0)
             ax.set_title(f"{d:.0f} mm target, centre at z = {z:.0f} mm", fontsize=9)
             ax.tick_params(labelsize=7)
-    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap="viridis_r"), ax=axes, shrink=0.6,
-                 label="final distance (mm; dot reached, cross not, grey untagged or not run)")
+    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap="viridis_r"),
+                 cax=fig.add_axes((0.86, 0.3, 0.02, 0.4)), label="final distance, mm")
+    fig.suptitle("Azimuth round, target surface's distance from the arm's axis (mm) out. "
+                 "Dot: reached; cross: not;\ngrey: out of the strategy's reach or of the "
+                 "sensors' view, or not run", fontsize=9)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def run(args: argparse.Namespace, sizes: list[float], out: Path) -> list[dict]:
+    """Run the sweep's episodes into `out`; its rows, also written to sweep.csv."""
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = Config()
+    sweep = placements(args.azimuths, sizes, first_azimuth_deg=args.first_azimuth)
+    (out / "sweep.toml").write_text(scenario_text(sweep, cfg))
+    (out / "settings.txt").write_text("".join(f"{item}\n" for item in args.set))
+    scenario = load_scenario(out / "sweep.toml")
+    trials = [(i, Trial(str(out / "sweep.toml"), i, pl.name, pl.reachable, pl.observable,
+                        args.strategy))
+              for i, pl in enumerate(scenario.placements)
+              if not args.reachable_only or (pl.reachable and pl.observable)]
+    print(f"sim.sweep: {len(trials)} episodes of {len(sweep)} placements into {out}",
+          flush=True)
+    results: dict[int, dict] = {}
+    start = time.monotonic()
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = [(i, t, pool.submit(run_trial, t, out / "episodes", args.seed, args.set))
+                   for i, t in trials]
+        for n, (i, trial, future) in enumerate(futures, 1):
+            results[i] = future.result()
+            elapsed = time.monotonic() - start
+            print(f"[{n}/{len(trials)}] {trial.name}: {results[i]['final_distance_mm']:.1f} mm"
+                  f"{'' if results[i]['reached'] else ' NOT reached'} ({elapsed:.0f} s, about "
+                  f"{elapsed / n * (len(trials) - n):.0f} s left)", flush=True)
+    resisted = sample(cfg, strategy=args.strategy)
+    rows = []
+    for i, (pl, sp) in enumerate(zip(scenario.placements, sweep, strict=True)):
+        result = results.get(i, {})
+        rows.append({"name": pl.name, "diameter_mm": sp.diameter_mm,
+                     "azimuth_deg": sp.azimuth_deg,
+                     "surface_distance_mm": sp.surface_distance_mm, "height_mm": sp.height_mm,
+                     "reachable": pl.reachable,
+                     "strategy_reachable": resisted.tags(pl.targets, cfg).reachable,
+                     "observable": pl.observable, "strategy": args.strategy,
+                     "reached": result.get("reached"),
+                     "final_distance_mm": result.get("final_distance_mm"),
+                     "best_sensed_mm": result.get("best_sensed_mm"),
+                     "ticks": result.get("ticks")})
+    with (out / "sweep.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def _parsed(row: dict[str, str]) -> dict:
+    """A row of sweep.csv with its numbers and flags typed again (empty: not run)."""
+    flags = ("reachable", "strategy_reachable", "observable", "reached")
+    text = ("name", "strategy")
+    return {k: (v if k in text else None if v == "" else v == "True" if k in flags
+                else float(v)) for k, v in row.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="a config value for every episode, as launch.py --set (repeatable)")
     p.add_argument("--out", help="run folder (default: runs/sweep-<time>)")
     p.add_argument("--docs", action="store_true", help="copy the report and the map to docs/")
+    p.add_argument("--report-only", action="store_true",
+                   help="redraw the report and the map from --out's sweep.csv, running nothing")
     args = p.parse_args(argv)
     if args.azimuths < 1:
         p.error("--azimuths: at least 1")
@@ -178,51 +255,25 @@ def main(argv: list[str] | None = None) -> int:
         sizes = [float(s) for s in args.sizes.split(",")]
     except ValueError:
         p.error(f"--sizes: diameters in mm, comma-separated, not {args.sizes!r}")
+    if args.report_only and not (args.out and (Path(args.out) / "sweep.csv").exists()):
+        p.error("--report-only redraws an earlier sweep: give its folder with --out (it "
+                "holds sweep.csv)")
     out = Path(args.out or ROOT / "runs" / time.strftime("sweep-%Y%m%d-%H%M%S"))
-    out.mkdir(parents=True, exist_ok=True)
-    sweep = placements(args.azimuths, sizes, first_azimuth_deg=args.first_azimuth)
-    (out / "sweep.toml").write_text(scenario_text(sweep, Config()))
-    scenario = load_scenario(out / "sweep.toml")
-    trials = [(i, Trial(str(out / "sweep.toml"), i, pl.name, pl.reachable, pl.observable,
-                        args.strategy))
-              for i, pl in enumerate(scenario.placements)
-              if not args.reachable_only or (pl.reachable and pl.observable)]
-    print(f"sim.sweep: {len(trials)} episodes of {len(sweep)} placements into {out}",
-          flush=True)
-    results: dict[int, dict] = {}
-    start = time.monotonic()
-    with ThreadPoolExecutor(args.jobs) as pool:
-        futures = [(i, t, pool.submit(run_trial, t, out / "episodes", args.seed, args.set))
-                   for i, t in trials]
-        for n, (i, trial, future) in enumerate(futures, 1):
-            results[i] = future.result()
-            elapsed = time.monotonic() - start
-            print(f"[{n}/{len(trials)}] {trial.name}: {results[i]['final_distance_mm']:.1f} mm"
-                  f"{'' if results[i]['reached'] else ' NOT reached'} ({elapsed:.0f} s, about "
-                  f"{elapsed / n * (len(trials) - n):.0f} s left)", flush=True)
-    rows = []
-    for i, (pl, sp) in enumerate(zip(scenario.placements, sweep, strict=True)):
-        result = results.get(i, {})
-        rows.append({"name": pl.name, "diameter_mm": sp.diameter_mm,
-                     "azimuth_deg": sp.azimuth_deg,
-                     "surface_distance_mm": sp.surface_distance_mm, "height_mm": sp.height_mm,
-                     "reachable": pl.reachable, "observable": pl.observable,
-                     "reached": result.get("reached"),
-                     "final_distance_mm": result.get("final_distance_mm"),
-                     "best_sensed_mm": result.get("best_sensed_mm"),
-                     "ticks": result.get("ticks")})
-    with (out / "sweep.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    text = report(rows, args.set)
+    if args.report_only:
+        with (out / "sweep.csv").open() as f:
+            rows = [_parsed(r) for r in csv.DictReader(f)]
+        saved = out / "settings.txt"
+        settings = saved.read_text().splitlines() if saved.exists() else []
+    else:
+        rows, settings = run(args, sizes, out), args.set
+    text = report(rows, settings)
     (out / "sweep.md").write_text(text)
     draw(rows, out / "sweep.png")
     print(text)
     if args.docs:
-        for name in ("sweep.md", "sweep.png"):
-            shutil.copy(out / name, ROOT / "docs" / name)
-        print("copied sweep.md and sweep.png to docs/")
+        write_keeping_notes(ROOT / "docs" / "sweep.md", text)
+        shutil.copy(out / "sweep.png", ROOT / "docs" / "sweep.png")
+        print("wrote docs/sweep.md (its notes kept) and docs/sweep.png")
     return 0
 
 

@@ -5,7 +5,10 @@
 
 A configuration of the workspace is a bend of the bending primitive (any
 direction, amplitudes up to `controller.reach_amplitude_max_mm`, no resistance),
-solved by `tendril.kinematics.forward`; the tags follow from `tag_placement`.
+solved by `tendril.kinematics.forward`; the tags follow from `tag_placement`. The
+workspace of a reaching strategy (`sample(cfg, strategy=...)`) holds the same bends with
+that strategy's resistance, at rest (`agents.resist.resisted_pulls`): proportional
+resistance straightens and shortens the arm the more it bends, and so reaches less far.
 """
 
 from __future__ import annotations
@@ -21,10 +24,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.bend import agonist_pulls
+from agents.resist import resisted_pulls
 from sim.scenarios import SCENARIO_DIR, Tags, available_scenarios, load_scenario, tag_placement
 from tendril import kinematics
 from tendril.config import Config, Robot
-from tendril.messages import Target
+from tendril.messages import ResistModeName, Target
 
 POINTS_PER_SECTION = 10
 
@@ -49,19 +53,26 @@ class Workspace:
                              cfg.controller.contact_mm, cfg.sensors.max_range_mm)
 
 
-def sample_pulls(cfg: Config, directions: int = 120, amplitudes: int = 29
-                 ) -> NDArray[np.float64]:
+def sample_pulls(cfg: Config, directions: int = 120, amplitudes: int = 29,
+                 strategy: ResistModeName = "off") -> NDArray[np.float64]:
     """(directions * amplitudes, 9) the pulls of bends toward `directions` azimuths at
-    `amplitudes` levels from 0 to the reach's largest, the azimuth the slower index."""
+    `amplitudes` levels from 0 to the reach's largest, the azimuth the slower index, under
+    the resistance of `strategy`."""
     levels = np.linspace(0.0, cfg.controller.reach_amplitude_max_mm, amplitudes)
-    return np.array([agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
-                     for i in range(directions) for a in levels])
+    bends = [agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
+             for i in range(directions) for a in levels]
+    if strategy == "off":
+        return np.array(bends)
+    c = cfg.controller
+    return np.array([resisted_pulls(b, strategy, c.restore_mm, cfg.robot, cfg.motors.max_pull_mm)
+                     for b in bends])
 
 
 @cache
-def sample(cfg: Config, directions: int = 120, amplitudes: int = 29) -> Workspace:
+def sample(cfg: Config, directions: int = 120, amplitudes: int = 29,
+           strategy: ResistModeName = "off") -> Workspace:
     """The arm in the bends of `sample_pulls`."""
-    pulls = sample_pulls(cfg, directions, amplitudes)
+    pulls = sample_pulls(cfg, directions, amplitudes, strategy)
     arm = kinematics.forward(pulls, cfg.robot, cfg.sensors, POINTS_PER_SECTION)
     return Workspace(arm.backbone_mm, arm.sensor_origin_mm, arm.sensor_axis)
 
