@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.compare import ROOT, Trial, run_trial, write_keeping_notes
+from sim.compare import ROOT, STRATEGIES, Trial, run_trial, write_keeping_notes
 from sim.scenarios import load_scenario
 from sim.workspace import sample
 from tendril.config import Config
@@ -96,7 +96,7 @@ def report(rows: list[dict], settings: Sequence[str]) -> str:
     lines = ["# Workspace sweep", "",
              f"`python -m sim.sweep --strategy {strategy}"
              f"{''.join(f' --set {s}' for s in settings)}`: one episode per placement, "
-             "seed 0, the kinematic simulator unless set otherwise. Reachable: the arm model "
+             "the kinematic simulator unless set otherwise. Reachable: the arm model "
              f"comes within contact of the target in some bend; with {strategy}: in some bend "
              "held against that resistance (it shortens the arm's reach).", "",
              "| diameter | placements | reachable | reachable with "
@@ -137,7 +137,8 @@ def _mm(value: float | None) -> str:
 def draw(rows: list[dict], path: Path) -> None:
     """The map: a polar panel per height (rows) and size (columns), azimuth round and the
     surface distance out; each placement coloured by its final distance, a dot where
-    reached, a cross where not, grey where the arm model says it cannot reach or see it."""
+    reached, a cross where not, grey where the arm model says the strategy cannot reach it
+    or no sensor can see it, or where it was not run."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -239,13 +240,15 @@ def main(argv: list[str] | None = None) -> int:
                    help="target diameters in mm, comma-separated (default: %(default)s)")
     p.add_argument("--reachable-only", action="store_true",
                    help="run only the placements tagged reachable and observable")
-    p.add_argument("--strategy", default="proportional", help="as launch.py --strategy")
+    p.add_argument("--strategy", default="proportional", choices=STRATEGIES,
+                   help="the resistance while reaching (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=2, help="episodes at once (default: %(default)s)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    help="a config value for every episode, as launch.py --set (repeatable)")
     p.add_argument("--out", help="run folder (default: runs/sweep-<time>)")
-    p.add_argument("--docs", action="store_true", help="copy the report and the map to docs/")
+    p.add_argument("--docs", action="store_true",
+                   help="write the report and the map to docs/ (the report's notes kept)")
     p.add_argument("--report-only", action="store_true",
                    help="redraw the report and the map from --out's sweep.csv, running nothing")
     args = p.parse_args(argv)
