@@ -59,9 +59,10 @@ def test_a_dry_run_calibrates_and_runs_the_real_drivers_through_a_whole_episode(
 
 @pytest.mark.xfail(strict=False, reason=(
     "on the wall clock the dry run's final distance varies from run to run around the "
-    "contact distance (1.7, 3.3, 3.4, 5.3 mm in the runs so far, contact at 5 mm): the "
-    "best explored direction moves with the readings' timing (44-50 deg); issue 10 stays "
-    "open on this, a controller matter (issue 17), not tuned here"))
+    "contact distance (contact at 5 mm; 1.7, 3.3, 3.4, 5.3 mm with the proximal read-back, "
+    "6.5, 5.7, 5.4 mm with the tip read-back): tropism grows the bend while the range of "
+    "whichever sensor reads least falls, and here that range falls as the arm's surface "
+    "draws away; issue 10 stays open on this, a controller matter (issue 17)"))
 def test_a_dry_run_reaches_the_default_target(dry_run):
     run, out, _ = dry_run
     assert run.returncode == 0, run.stdout + run.stderr
