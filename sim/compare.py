@@ -59,6 +59,23 @@ def run_trial(trial: Trial, out: Path, seed: int, settings: Sequence[str] = ()) 
     return json.loads((folder / "summary.json").read_text())
 
 
+def run_trials(trials: Sequence[Trial], out: Path, seed: int, settings: Sequence[str],
+               jobs: int) -> list[dict]:
+    """The summary of each trial (`run_trial`), `jobs` episodes at once, printing a line as
+    each one ends with the time so far and an estimate of the time left."""
+    results, start = [], time.monotonic()
+    with ThreadPoolExecutor(jobs) as pool:
+        futures = [pool.submit(run_trial, t, out, seed, settings) for t in trials]
+        for n, (trial, future) in enumerate(zip(trials, futures, strict=True), 1):
+            results.append(future.result())
+            elapsed = time.monotonic() - start
+            print(f"[{n}/{len(trials)}] {Path(trial.scenario).stem} {trial.name} "
+                  f"{trial.strategy}: {results[-1]['final_distance_mm']:.1f} mm"
+                  f"{'' if results[-1]['reached'] else ' (not reached)'} ({elapsed:.0f} s, "
+                  f"about {elapsed / n * (len(trials) - n):.0f} s left)", flush=True)
+    return results
+
+
 def _stats(values: list[float]) -> str:
     if not values:
         return "-"
@@ -139,14 +156,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             trials += [Trial(name, i, place.name, place.reachable, place.observable, s)
                        for s in strategies]
-    rows, start = [], time.monotonic()
-    with ThreadPoolExecutor(args.jobs) as pool:
-        futures = [(t, pool.submit(run_trial, t, out, args.seed, args.set)) for t in trials]
-        for n, (trial, future) in enumerate(futures, 1):
-            rows.append((trial, future.result()))
-            print(f"[{n}/{len(trials)}] {trial.scenario} {trial.name} {trial.strategy}: "
-                  f"{rows[-1][1]['final_distance_mm']:.1f} mm "
-                  f"({time.monotonic() - start:.0f} s)", flush=True)
+    rows = list(zip(trials, run_trials(trials, out, args.seed, args.set, args.jobs),
+                    strict=True))
     (out / "trials.json").write_text(json.dumps(
         [{**t.__dict__, **r} for t, r in rows], indent=1))
     print(write_report(Path(args.report), rows))

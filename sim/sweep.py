@@ -27,11 +27,10 @@ import shutil
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.compare import ROOT, STRATEGIES, Trial, run_trial, write_keeping_notes
+from sim.compare import ROOT, STRATEGIES, Trial, run_trials, write_keeping_notes
 from sim.scenarios import load_scenario
 from sim.workspace import sample
 from tendril.config import Config
@@ -78,8 +77,9 @@ def scenario_text(sweep: Sequence[SweepPlacement], cfg: Config) -> str:
     """The placements as a scenario file, tagged by the arm model."""
     lines = ['name = "sweep"', 'description = "Single targets all round the arm '
              '(python -m sim.sweep)."', ""]
+    workspace = sample(cfg)
     for p in sweep:
-        tags = sample(cfg).tags((p.target,), cfg)
+        tags = workspace.tags((p.target,), cfg)
         centre = ", ".join(f"{c:.1f}" for c in p.target.center_mm)
         lines += ["[[placements]]", f'name = "{p.name}"',
                   f"targets = [{{center_mm = [{centre}], radius_mm = {p.target.radius_mm}}}]",
@@ -183,23 +183,14 @@ def run(args: argparse.Namespace, sizes: list[float], out: Path) -> list[dict]:
     (out / "sweep.toml").write_text(scenario_text(sweep, cfg))
     (out / "settings.txt").write_text("".join(f"{item}\n" for item in args.set))
     scenario = load_scenario(out / "sweep.toml")
-    trials = [(i, Trial(str(out / "sweep.toml"), i, pl.name, pl.reachable, pl.observable,
-                        args.strategy))
+    trials = [Trial(str(out / "sweep.toml"), i, pl.name, pl.reachable, pl.observable,
+                    args.strategy)
               for i, pl in enumerate(scenario.placements)
               if not args.reachable_only or (pl.reachable and pl.observable)]
     print(f"sim.sweep: {len(trials)} episodes of {len(sweep)} placements into {out}",
           flush=True)
-    results: dict[int, dict] = {}
-    start = time.monotonic()
-    with ThreadPoolExecutor(args.jobs) as pool:
-        futures = [(i, t, pool.submit(run_trial, t, out / "episodes", args.seed, args.set))
-                   for i, t in trials]
-        for n, (i, trial, future) in enumerate(futures, 1):
-            results[i] = future.result()
-            elapsed = time.monotonic() - start
-            print(f"[{n}/{len(trials)}] {trial.name}: {results[i]['final_distance_mm']:.1f} mm"
-                  f"{'' if results[i]['reached'] else ' NOT reached'} ({elapsed:.0f} s, about "
-                  f"{elapsed / n * (len(trials) - n):.0f} s left)", flush=True)
+    summaries = run_trials(trials, out / "episodes", args.seed, args.set, args.jobs)
+    results = {t.placement: r for t, r in zip(trials, summaries, strict=True)}
     resisted = sample(cfg, strategy=args.strategy)
     rows = []
     for i, (pl, sp) in enumerate(zip(scenario.placements, sweep, strict=True)):
