@@ -46,16 +46,20 @@ def bend_vector(shortening_mm: np.ndarray, route_angle_rad: Sequence[float]) -> 
     return shortening_mm @ np.stack([np.cos(beta), np.sin(beta)], axis=1)
 
 
-def agonist_shortening(direction_rad: float, amplitude_mm: float, robot: Robot) -> np.ndarray:
-    """(S, 3) segment shortenings of the bend `direction_rad` whose proximal agonist
-    segment shortens by `amplitude_mm` at the principal directions."""
+def agonist_shortening(direction_rad: ArrayLike, amplitude_mm: ArrayLike, robot: Robot
+                       ) -> np.ndarray:
+    """(..., S, 3) segment shortenings of the bend `direction_rad` whose proximal agonist
+    segment shortens by `amplitude_mm` at the principal directions; the two broadcast
+    together to the leading shape."""
     scale = np.asarray(robot.tendon_offset_mm) / robot.tendon_offset_mm[0]
     pattern = bend_pattern(direction_rad, robot.route_angle_rad)
-    return max(amplitude_mm, 0.0) * scale[:, None] * pattern[None, :]
+    amplitude = np.maximum(amplitude_mm, 0.0)[..., None, None]
+    return amplitude * scale[:, None] * pattern[..., None, :]
 
 
-def agonist_pulls(direction_rad: float, amplitude_mm: float, robot: Robot) -> np.ndarray:
-    """(9,) motor pulls of the bend: the shortenings routed through the sections."""
+def agonist_pulls(direction_rad: ArrayLike, amplitude_mm: ArrayLike, robot: Robot
+                  ) -> np.ndarray:
+    """(..., 9) motor pulls of the bend: the shortenings routed through the sections."""
     shortening = agonist_shortening(direction_rad, amplitude_mm, robot)
     return kinematics.pulls_for_segments(robot.section_length_mm - shortening, robot)
 

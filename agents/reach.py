@@ -9,7 +9,10 @@ strategy, move the bend smoothly to the best configuration, then keep growing
 toward the stimulus while the sensed distance falls, stopping at contact or when
 it rises; report the episode. The best configuration is the one the arm was in
 when it sensed best (its motor pulls, read back as a bend), not the command of
-that moment, which the servos were still following.
+that moment, which the servos were still following. With `controller.reach_goal =
+"sensed_surface"` (beyond the paper, agents/surface.py) the goal is instead the least
+bend, held against the resistance, that touches the surface the whole exploration sensed
+(the records from `knowledge/history`), and there is no growth after it.
 
 The best configuration is taken from the knowledge agent only: from the session whose
 Zenoh id the knowledge agent's own info gives (`agents/knowledge/info`, an answer whose
@@ -23,13 +26,15 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Generator
+from collections.abc import Callable, Generator
+from typing import TypeVar
 
 import numpy as np
 import zenoh
 
 from agents.bend import bend_of
-from agents.knowledge import NO_TARGET, UNTIL_WAIT_S
+from agents.knowledge import HISTORY_PAGE, NO_TARGET, UNTIL_WAIT_S
+from agents.surface import sensed_points, touching_bend
 from tendril import keys
 from tendril.agent import Agent, on
 from tendril.messages import (
@@ -37,6 +42,7 @@ from tendril.messages import (
     BadPayload,
     BendCmd,
     EpisodeResult,
+    KnowledgeHistory,
     KnowledgeRecord,
     Phase,
     Proximity,
@@ -54,6 +60,7 @@ KNOWLEDGE_ATTEMPTS = 3
 so a knowledge agent that is restarted, or paused for a while, still answers."""
 RETRY_S = 1.0
 Plan = Generator[BendCmd, Proximity, None]
+T = TypeVar("T")
 
 
 def towards(start: BendCmd, goal: BendCmd, fraction: float) -> BendCmd:
@@ -112,24 +119,52 @@ class Reach(Agent):
         reading = yield  # primed by begin()
         try:
             best = self.best_known(explored_until)
+            goal = None if best is None else self.goal(best, explored_until)
         except KnowledgeUnavailable as e:
             self.log.error("%s; the episode failed", e)
             self.report(None, reading, failure=str(e))
             return
-        if best is None:
+        if best is None or goal is None:
             self.log.info("nothing was sensed while exploring: the target is not observable")
             self.report(None, reading)
             return
-        direction, amplitude = bend_of(np.asarray(best.motor_pull_mm), self.cfg.robot)
-        goal = BendCmd(direction_rad=direction, amplitude_mm=amplitude, source=SOURCE)
-        self.log.info("best known: %.1f mm at direction %.1f deg, amplitude %.2f mm",
-                      best.sensed_mm, math.degrees(goal.direction_rad), goal.amplitude_mm)
         self.publish(keys.RESIST_MODE, ResistMode(mode=c.strategy, restore_mm=c.restore_mm))
         start = self.explored
         for i in range(1, c.approach_steps + 1):
             reading = yield towards(start, goal, i / c.approach_steps)
         for _ in range(c.settle_ticks):
             reading = yield goal
+        if c.reach_goal == "best_record":
+            final = yield from self.grow(goal, reading)
+            for _ in range(c.settle_ticks):
+                reading = yield final
+        self.report(best, reading)
+
+    def goal(self, best: KnowledgeRecord, explored_until: int) -> BendCmd | None:
+        """The bend to reach (`controller.reach_goal`): the one the arm was in when it
+        sensed best, or the least that touches the sensed surface (agents/surface.py)."""
+        if self.cfg.controller.reach_goal == "best_record":
+            direction, amplitude = bend_of(np.asarray(best.motor_pull_mm), self.cfg.robot)
+            self.log.info("best known: %.1f mm at direction %.1f deg, amplitude %.2f mm",
+                          best.sensed_mm, math.degrees(direction), amplitude)
+        else:
+            explored = [r for r in self.explored_records(explored_until)
+                        if r.phase == "explore"]
+            points = sensed_points(explored, self.cfg.robot, self.cfg.sensors)
+            touch = touching_bend(points, self.cfg)
+            if touch is None:
+                return None
+            direction, amplitude = touch.direction_rad, touch.amplitude_mm
+            self.log.info("sensed surface: %d points; the least bend touching it: direction "
+                          "%.1f deg, amplitude %.2f mm, clearance %.1f mm", len(points),
+                          math.degrees(direction), amplitude, touch.clearance_mm)
+        return BendCmd(direction_rad=direction, amplitude_mm=amplitude, source=SOURCE)
+
+    def grow(self, goal: BendCmd, reading: Proximity) -> Generator[BendCmd, Proximity, BendCmd]:
+        """Tropism: grow the bend toward the stimulus while the sensed distance falls,
+        until contact, the largest amplitude, or a clear rise; the bend where it was
+        sensed closest."""
+        c = self.cfg.controller
         amplitude = goal.amplitude_mm
         closest = reading.sensed_mm if reading.sensed_mm is not None else math.inf
         grown = amplitude
@@ -147,29 +182,44 @@ class Reach(Agent):
                 break  # the stimulus recedes: go back to where it was closest
             if sensed < closest:
                 amplitude, closest = grown, sensed
-        final = BendCmd(direction_rad=goal.direction_rad, amplitude_mm=amplitude, source=SOURCE)
-        for _ in range(c.settle_ticks):
-            reading = yield final
-        self.report(best, reading)
+        return BendCmd(direction_rad=goal.direction_rad, amplitude_mm=amplitude, source=SOURCE)
 
     def best_known(self, until_tick: int) -> KnowledgeRecord | None:
         """The explored configuration with the least sensed distance (knowledge/best),
         as the knowledge agent's session answers it; None when it sensed nothing.
         KnowledgeUnavailable when it gave no answer, KNOWLEDGE_ATTEMPTS times."""
         selector = f"{keys.KNOWLEDGE_BEST.on(self.arm)}?phase=explore;until={until_tick}"
+        return self.ask_knowledge(selector, best_of_reply)
+
+    def explored_records(self, until_tick: int) -> list[KnowledgeRecord]:
+        """Every record up to `until_tick` (knowledge/history, page by page), as the
+        knowledge agent's session answers it; asked after `best_known`, whose answer waits
+        until that tick is recorded."""
+        records: list[KnowledgeRecord] = []
+        while True:
+            selector = (f"{keys.KNOWLEDGE_HISTORY.on(self.arm)}?to={until_tick};"
+                        f"skip={len(records)}")
+            page = self.ask_knowledge(selector, history_of_reply)
+            records += page
+            if len(page) < HISTORY_PAGE:
+                return records
+
+    def ask_knowledge(self, selector: str, parse: Callable[[zenoh.Reply], T]) -> T:
+        """The knowledge agent's answer to `selector`, as `parse` takes it, asked up to
+        KNOWLEDGE_ATTEMPTS times; KnowledgeUnavailable when it gave none to take."""
         why = ""
         for attempt in range(1, KNOWLEDGE_ATTEMPTS + 1):
             try:
-                return self.ask_best(selector)
+                return self.ask_once(selector, parse)
             except NoAnswer as e:
                 why = str(e)
-                self.log.warning("knowledge/best, ask %d of %d: %s", attempt,
+                self.log.warning("%s, ask %d of %d: %s", selector.split("?")[0], attempt,
                                  KNOWLEDGE_ATTEMPTS, why)
                 time.sleep(RETRY_S)
         raise KnowledgeUnavailable(f"knowledge unavailable: {why}")
 
-    def ask_best(self, selector: str) -> KnowledgeRecord | None:
-        """One ask of knowledge/best; NoAnswer says why there is none to take."""
+    def ask_once(self, selector: str, parse: Callable[[zenoh.Reply], T]) -> T:
+        """One ask of the knowledge agent; NoAnswer says why there is none to take."""
         knowledge = self.knowledge_zid()
         timeout_s = UNTIL_WAIT_S + 5.0
         foreign = 0
@@ -177,15 +227,7 @@ class Reach(Agent):
             if replier(reply) != knowledge:
                 foreign += 1
                 continue
-            if reply.ok is None:
-                why = reply.err.payload.to_string()
-                if why.startswith(NO_TARGET):
-                    return None
-                raise NoAnswer(f"it answered: {why}")
-            try:
-                return decode(KnowledgeRecord, reply.ok.payload.to_bytes())
-            except BadPayload as e:
-                raise NoAnswer(f"it answered a bad record: {e}") from None
+            return parse(reply)
         if foreign:
             raise NoAnswer(f"{foreign} answers, none from the knowledge agent's session "
                            f"{knowledge}; left out")
@@ -233,6 +275,29 @@ class NoAnswer(Exception):
 
 class KnowledgeUnavailable(RuntimeError):
     """The knowledge agent gave no answer, however often asked."""
+
+
+def best_of_reply(reply: zenoh.Reply) -> KnowledgeRecord | None:
+    """The record of a `knowledge/best` reply; None when no target was sensed."""
+    if reply.ok is None:
+        why = reply.err.payload.to_string()
+        if why.startswith(NO_TARGET):
+            return None
+        raise NoAnswer(f"it answered: {why}")
+    try:
+        return decode(KnowledgeRecord, reply.ok.payload.to_bytes())
+    except BadPayload as e:
+        raise NoAnswer(f"it answered a bad record: {e}") from None
+
+
+def history_of_reply(reply: zenoh.Reply) -> tuple[KnowledgeRecord, ...]:
+    """The records of a `knowledge/history` reply."""
+    if reply.ok is None:
+        raise NoAnswer(f"it answered: {reply.err.payload.to_string()}")
+    try:
+        return decode(KnowledgeHistory, reply.ok.payload.to_bytes()).records
+    except BadPayload as e:
+        raise NoAnswer(f"it answered a bad history: {e}") from None
 
 
 def replier(reply: zenoh.Reply) -> str:

@@ -34,25 +34,26 @@ BENT_MM = 1e-9
 
 def antagonist_shortening(agonist: np.ndarray, mode: ResistModeName, restore_mm: float,
                           alpha: np.ndarray, route_angle_rad: Sequence[float]) -> np.ndarray:
-    """(S, 3) restoring shortenings of the antagonists of the agonist shortenings (S, 3):
-    each bent section's restoring length times the pattern of its opposite direction.
+    """(..., S, 3) restoring shortenings of the antagonists of the agonist shortenings
+    (..., S, 3): each bent section's restoring length times the pattern of its opposite
+    direction, alpha (..., S).
 
     A section that is not bent has no antagonists and is left alone."""
     bend = bend_vector(agonist, route_angle_rad)
-    amplitude = np.hypot(bend[:, 0], bend[:, 1])
+    amplitude = np.hypot(bend[..., 0], bend[..., 1])
     if mode == "constant":
         restore = np.full_like(amplitude, restore_mm)
     elif mode == "proportional":
         restore = alpha * amplitude
     else:
         restore = np.zeros_like(amplitude)
-    opposite = bend_pattern(np.arctan2(-bend[:, 1], -bend[:, 0]), route_angle_rad)
-    return np.where((amplitude > BENT_MM)[:, None], restore[:, None] * opposite, 0.0)
+    opposite = bend_pattern(np.arctan2(-bend[..., 1], -bend[..., 0]), route_angle_rad)
+    return np.where((amplitude > BENT_MM)[..., None], restore[..., None] * opposite, 0.0)
 
 
 def antagonist_pulls(agonist_pull_mm: np.ndarray, present_pull_mm: np.ndarray,
                      mode: ResistModeName, restore_mm: float, robot: Robot) -> np.ndarray:
-    """(9,) antagonist motor pulls for the agonist pulls of pull/bend, alpha from the
+    """(..., 9) antagonist motor pulls for the agonist pulls of pull/bend, alpha from the
     present pulls (the arm's proprioception)."""
     length = robot.section_length_mm
     agonist = length - kinematics.segment_lengths(agonist_pull_mm, robot)
@@ -68,7 +69,7 @@ most 0.22 within the reach's bends), so that 30 leave no measurable residue."""
 
 def resisted_pulls(agonist_pull_mm: np.ndarray, mode: ResistModeName, restore_mm: float,
                    robot: Robot, max_pull_mm: float) -> np.ndarray:
-    """(9,) the goal the arm comes to rest at under `agonist_pull_mm` and its resistance:
+    """(..., 9) the goal the arm comes to rest at under `agonist_pull_mm` and its resistance:
     the fixed point p = clip(agonist + antagonist(agonist, p), 0, max_pull_mm), alpha
     taken from the arm's own pulls p as `Resist` takes it from motor/state, and the sum
     clipped as the arbiter clips it."""

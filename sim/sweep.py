@@ -12,7 +12,8 @@ a report (`sweep.md`: the fraction reached of the placements the strategy can re
 observe, and every failure) and the map (`sweep.png`: final distance over the workspace,
 one panel per height and size). `--report-only` redraws both from a folder's sweep.csv;
 `--docs` writes them to docs/sweep.{md,png}, keeping the notes at the end of
-docs/sweep.md; nothing else under docs/ changes.
+docs/sweep.md; nothing else under docs/ changes. A sweep run with another reach goal
+(`--set controller.reach_goal=sensed_surface`) goes to docs/sweep-<goal>.{md,png}.
 
 Distances are of the target's surface from the arm's axis (the centre stands one radius
 further out), so that the two sizes meet the arm's workspace alike.
@@ -33,7 +34,7 @@ from pathlib import Path
 from sim.compare import ROOT, STRATEGIES, Trial, run_trials, write_keeping_notes
 from sim.scenarios import load_scenario
 from sim.workspace import sample
-from tendril.config import Config
+from tendril.config import Config, Controller
 from tendril.messages import Target
 
 SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
@@ -41,6 +42,7 @@ SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
 35, 50 and 70 degrees (the default target's is 98 mm)."""
 HEIGHTS_MM = (220.0, 260.0)
 """Target centres' heights: below and above the straight arm's tip (252 mm)."""
+DEFAULT_GOAL = Controller().reach_goal
 FIELDS = ("name", "diameter_mm", "azimuth_deg", "surface_distance_mm", "height_mm",
           "reachable", "strategy_reachable", "observable", "strategy", "reached",
           "final_distance_mm", "best_sensed_mm", "ticks")
@@ -93,7 +95,8 @@ def report(rows: list[dict], settings: Sequence[str]) -> str:
     and observe, and every one of those not reached."""
     strategy = rows[0]["strategy"]
     tagged = [r for r in rows if r["strategy_reachable"] and r["observable"]]
-    lines = ["# Workspace sweep", "",
+    goal = reach_goal(settings)
+    lines = ["# Workspace sweep" + ("" if goal == DEFAULT_GOAL else f": reach goal {goal}"), "",
              f"`python -m sim.sweep --strategy {strategy}"
              f"{''.join(f' --set {s}' for s in settings)}`: one episode per placement, "
              "the kinematic simulator unless set otherwise. Reachable: the arm model "
@@ -124,6 +127,18 @@ def report(rows: list[dict], settings: Sequence[str]) -> str:
             lines.append(f"| {r['name']} | {r['final_distance_mm']:.1f} mm | "
                          f"{_mm(r['best_sensed_mm'])} |")
     return "\n".join(lines) + "\n"
+
+
+def reach_goal(settings: Sequence[str]) -> str:
+    """The `controller.reach_goal` the episodes ran with: the last one `settings` set."""
+    goals = [s.split("=", 1)[1] for s in settings if s.startswith("controller.reach_goal=")]
+    return goals[-1] if goals else DEFAULT_GOAL
+
+
+def docs_stem(settings: Sequence[str]) -> str:
+    """docs/sweep for the paper's reach goal, docs/sweep-<goal> for another."""
+    goal = reach_goal(settings)
+    return "sweep" if goal == DEFAULT_GOAL else f"sweep-{goal}"
 
 
 def _percent(part: int, whole: int) -> str:
@@ -265,9 +280,10 @@ def main(argv: list[str] | None = None) -> int:
     draw(rows, out / "sweep.png")
     print(text)
     if args.docs:
-        write_keeping_notes(ROOT / "docs" / "sweep.md", text)
-        shutil.copy(out / "sweep.png", ROOT / "docs" / "sweep.png")
-        print("wrote docs/sweep.md (its notes kept) and docs/sweep.png")
+        stem = docs_stem(settings)
+        write_keeping_notes(ROOT / "docs" / f"{stem}.md", text)
+        shutil.copy(out / "sweep.png", ROOT / "docs" / f"{stem}.png")
+        print(f"wrote docs/{stem}.md (its notes kept) and docs/{stem}.png")
     return 0
 
 

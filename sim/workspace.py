@@ -27,16 +27,10 @@ from agents.bend import agonist_pulls
 from agents.resist import resisted_pulls
 from sim.scenarios import SCENARIO_DIR, Tags, available_scenarios, load_scenario, tag_placement
 from tendril import kinematics
-from tendril.config import Config, Robot
+from tendril.config import Config
 from tendril.messages import ResistModeName, Target
 
 POINTS_PER_SECTION = 10
-
-
-def body_radius_mm(robot: Robot, points_per_section: int = POINTS_PER_SECTION) -> np.ndarray:
-    """(S * points_per_section + 1,) the arm's outer radius at each backbone point."""
-    radius = np.repeat(np.asarray(robot.outer_diameter_mm) / 2.0, points_per_section)
-    return np.concatenate([radius[:1], radius])
 
 
 @dataclass(frozen=True)
@@ -47,7 +41,8 @@ class Workspace:
     sensor_axes: NDArray[np.float64]
 
     def tags(self, targets: tuple[Target, ...], cfg: Config) -> Tags:
-        return tag_placement(targets, self.body_points, body_radius_mm(cfg.robot),
+        radius_mm = kinematics.body_radius_mm(cfg.robot, POINTS_PER_SECTION)
+        return tag_placement(targets, self.body_points, radius_mm,
                              self.sensor_origins, self.sensor_axes,
                              math.radians(cfg.sensors.cone_deg) / 2,
                              cfg.controller.contact_mm, cfg.sensors.max_range_mm)
@@ -59,13 +54,12 @@ def sample_pulls(cfg: Config, directions: int = 120, amplitudes: int = 29,
     `amplitudes` levels from 0 to the reach's largest, the azimuth the slower index, under
     the resistance of `strategy`."""
     levels = np.linspace(0.0, cfg.controller.reach_amplitude_max_mm, amplitudes)
-    bends = [agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
-             for i in range(directions) for a in levels]
+    bends = np.array([agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
+                      for i in range(directions) for a in levels])
     if strategy == "off":
-        return np.array(bends)
+        return bends
     c = cfg.controller
-    return np.array([resisted_pulls(b, strategy, c.restore_mm, cfg.robot, cfg.motors.max_pull_mm)
-                     for b in bends])
+    return resisted_pulls(bends, strategy, c.restore_mm, cfg.robot, cfg.motors.max_pull_mm)
 
 
 @cache

@@ -23,7 +23,7 @@ from sim.scenarios import (
     target_arrays,
 )
 from sim.servo_model import ServoBank
-from sim.workspace import POINTS_PER_SECTION, body_radius_mm
+from sim.workspace import POINTS_PER_SECTION
 from tendril import kinematics
 from tendril.config import Config
 from tendril.messages import MOTORS, MotorState, Proximity, SimTruth, Target
@@ -74,7 +74,7 @@ class Scene:
         self.sensors = ProximityModel(cfg.sensors, np.random.default_rng(cfg.sim.seed))
         self.tendon_offset_mm = np.zeros(MOTORS)
         """A disturbance: tendon length lost (+) or gained (-) since calibration."""
-        self._body_radius_mm = body_radius_mm(cfg.robot)
+        self._body_radius_mm = kinematics.body_radius_mm(cfg.robot, POINTS_PER_SECTION)
         self.move_targets(targets)
 
     def move_targets(self, targets: tuple[Target, ...]) -> None:

@@ -194,6 +194,11 @@ class Controller:
     """Resistance to bending while reaching (IV.D, Table I)."""
     restore_mm: float = 2.0
     """Restoring length of the constant strategy."""
+    reach_goal: Literal["best_record", "sensed_surface"] = "best_record"
+    """The bend reaching goes to: the paper's, that of the record of least sensed distance,
+    then grown toward the stimulus while the sensed distance falls; or, beyond the paper,
+    the least bend that touches the surface the whole exploration sensed, held against the
+    resistance (agents/surface.py, docs/sweep.md)."""
     approach_steps: int = 50
     """Ticks to move from the last explored configuration to the best one."""
     settle_ticks: int = 40

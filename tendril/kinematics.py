@@ -791,6 +791,13 @@ def backbone_points(shape: Shape, robot: Robot, points_per_section: int = 10) ->
     return _backbone(floored, basis, _fractions(points_per_section))
 
 
+def body_radius_mm(robot: Robot, points_per_section: int = 10) -> FloatArray:
+    """(S * points_per_section + 1,) the arm's outer radius at each backbone point: the arm
+    as a tube around `backbone_points`."""
+    radius = np.repeat(np.asarray(robot.outer_diameter_mm) / 2.0, points_per_section)
+    return np.concatenate([radius[:1], radius])
+
+
 def disc_centres(shape: Shape, robot: Robot) -> FloatArray:
     """(..., S * units_per_section + 1, 3) the plate centres, base plate first."""
     return backbone_points(shape, robot, robot.units_per_section)

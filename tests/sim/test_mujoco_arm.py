@@ -14,9 +14,10 @@ from sim.mujoco_arm import PhysicalArm
 from sim.physical_world import PhysicalWorld
 from sim.proximity_model import cone_sphere_range
 from sim.scenarios import load_scenario, target_arrays
-from sim.workspace import body_radius_mm, sample, sample_pulls
+from sim.workspace import sample, sample_pulls
 from tendril import config, kinematics
 from tendril.config import Config
+from tendril.kinematics import body_radius_mm
 from tendril.messages import Target
 
 CFG = Config()

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from sim import scenarios as sc
-from sim.workspace import body_radius_mm, sample
+from sim.workspace import sample
 from tendril.config import Config, Sensors
+from tendril.kinematics import body_radius_mm
 from tendril.messages import Target
 
 CFG = Config()

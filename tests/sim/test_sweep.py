@@ -12,7 +12,7 @@ import pytest
 
 from agents.bend import agonist_pulls, bend_vector
 from agents.resist import antagonist_pulls, resisted_pulls
-from sim.sweep import FIELDS, SweepPlacement, placements
+from sim.sweep import FIELDS, SweepPlacement, docs_stem, placements, report
 from sim.workspace import sample
 from tendril import config, kinematics
 from tests.conftest import ROOT
@@ -104,3 +104,14 @@ def test_help():
     run = subprocess.run([sys.executable, "-m", "sim.sweep", "--help"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 0 and "--reachable-only" in run.stdout
+
+
+def test_a_sweep_with_another_reach_goal_says_so_and_has_its_own_docs():
+    surface = ["controller.rotations=6", "controller.reach_goal=sensed_surface"]
+    assert docs_stem([]) == "sweep" and docs_stem(["controller.rotations=6"]) == "sweep"
+    assert docs_stem(surface) == "sweep-sensed_surface"
+    rows = [{"name": "a", "diameter_mm": 100.0, "reachable": True, "strategy_reachable": True,
+             "observable": True, "strategy": "proportional", "reached": True,
+             "final_distance_mm": 1.0, "best_sensed_mm": 9.0}]
+    assert report(rows, surface).startswith("# Workspace sweep: reach goal sensed_surface\n")
+    assert report(rows, []).startswith("# Workspace sweep\n")

@@ -1,0 +1,88 @@
+"""Where the stimulus was sensed, and the least bend that touches it: a reaching goal
+from the whole knowledge base (`controller.reach_goal = "sensed_surface"`), beyond the
+paper.
+
+The paper's reaching phase (III.C(ii)) applies the one configuration of least sensed
+distance. At the edge of the workspace that record can stand 5-11 mm from the target,
+and held against the resistance it stands further off, while another bend would touch
+it (docs/sweep.md). Every explored reading says more than its distance. A VL53L0X range
+is that of the nearest surface inside the sensor's field of view (`sensors.cone_deg`),
+so the point that far along the sensor's axis, placed by the arm model at the record's
+motor pulls, lies on the target's surface or in front of it, never inside it: the
+sensed surface. The goal is the least bend, at rest against the reaching strategy's
+resistance (`agents.resist.resisted_pulls`), whose body, a tube around the backbone,
+reaches a sensed point; when none does, the bend that comes closest.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from agents.bend import agonist_pulls
+from agents.resist import resisted_pulls
+from tendril import kinematics
+from tendril.config import Config, Robot, Sensors
+from tendril.messages import KnowledgeRecord
+
+PLAN_DIRECTIONS = 240
+"""Bending directions the goal is chosen among, evenly round (1.5 degrees apart: at the
+workspace's edge 6 degrees move the body about 1 mm)."""
+POINTS_PER_SECTION = 10
+"""Backbone points per section of the body that is to touch."""
+
+
+class Touch(NamedTuple):
+    direction_rad: float
+    amplitude_mm: float
+    clearance_mm: float
+    """From the body's surface to the nearest sensed point; 0 or less where it touches."""
+
+
+def sensed_points(records: Sequence[KnowledgeRecord], robot: Robot, sensors: Sensors
+                  ) -> np.ndarray:
+    """(N, 3) the sensed surface: for every valid range of `records`, the point that far
+    along its sensor's optical axis, the sensors placed by the arm model at the record's
+    motor pulls."""
+    if not records:
+        return np.empty((0, 3))
+    pulls = np.array([r.motor_pull_mm for r in records], float)
+    ranges = np.array([[math.inf if r is None else r for r in record.range_mm]
+                       for record in records], float)
+    arm = kinematics.forward(pulls, robot, sensors)
+    axes = arm.sensor_axis / np.linalg.norm(arm.sensor_axis, axis=-1, keepdims=True)
+    valid = np.isfinite(ranges)
+    return arm.sensor_origin_mm[valid] + ranges[valid][:, None] * axes[valid]
+
+
+def touching_bend(points_mm: np.ndarray, cfg: Config) -> Touch | None:
+    """The least bend that touches the sensed points: among PLAN_DIRECTIONS directions and
+    amplitudes up to `controller.reach_amplitude_max_mm` in steps of
+    `controller.growth_step_mm`, each held at rest against `controller.strategy`'s
+    resistance, the least amplitude whose body reaches a point, the least clearance of
+    those; with none that reaches, the least clearance. None without points."""
+    if len(points_mm) == 0:
+        return None
+    c, robot = cfg.controller, cfg.robot
+    directions = 2.0 * math.pi * np.arange(PLAN_DIRECTIONS) / PLAN_DIRECTIONS
+    amplitudes = np.arange(0.0, c.reach_amplitude_max_mm + 1e-9, c.growth_step_mm)
+    direction, amplitude = (g.ravel() for g in np.meshgrid(directions, amplitudes,
+                                                            indexing="ij"))
+    pulls = resisted_pulls(agonist_pulls(direction, amplitude, robot), c.strategy,
+                           c.restore_mm, robot, cfg.motors.max_pull_mm)
+    body = kinematics.forward(pulls, robot, points_per_section=POINTS_PER_SECTION).backbone_mm
+    nearest, _ = cKDTree(points_mm).query(body.reshape(-1, 3))
+    clearance = (nearest.reshape(body.shape[:2])
+                 - kinematics.body_radius_mm(robot, POINTS_PER_SECTION)).min(axis=1)
+    touching = clearance <= 0.0
+    if touching.any():
+        least = amplitude[touching].min()
+        chosen = np.flatnonzero(touching & (amplitude == least))
+        best = chosen[np.argmin(clearance[chosen])]
+    else:
+        best = int(np.argmin(clearance))
+    return Touch(float(direction[best]), float(amplitude[best]), float(clearance[best]))

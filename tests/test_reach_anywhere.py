@@ -1,0 +1,70 @@
+"""Targets all round the arm, at the edge of what it reaches held against proportional
+resistance, each reached with `controller.reach_goal = "sensed_surface"` (issue 17,
+docs/sweep.md): whole `launch.py --sim` episodes, real router, every agent a process.
+The first is run again beside a CPU hog and must give the same knowledge base, byte for
+byte."""
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sim.sweep import placements, scenario_text
+from sim.workspace import sample
+from tendril import config
+from tests.conftest import ROOT, free_endpoint
+from tests.test_lockstep import cpu_hog
+
+pytestmark = pytest.mark.timeout(900)
+
+CFG = config.load()
+EDGE = {
+    "d100-az000.0-s130-z220": "on route 0, between two sensors, the far ring",
+    "d160-az060.0-s100-z260": "between two routes, beneath sensor 0, above the tip",
+    "d160-az030.0-s100-z260": "between route 0 and sensor 0, above the tip",
+}
+"""The paper's reach (the best record, then growth) leaves the first two 6.5 and 6.7 mm
+away and the third 3.0 (docs/sweep.md)."""
+SURFACE = ("--set", "controller.reach_goal=sensed_surface", "--without", "rerun_bridge")
+
+
+def start(scenario: Path, placement: int, out: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "launch.py", "--sim", "--listen", free_endpoint(), "--out", str(out),
+         "--timeout", "600", "--quiet", "--scenario", str(scenario), "--placement",
+         str(placement), *SURFACE], cwd=ROOT, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+
+
+def finish(run: subprocess.Popen, out: Path) -> tuple[dict, str]:
+    """(summary without wall_s, sha256 of the knowledge base) of a finished episode."""
+    output, _ = run.communicate(timeout=800)
+    assert run.returncode == 0, output
+    summary = json.loads((out / "summary.json").read_text())
+    summary.pop("wall_s")
+    knowledge = hashlib.sha256((out / "knowledge.arm0.msgpack").read_bytes()).hexdigest()
+    return summary, knowledge
+
+
+def test_targets_round_the_arm_at_the_edge_of_its_reach_are_each_reached(tmp_path):
+    chosen = [p for p in placements(12, (100.0, 160.0)) if p.name in EDGE]
+    resisted = sample(CFG, strategy="proportional")
+    for p in chosen:  # the model says the resisting arm can reach and observe each
+        assert resisted.tags((p.target,), CFG) == (True, True), p.name
+    scenario = tmp_path / "edge.toml"
+    scenario.write_text(scenario_text(chosen, CFG))
+    runs = [start(scenario, i, tmp_path / p.name) for i, p in enumerate(chosen)]
+    results = {p.name: finish(run, tmp_path / p.name)
+               for p, run in zip(chosen, runs, strict=True)}
+    for name, (summary, _) in results.items():
+        assert summary["reached"], (name, EDGE[name], summary)
+        assert summary["final_distance_mm"] <= CFG.controller.contact_mm
+    reach_log = (tmp_path / chosen[0].name / "logs" / "reach.log").read_text()
+    assert "the least bend touching it" in reach_log
+
+    with cpu_hog():
+        again = finish(start(scenario, 0, tmp_path / "hog"), tmp_path / "hog")
+    assert again == results[chosen[0].name]
