@@ -12,7 +12,7 @@ when it sensed best (its motor pulls, read back as a bend), not the command of
 that moment, which the servos were still following. With `controller.reach_goal =
 "sensed_surface"` (beyond the paper, agents/surface.py) the goal is instead the least
 bend, held against the resistance, that touches the surface the whole exploration sensed
-(the records from `knowledge/history`), and there is no growth after it.
+(the records from `knowledge/history`), held ARRIVE_TICKS, with no growth after it.
 
 The best configuration is taken from the knowledge agent only: from the session whose
 Zenoh id the knowledge agent's own info gives (`agents/knowledge/info`, an answer whose
@@ -59,6 +59,10 @@ KNOWLEDGE_ATTEMPTS = 3
 """Asks of the knowledge agent before the episode fails; each waits up to UNTIL_WAIT_S + 5 s,
 so a knowledge agent that is restarted, or paused for a while, still answers."""
 RETRY_S = 1.0
+ARRIVE_TICKS = 200
+"""Ticks the sensed surface's goal is held before the episode is judged: one across the
+workspace from where exploration ended takes the servos up to 2 s (100 ticks) after the
+approach."""
 Plan = Generator[BendCmd, Proximity, None]
 T = TypeVar("T")
 
@@ -132,12 +136,15 @@ class Reach(Agent):
         start = self.explored
         for i in range(1, c.approach_steps + 1):
             reading = yield towards(start, goal, i / c.approach_steps)
-        for _ in range(c.settle_ticks):
-            reading = yield goal
         if c.reach_goal == "best_record":
+            for _ in range(c.settle_ticks):
+                reading = yield goal
             final = yield from self.grow(goal, reading)
             for _ in range(c.settle_ticks):
                 reading = yield final
+        else:
+            for _ in range(ARRIVE_TICKS):
+                reading = yield goal
         self.report(best, reading)
 
     def goal(self, best: KnowledgeRecord, explored_until: int) -> BendCmd | None:

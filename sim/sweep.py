@@ -13,7 +13,8 @@ observe, and every failure) and the map (`sweep.png`: final distance over the wo
 one panel per height and size). `--report-only` redraws both from a folder's sweep.csv;
 `--docs` writes them to docs/sweep.{md,png}, keeping the notes at the end of
 docs/sweep.md; nothing else under docs/ changes. A sweep run with another reach goal
-(`--set controller.reach_goal=sensed_surface`) goes to docs/sweep-<goal>.{md,png}.
+(`--set controller.reach_goal=sensed_surface`) goes to docs/sweep-<goal>.{md,png}, one on
+the physical simulator (`--set sim.physics=mujoco`) to docs/sweep[-<goal>]-mujoco.*.
 
 Distances are of the target's surface from the arm's axis (the centre stands one radius
 further out), so that the two sizes meet the arm's workspace alike.
@@ -34,7 +35,7 @@ from pathlib import Path
 from sim.compare import ROOT, STRATEGIES, Trial, run_trials, write_keeping_notes
 from sim.scenarios import load_scenario
 from sim.workspace import sample
-from tendril.config import Config, Controller
+from tendril.config import Config, Controller, Sim
 from tendril.messages import Target
 
 SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
@@ -43,6 +44,7 @@ SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
 HEIGHTS_MM = (220.0, 260.0)
 """Target centres' heights: below and above the straight arm's tip (252 mm)."""
 DEFAULT_GOAL = Controller().reach_goal
+DEFAULT_PHYSICS = Sim().physics
 FIELDS = ("name", "diameter_mm", "azimuth_deg", "surface_distance_mm", "height_mm",
           "reachable", "strategy_reachable", "observable", "strategy", "reached",
           "final_distance_mm", "best_sensed_mm", "ticks")
@@ -95,8 +97,10 @@ def report(rows: list[dict], settings: Sequence[str]) -> str:
     and observe, and every one of those not reached."""
     strategy = rows[0]["strategy"]
     tagged = [r for r in rows if r["strategy_reachable"] and r["observable"]]
-    goal = reach_goal(settings)
-    lines = ["# Workspace sweep" + ("" if goal == DEFAULT_GOAL else f": reach goal {goal}"), "",
+    goal = setting(settings, "controller.reach_goal", DEFAULT_GOAL)
+    physics = setting(settings, "sim.physics", DEFAULT_PHYSICS)
+    lines = ["# Workspace sweep" + ("" if goal == DEFAULT_GOAL else f": reach goal {goal}")
+             + ("" if physics == DEFAULT_PHYSICS else f", {physics} simulator"), "",
              f"`python -m sim.sweep --strategy {strategy}"
              f"{''.join(f' --set {s}' for s in settings)}`: one episode per placement, "
              "the kinematic simulator unless set otherwise. Reachable: the arm model "
@@ -129,16 +133,19 @@ def report(rows: list[dict], settings: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def reach_goal(settings: Sequence[str]) -> str:
-    """The `controller.reach_goal` the episodes ran with: the last one `settings` set."""
-    goals = [s.split("=", 1)[1] for s in settings if s.startswith("controller.reach_goal=")]
-    return goals[-1] if goals else DEFAULT_GOAL
+def setting(settings: Sequence[str], key: str, default: str) -> str:
+    """The value the episodes ran with for config `key`: the last `settings` gave it."""
+    values = [s.split("=", 1)[1] for s in settings if s.startswith(f"{key}=")]
+    return values[-1] if values else default
 
 
 def docs_stem(settings: Sequence[str]) -> str:
-    """docs/sweep for the paper's reach goal, docs/sweep-<goal> for another."""
-    goal = reach_goal(settings)
-    return "sweep" if goal == DEFAULT_GOAL else f"sweep-{goal}"
+    """docs/sweep for the paper's reach goal on the kinematic simulator;
+    docs/sweep-<goal>, docs/sweep-<physics> or docs/sweep-<goal>-<physics> otherwise."""
+    goal = setting(settings, "controller.reach_goal", DEFAULT_GOAL)
+    physics = setting(settings, "sim.physics", DEFAULT_PHYSICS)
+    return "-".join(["sweep", *([goal] if goal != DEFAULT_GOAL else []),
+                     *([physics] if physics != DEFAULT_PHYSICS else [])])
 
 
 def _percent(part: int, whole: int) -> str:

@@ -106,12 +106,18 @@ def test_help():
     assert run.returncode == 0 and "--reachable-only" in run.stdout
 
 
+ROWS = [{"name": "a", "diameter_mm": 100.0, "reachable": True, "strategy_reachable": True,
+         "observable": True, "strategy": "proportional", "reached": True,
+         "final_distance_mm": 1.0, "best_sensed_mm": 9.0}]
+
+
 def test_a_sweep_with_another_reach_goal_says_so_and_has_its_own_docs():
     surface = ["controller.rotations=6", "controller.reach_goal=sensed_surface"]
     assert docs_stem([]) == "sweep" and docs_stem(["controller.rotations=6"]) == "sweep"
     assert docs_stem(surface) == "sweep-sensed_surface"
-    rows = [{"name": "a", "diameter_mm": 100.0, "reachable": True, "strategy_reachable": True,
-             "observable": True, "strategy": "proportional", "reached": True,
-             "final_distance_mm": 1.0, "best_sensed_mm": 9.0}]
-    assert report(rows, surface).startswith("# Workspace sweep: reach goal sensed_surface\n")
-    assert report(rows, []).startswith("# Workspace sweep\n")
+    assert docs_stem([*surface, "sim.physics=mujoco"]) == "sweep-sensed_surface-mujoco"
+    assert docs_stem(["sim.physics=mujoco"]) == "sweep-mujoco"
+    assert report(ROWS, [*surface, "sim.physics=mujoco"]).startswith(
+        "# Workspace sweep: reach goal sensed_surface, mujoco simulator\n")
+    assert report(ROWS, surface).startswith("# Workspace sweep: reach goal sensed_surface\n")
+    assert report(ROWS, []).startswith("# Workspace sweep\n")
