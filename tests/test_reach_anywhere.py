@@ -24,10 +24,10 @@ CFG = config.load()
 EDGE = {
     "d100-az000.0-s130-z220": "on route 0, between two sensors, the far ring",
     "d160-az060.0-s100-z260": "between two routes, beneath sensor 0, above the tip",
-    "d160-az030.0-s100-z260": "between route 0 and sensor 0, above the tip",
+    "d160-az090.0-s100-z260": "between sensor 0 and route 1, above the tip",
 }
 """The paper's reach (the best record, then growth) leaves the first two 6.5 and 6.7 mm
-away and the third 3.0 (docs/sweep.md)."""
+away and the third 1.9; this goal 2.7, 2.5 and 3.5 (docs/sweep-sensed_surface.md)."""
 SURFACE = ("--set", "controller.reach_goal=sensed_surface", "--without", "rerun_bridge")
 
 
