@@ -69,7 +69,8 @@ def touching_bend(points_mm: np.ndarray, cfg: Config) -> Touch | None:
         return None
     c, robot = cfg.controller, cfg.robot
     directions = 2.0 * math.pi * np.arange(PLAN_DIRECTIONS) / PLAN_DIRECTIONS
-    amplitudes = np.arange(0.0, c.reach_amplitude_max_mm + 1e-9, c.growth_step_mm)
+    amplitudes = np.arange(0.0, c.reach_amplitude_max_mm + c.growth_step_mm / 2,
+                           c.growth_step_mm)
     direction, amplitude = (g.ravel() for g in np.meshgrid(directions, amplitudes,
                                                             indexing="ij"))
     pulls = resisted_pulls(agonist_pulls(direction, amplitude, robot), c.strategy,
