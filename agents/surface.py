@@ -32,8 +32,6 @@ from tendril.messages import KnowledgeRecord
 PLAN_DIRECTIONS = 240
 """Bending directions the goal is chosen among, evenly round (1.5 degrees apart: at the
 workspace's edge 6 degrees move the body about 1 mm)."""
-POINTS_PER_SECTION = 10
-"""Backbone points per section of the body that is to touch."""
 
 
 class Touch(NamedTuple):
@@ -75,10 +73,10 @@ def touching_bend(points_mm: np.ndarray, cfg: Config) -> Touch | None:
                                                             indexing="ij"))
     pulls = resisted_pulls(agonist_pulls(direction, amplitude, robot), c.strategy,
                            c.restore_mm, robot, cfg.motors.max_pull_mm)
-    body = kinematics.forward(pulls, robot, points_per_section=POINTS_PER_SECTION).backbone_mm
+    body = kinematics.forward(pulls, robot).backbone_mm
     nearest, _ = cKDTree(points_mm).query(body.reshape(-1, 3))
     clearance = (nearest.reshape(body.shape[:2])
-                 - kinematics.body_radius_mm(robot, POINTS_PER_SECTION)).min(axis=1)
+                 - kinematics.body_radius_mm(robot)).min(axis=1)
     touching = clearance <= 0.0
     if touching.any():
         least = amplitude[touching].min()
