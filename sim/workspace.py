@@ -54,8 +54,8 @@ def sample_pulls(cfg: Config, directions: int = 120, amplitudes: int = 29,
     `amplitudes` levels from 0 to the reach's largest, the azimuth the slower index, under
     the resistance of `strategy`."""
     levels = np.linspace(0.0, cfg.controller.reach_amplitude_max_mm, amplitudes)
-    bends = np.array([agonist_pulls(2 * math.pi * i / directions, a, cfg.robot)
-                      for i in range(directions) for a in levels])
+    azimuths = 2 * math.pi * np.arange(directions) / directions
+    bends = agonist_pulls(azimuths[:, None], levels[None, :], cfg.robot).reshape(-1, 9)
     if strategy == "off":
         return bends
     c = cfg.controller
