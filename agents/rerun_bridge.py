@@ -18,7 +18,8 @@ line) goes at the newest tick, or at the first tick if it came before it (HOLD_S
 - `logs/<agent>`: every `log/<agent>` line; the episode result, estops, disturbances.
 
 The bridge is built to stay out of the control loop's way: it publishes nothing into it;
-the whole process runs on CPU time the loop leaves idle (`idle_priority`); Zenoh queues
+the whole process runs on CPU time the loop leaves idle (`idle_priority`; its exit, which
+writes the recording's tail, at normal priority); Zenoh queues
 what comes in a ring of QUEUE_MAX samples, with no Python on its threads (when the ring
 is full Zenoh lets the oldest go, and the round that finds it full counts a drop in
 `dropped_payloads`); the main thread decodes and logs what has come every FLUSH_S, as
@@ -674,6 +675,17 @@ def idle_priority() -> None:
         os.nice(19)
 
 
+def normal_priority() -> None:
+    """Every thread of the process back at normal priority (Linux; elsewhere nothing), for
+    the exit: Rerun's batcher and file writer, started at idle priority, must write the
+    recording's tail within the exit's time even on a busy machine."""
+    if not hasattr(os, "SCHED_IDLE"):
+        return
+    for task in Path("/proc/self/task").iterdir():
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            os.sched_setscheduler(int(task.name), os.SCHED_OTHER, os.sched_param(0))
+
+
 class RerunBridge(Agent):
     """Log the arm's whole network to Rerun: 3D arm, time series, agents' graph, logs."""
 
@@ -791,8 +803,7 @@ class RerunBridge(Agent):
         if self.recorder is None:
             return
         self.done.set()
-        with contextlib.suppress(AttributeError, OSError):  # the rest at normal priority
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        normal_priority()
         self.drain()
         self.recorder.close()
         try:
