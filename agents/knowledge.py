@@ -15,11 +15,16 @@ resistance mode (`resist/mode`), each behaviour's pull (`pull/*`), the motors' p
 lockstep the agent handles a tick once it has all of it (tendril.lockstep), the reading
 after the other messages of its tick (the handlers' order below), so the record of tick
 n is the same whatever order the messages came in; a tick the simulator sends again is
-stored once. A realtime reading (tick -1) is stored at once, with the newest of
-everything. Each record is published as stored, on `knowledge/record`; in lockstep the
-simulator waits for it before it steps, so the world moves on only once the tick is in
-the knowledge base, and a knowledge agent that is killed is waited for and resumes
-(docs/protocol.md, Recovery): no tick goes unrecorded.
+stored once. A realtime reading (tick -1) is stored once the motors' state of its time
+has come: each `t` there is when the value was measured (the reading's, the middle of its
+measurement; the motors', when the servos were read), so the record takes the commands
+sent by the reading's `t` and the motor pulls interpolated to it (`pulls_at`), not those
+of a bus cycle before (at 57600 baud the newest state is some 50 ms old, 3 degrees of
+circumnutation). With no state of that time within PAIR_WAIT_S of readings after it (the
+servo driver stopped), it is stored with the newest. Each record is published as stored,
+on `knowledge/record`; in lockstep the simulator waits for it before it steps, so the
+world moves on only once the tick is in the knowledge base, and a knowledge agent that is
+killed is waited for and resumes (docs/protocol.md, Recovery): no tick goes unrecorded.
 
 Queryables (replies on the concrete key; a caller's time-out should exceed UNTIL_WAIT_S; Zenoh 1.x
 separates selector parameters with `;`):
@@ -52,6 +57,7 @@ from __future__ import annotations
 import functools
 import itertools
 import logging
+import math
 import os
 import threading
 from collections import defaultdict, deque
@@ -88,6 +94,9 @@ HISTORY_PAGE = 5000
 """The most records one `knowledge/history` reply holds."""
 HEARD = 64
 """Messages kept per input key to pair with the readings: the last few ticks' suffice."""
+PAIR_WAIT_S = 0.5
+"""How long after a realtime reading a motors' state of its time may come: ten bus cycles
+at 57600 baud; after that the reading is stored with the newest state."""
 NO_TARGET = "no target sensed yet"
 NOT_RECORDED = "not recorded yet"
 
@@ -108,19 +117,35 @@ def best(records: Iterable[KnowledgeRecord], phase: str | None = None,
     return min(candidates, key=lambda r: r.sensed_mm, default=None)
 
 
-def in_effect(heard: Sequence[M], tick: int, *, same_tick: bool = False) -> M | None:
+def in_effect(heard: Sequence[M], tick: int, *, same_tick: bool = False,
+              t: float = math.inf) -> M | None:
     """The newest of `heard` (oldest first) in effect when the reading of `tick` was taken.
 
     In lockstep the simulator publishes tick n after stepping with the goal of tick n-1
     (DESIGN section 5), so the commands behind reading n are those of ticks before n;
     one of tick n, sent in answer to that very reading, is not. The motors' state of
     reading n is that of tick n itself (`same_tick`). A message of tick -1 counts as
-    before any tick; outside lockstep (`tick` -1) the newest is in effect.
+    before any tick; outside lockstep (`tick` -1) the newest sent by the reading's time
+    `t` is in effect.
     """
     for msg in reversed(heard):
-        if tick < 0 or msg.tick < tick or (same_tick and msg.tick == tick):
+        if (msg.t <= t) if tick < 0 else (msg.tick < tick or (same_tick and msg.tick == tick)):
             return msg
     return None
+
+
+def pulls_at(states: Sequence[MotorState], t: float) -> tuple[float, ...] | None:
+    """The motors' pulls at time `t`, interpolated linearly between the states (oldest
+    first) measured either side of it; the nearest state when `t` is outside them, None
+    with no state."""
+    after = next((i for i, s in enumerate(states) if s.t >= t), None)
+    if after is None or after == 0:
+        return states[-1 if after is None else 0].pull_mm if states else None
+    before, later = states[after - 1], states[after]
+    span = later.t - before.t
+    share = (t - before.t) / span if span > 0 else 1.0
+    return tuple(a + share * (b - a) for a, b in zip(before.pull_mm, later.pull_mm,
+                                                     strict=True))
 
 
 def window(records: Sequence[KnowledgeRecord], start: int | None, end: int | None,
@@ -177,7 +202,10 @@ class Knowledge(Agent):
         """Appended on the main thread; read by the queryables' threads under `changed`."""
         self.stored_before = len(self.records)
         """Records the predecessor stored: the first readings its journal replays."""
-        self.realtime_readings = 0
+        self.realtime_stored = 0
+        self.unpaired_stored = 0
+        self.unpaired: deque[Proximity] = deque()
+        """Realtime readings waiting for the motors' state of their time, oldest first."""
         self.changed = threading.Condition()
         self.file = self.path.open("ab")
         if self.records:
@@ -190,6 +218,7 @@ class Knowledge(Agent):
         ]
 
     def teardown(self) -> None:
+        self.pair(force=True)
         self.sync()
         self.file.close()
 
@@ -213,6 +242,7 @@ class Knowledge(Agent):
     @on(keys.MOTOR_STATE)
     def motors(self, state: MotorState) -> None:
         self.heard[keys.MOTOR_STATE.expr].append(state)
+        self.pair()
 
     @on(keys.RESIST_MODE)
     def resist(self, mode: ResistMode) -> None:
@@ -236,19 +266,46 @@ class Knowledge(Agent):
     def sense(self, reading: Proximity) -> KnowledgeRecord | None:
         """Store the reading with the configuration behind it, once. In lockstep a tick
         is stored once (a copy, or a tick replayed after a restart, is not stored again),
-        and none from the tick of the episode's result on; on the wall clock a resumed
-        agent's replay skips as many readings as its predecessor stored."""
+        and none from the tick of the episode's result on. On the wall clock the reading
+        waits for the motors' state of its time (`pair`)."""
         if 0 <= self.ended_at <= reading.tick:
             return None
+        if reading.tick < 0:
+            self.unpaired.append(reading)
+            self.pair()
+            return None
         record = self.record_of(reading)
-        if record.tick < 0:
-            self.realtime_readings += 1
-            new = self.realtime_readings > self.stored_before
-        else:
-            new = not self.records or record.tick > self.records[-1].tick
-        if new:
+        if not self.records or record.tick > self.records[-1].tick:
             self.store(record)
         return record
+
+    def pair(self, force: bool = False) -> None:
+        """Store the realtime readings whose time the motors' state has reached, in order:
+        those PAIR_WAIT_S apart from the newest reading (older, or of a clock gone wrong),
+        or all when `force`d, with what there is. Everything used is in the messages, so
+        a resumed agent's replay pairs them alike and skips as many as its predecessor
+        stored."""
+        states = self.heard.get(keys.MOTOR_STATE.expr, ())
+        while self.unpaired:
+            reading = self.unpaired[0]
+            if not (force or not states or states[-1].t >= reading.t
+                    or abs(self.unpaired[-1].t - reading.t) > PAIR_WAIT_S):
+                return
+            self.unpaired.popleft()
+            if states and states[-1].t < reading.t and not force:
+                self.unpaired_stored += 1
+                if self.unpaired_stored in (1, 1000) or self.unpaired_stored % 10_000 == 0:
+                    self.log.warning(
+                        "reading of t %.3f stored with the newest motors' state, of t %.3f: "
+                        "none of its time came within %.1f s (%d so far); is the servo "
+                        "driver running, and are the machines' clocks synchronised (NTP)?",
+                        reading.t, states[-1].t, PAIR_WAIT_S, self.unpaired_stored)
+            self.realtime_stored += 1
+            if self.realtime_stored > self.stored_before:
+                record = self.record_of(reading)
+                self.store(record)
+                if not force:
+                    self.publish(keys.KNOWLEDGE_RECORD, record)
 
     def store(self, record: KnowledgeRecord) -> None:
         with self.changed:
@@ -264,10 +321,16 @@ class Knowledge(Agent):
         """The record of `reading`: it, and what was in effect when it was taken."""
 
         def heard(key: str, same_tick: bool = False):
-            return in_effect(self.heard.get(key, ()), reading.tick, same_tick=same_tick)
+            return in_effect(self.heard.get(key, ()), reading.tick, same_tick=same_tick,
+                             t=reading.t)
 
         bend, mode = heard(keys.BEND_CMD.expr), heard(keys.RESIST_MODE.expr)
-        phase, motors = heard(keys.PHASE.expr), heard(keys.MOTOR_STATE.expr, same_tick=True)
+        phase = heard(keys.PHASE.expr)
+        if reading.tick < 0:
+            motor_pull = pulls_at(self.heard.get(keys.MOTOR_STATE.expr, ()), reading.t)
+        else:
+            motors = heard(keys.MOTOR_STATE.expr, same_tick=True)
+            motor_pull = motors.pull_mm if motors else None
         pulls = {k: p for k in sorted(self.heard) if k.startswith("pull/") and (p := heard(k))}
         return KnowledgeRecord(
             t=reading.t,
@@ -280,7 +343,7 @@ class Knowledge(Agent):
             restore_mm=mode.restore_mm if mode else 0.0,
             pull_names=tuple(k.removeprefix("pull/") for k in pulls),
             pull_mm=tuple(p.pull_mm for p in pulls.values()),
-            motor_pull_mm=motors.pull_mm if motors else (0.0,) * MOTORS,
+            motor_pull_mm=motor_pull if motor_pull is not None else (0.0,) * MOTORS,
             range_mm=reading.range_mm,
             sensed_mm=reading.sensed_mm,
         )

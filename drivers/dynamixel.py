@@ -14,7 +14,9 @@ servo moves at start.
 Run. Only the newest motor/goal counts (the Agent base hands every queued message over
 before a cycle). Every `1 / motors.state_rate_hz` s one bus cycle writes every Goal
 Position (so a SYNC WRITE lost on the wire is made good by the next) and reads every servo
-into motor/state. The goal written is taken through the arbiter's own rule
+into motor/state, whose `t` is when the read went out (each servo samples its registers as
+the instruction comes, e-Manual 2.0 Sync Read), not when the reply was in: at 57600 baud
+the reply of nine servos takes some 25 ms. The goal written is taken through the arbiter's own rule
 (`tendril.servo.limited`): within [0, motors.max_pull_mm] and at most
 `arbiter.max_rate_mm_per_s` times the time since the last cycle (two cycles' worth at
 most) from the goal written before, so a goal from anywhere moves no servo beyond the
@@ -267,10 +269,12 @@ class Dynamixel(Agent):
             if self.estop_reason is None:
                 self.chain.write_goal(pull_mm_to_ticks(self.next_goal(), motors,
                                                        self.zero_ticks))
+            read_t = time.time()
             reading = self.chain.read()
             suspects = self.suspects(reading)
             if suspects.any():
                 rebooted = self.recover(suspects)
+                read_t = time.time()
                 reading = self.chain.read()
             if self.estop_reason is not None and reading.torque_on.any():
                 self.chain.torque_off()
@@ -297,7 +301,7 @@ class Dynamixel(Agent):
         self.unpublished_in_a_row = 0
         self.report_hw_errors(reading.hw_error)
         self.publish(keys.MOTOR_STATE, MotorState(
-            pull_mm=ticks_to_pull_mm(reading.position_ticks, motors, self.zero_ticks),
+            t=read_t, pull_mm=ticks_to_pull_mm(reading.position_ticks, motors, self.zero_ticks),
             current_ma=reading.current_ma, temperature_c=reading.temperature_c,
             hw_error=reading.hw_error, torque_on=bool(reading.torque_on.all()),
             rebooted=tuple(bool(r) for r in rebooted)))

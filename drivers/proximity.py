@@ -11,10 +11,12 @@ so tendril does not drive XSHUT: at start the driver moves a sensor waiting alon
 script that releases XSHUT one sensor at a time (docs/hardware.md).
 
 Readings. Each sensor ranges back to back; every `sensors.timing_budget_s` the driver
-takes each sensor's next measurement and publishes the three through
-`tendril.ranging` (the simulator's mapping: 8190 no-target -> None), stamped with wall
-time and tick -1. A sensor that fails a read gets None with `STATUS_READ_ERROR` for
-that reading, and the error is counted and logged.
+takes each sensor's next measurement and publishes the three through `tendril.ranging`
+(the simulator's mapping: 8190 no-target -> None), with tick -1 and `t` the wall time of
+the middle of the measurements: a measurement takes one timing budget (UM2039, the time
+one ranging takes) and, read as the driver's period comes round, it ended half a budget
+before on average, so `t` is one budget before the read. A sensor that fails a read gets
+None with `STATUS_READ_ERROR` for that reading, and the error is counted and logged.
 
 Recovery. A sensor that stops answering at its address may have been power-cycled (a
 loose supply wire, a brown-out): it then waits at 0x29 with its power-on registers. On
@@ -43,6 +45,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import time
 from collections.abc import Callable, Sequence
 
 from drivers.tca9548a import ChannelBus, Multiplexer, MultiplexerError
@@ -348,7 +351,9 @@ class ProximityDriver(Agent):
         except ProximityError as e:
             self.fail(str(e))
             return
-        self.publish(keys.SENSOR_PROXIMITY, Proximity(range_mm=range_mm, status=status))
+        measured_t = time.time() - self.cfg.sensors.timing_budget_s
+        self.publish(keys.SENSOR_PROXIMITY, Proximity(t=measured_t, range_mm=range_mm,
+                                                      status=status))
 
     def teardown(self) -> None:
         for sensor in self.started:

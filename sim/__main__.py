@@ -8,8 +8,9 @@ step, publish tick n+1. Tick n is sent again every `arbiter.lockstep_timeout_s` 
 its goal arrives, so that a message lost on the way is sent again (docs/protocol.md,
 Lockstep). The episode's result ends the lockstep: the world holds at the result's tick.
 Realtime (`sim.lockstep = false`): step every `sim.tick_s` of wall time toward the latest
-goal, with tick -1; such a world is not journaled, and a restarted simulator refuses to go
-on (docs/protocol.md, Recovery).
+goal, with tick -1 and `t` the wall time of the step, as the drivers stamp theirs (so that
+the knowledge agent can pair a reading with the commands of its time); such a world is
+not journaled, and a restarted simulator refuses to go on (docs/protocol.md, Recovery).
 
 Defence in depth: every goal is taken through the arbiter's own rule (`tendril.servo.
 limited`): within [0, motors.max_pull_mm] and at most `arbiter.max_rate_mm_per_s` from the
@@ -23,6 +24,7 @@ goes on stepping, the goals are not taken.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -80,6 +82,10 @@ class Simulator(Agent):
 
     def send(self, reading: Reading) -> None:
         self.sent_at = time.monotonic()
+        if not self.lockstep:
+            now = time.time()
+            reading = Reading(*(dataclasses.replace(m, t=now) for m in (
+                reading.state, reading.proximity, reading.truth)))
         self.publish(keys.MOTOR_STATE, reading.state)
         self.publish(keys.SENSOR_PROXIMITY, reading.proximity)
         self.publish(keys.SIM_TRUTH, reading.truth)

@@ -18,6 +18,11 @@ pytestmark = pytest.mark.timeout(600)
 EPISODE_S = 300
 """Generous: the whole episode takes about a minute (6 rotations of 100 steps of 60 ms,
 then the reaching at the sensors' ~30 Hz) on an idle 2-core machine."""
+REACH = ("--set", "controller.reach_goal=sensed_surface")
+"""The reach of issue 17 (agents/surface.py): on the wall clock the paper's (the best
+record, then growth) reaches the default target in about four dry runs of five; in the
+others the growth takes the arm from 3 mm to 6 mm, the tip sensor's range falling as the
+body draws away (docs/hardware.md, The dry run)."""
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +32,7 @@ def dry_run(tmp_path_factory):
     started = time.monotonic()
     run = subprocess.run([sys.executable, "launch.py", "--hardware", "--emulate", "--listen",
                           free_endpoint(), "--out", str(out), "--timeout", str(EPISODE_S),
-                          "--quiet"], cwd=ROOT, capture_output=True, text=True,
+                          "--quiet", *REACH], cwd=ROOT, capture_output=True, text=True,
                          timeout=EPISODE_S + 60)
     return run, out, time.monotonic() - started
 
@@ -57,18 +62,14 @@ def test_a_dry_run_calibrates_and_runs_the_real_drivers_through_a_whole_episode(
     print(f"dry run: {wall_s:.0f} s, final distance {summary['final_distance_mm']:.1f} mm")
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "on the wall clock the dry run's final distance varies from run to run around the "
-    "contact distance (contact at 5 mm; 1.7, 3.3, 3.4, 5.3 mm with the proximal read-back, "
-    "6.5, 5.7, 5.4 mm with the tip read-back): tropism grows the bend while the range of "
-    "whichever sensor reads least falls, and here that range falls as the arm's surface "
-    "draws away; issue 10 stays open on this, a controller matter (issue 17)"))
 def test_a_dry_run_reaches_the_default_target(dry_run):
+    """As `--sim` does: within contact of the target, by the twin's truth."""
     run, out, _ = dry_run
     assert run.returncode == 0, run.stdout + run.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["reached"] is True, summary
     assert summary["final_distance_mm"] <= config.load(out / "config.toml").controller.contact_mm
+    assert "the least bend touching it" in log(out, "reach")
 
 
 def test_emulate_without_hardware_is_refused():

@@ -7,7 +7,17 @@ import time
 
 import pytest
 
-from agents.knowledge import HISTORY_PAGE, NOT_RECORDED, UNTIL_WAIT_S, best, in_effect, load, window
+from agents.knowledge import (
+    HISTORY_PAGE,
+    NOT_RECORDED,
+    PAIR_WAIT_S,
+    UNTIL_WAIT_S,
+    best,
+    in_effect,
+    load,
+    pulls_at,
+    window,
+)
 from tendril import keys
 from tendril.messages import (
     BendCmd,
@@ -77,10 +87,25 @@ def test_a_reading_pairs_with_the_commands_of_earlier_ticks_and_its_own_motor_st
     assert in_effect(cmds, 3, same_tick=True).tick == 3
     assert in_effect(cmds, 0) is None
     assert in_effect(cmds, 9).tick == 3
-    assert in_effect(cmds, -1).tick == 3  # realtime: the newest
-    realtime = [BendCmd(direction_rad=1.0, amplitude_mm=1.0, source="c")]
-    assert in_effect(realtime, 5) is realtime[0]  # tick -1 counts as before any tick
+    assert in_effect(cmds, -1).tick == 3  # realtime: the newest...
+    realtime = [BendCmd(t=float(n), direction_rad=1.0, amplitude_mm=1.0, source="c")
+                for n in range(4)]
+    assert in_effect(realtime, -1, t=2.5) is realtime[2]  # ...sent by the reading's time
+    assert in_effect(realtime, -1, t=0.5) is realtime[0]
+    assert in_effect(realtime, -1, t=-1.0) is None
+    assert in_effect(realtime, 5) is realtime[3]  # tick -1 counts as before any tick
     assert in_effect([], 5) is None
+
+
+def test_the_motor_pulls_at_a_readings_time_are_interpolated_between_states():
+    states = [MotorState(t=t, pull_mm=(p,) + (0.0,) * 8, current_ma=(0.0,) * 9,
+                         temperature_c=(30.0,) * 9, hw_error=(0,) * 9, torque_on=True)
+              for t, p in ((1.0, 0.0), (2.0, 4.0), (4.0, 8.0))]
+    assert pulls_at(states, 1.5)[0] == 2.0
+    assert pulls_at(states, 3.0)[0] == 6.0
+    assert pulls_at(states, 2.0)[0] == 4.0
+    assert pulls_at(states, 0.5)[0] == 0.0 and pulls_at(states, 9.0)[0] == 8.0  # nearest
+    assert pulls_at([], 1.0) is None
 
 
 def test_a_history_window_is_ticks_inclusive_then_skip_then_a_page():
@@ -269,18 +294,48 @@ def test_best_until_waits_for_the_tick_to_be_stored(spawn, client, tmp_path):
     assert UNTIL_WAIT_S - 0.1 <= time.monotonic() - started < UNTIL_WAIT_S + 2
 
 
-def test_a_realtime_reading_is_stored_with_the_newest_of_everything(spawn, client,
-                                                                      tmp_path):
+def state_at(t: float, pull: float) -> MotorState:
+    return MotorState(t=t, pull_mm=(pull,) * 9, current_ma=(0.0,) * 9,
+                      temperature_c=(30.0,) * 9, hw_error=(0,) * 9, torque_on=True)
+
+
+def sensed_at(t: float, range_mm: float) -> Proximity:
+    return Proximity(t=t, range_mm=(None, range_mm, 60.0), status=(NO_TARGET, 0, 0))
+
+
+def test_a_realtime_reading_waits_for_the_motors_state_of_its_time(spawn, client, tmp_path):
+    """On the wall clock each `t` is when the value was measured: the record takes the
+    commands sent by the reading's time and the motor pulls interpolated to it, once a
+    state of that time has come; with none within PAIR_WAIT_S, the newest."""
     start(spawn, client, tmp_path)
-    put(client, keys.BEND_CMD, BendCmd(direction_rad=1.0, amplitude_mm=3.0, source="reach"))
-    put(client, keys.RESIST_MODE, ResistMode(mode="constant", restore_mm=1.5))
+    put(client, keys.BEND_CMD, BendCmd(t=10.0, direction_rad=1.0, amplitude_mm=3.0,
+                                       source="reach"))
+    put(client, keys.RESIST_MODE, ResistMode(t=10.5, mode="constant", restore_mm=1.5))
+    put(client, keys.MOTOR_STATE, state_at(11.0, 1.0))
     time.sleep(0.1)  # heard before the reading: these come from other processes
-    put(client, keys.SENSOR_PROXIMITY, reading(-1, None, 42.0, 60.0))
-    stored = wait_for(lambda: history(client).records, 1.0, "the reading stored")
-    assert len(stored) == 1
-    (got,) = stored
-    assert (got.tick, got.sensed_mm, got.range_mm) == (-1, 42.0, (None, 42.0, 60.0))
+    put(client, keys.SENSOR_PROXIMITY, sensed_at(12.0, 42.0))
+    put(client, keys.BEND_CMD, BendCmd(t=12.5, direction_rad=2.0, amplitude_mm=4.0,
+                                       source="reach"))  # sent after the reading's time
+    time.sleep(0.3)
+    assert history(client).records == ()  # no motors' state of its time yet
+    put(client, keys.MOTOR_STATE, state_at(13.0, 3.0))
+    (got,) = wait_for(lambda: history(client).records, 1.0, "the reading stored")
+    assert (got.t, got.tick, got.sensed_mm, got.range_mm) == (12.0, -1, 42.0,
+                                                              (None, 42.0, 60.0))
     assert (got.direction_rad, got.amplitude_mm, got.bend_source) == (1.0, 3.0, "reach")
     assert (got.resist_mode, got.restore_mm) == ("constant", 1.5)
-    assert got.pull_names == () and got.motor_pull_mm == (0.0,) * 9
+    assert got.pull_names == () and got.motor_pull_mm == (2.0,) * 9  # halfway: 11 -> 13
     assert ask(client, keys.KNOWLEDGE_BEST) == got
+
+    # the servo driver falls silent: stored with the newest state once a reading is
+    # PAIR_WAIT_S younger
+    put(client, keys.SENSOR_PROXIMITY, sensed_at(20.0, 30.0))
+    put(client, keys.SENSOR_PROXIMITY, sensed_at(20.0 + PAIR_WAIT_S / 2, 31.0))
+    time.sleep(0.3)
+    assert len(history(client).records) == 1
+    put(client, keys.SENSOR_PROXIMITY, sensed_at(20.0 + 2 * PAIR_WAIT_S, 32.0))
+    stored = wait_for(lambda: len(history(client).records) == 3 and history(client).records,
+                      1.0, "the two older readings stored")
+    assert [r.sensed_mm for r in stored] == [42.0, 30.0, 31.0]
+    assert stored[1].motor_pull_mm == stored[2].motor_pull_mm == (3.0,) * 9
+    assert stored[2].direction_rad == 2.0  # the command of t 12.5 was in effect by then
