@@ -27,9 +27,9 @@ from tests.conftest import Launch, free_endpoint, wait_for
 
 pytestmark = pytest.mark.timeout(900)
 
-SHORT = ("--seed", "5", "--set", "controller.rotations=3", "--quiet", "--timeout", "300")
-"""900 ticks of exploration (3 rotations), then the reaching: about 1070 ticks."""
-EXPLORED = 900
+SHORT = ("--seed", "5", "--set", "controller.rotations=2", "--quiet", "--timeout", "300")
+"""600 ticks of exploration (2 rotations), then the reaching: about 790 ticks."""
+EXPLORED = 600
 
 
 class Episode:
@@ -92,8 +92,8 @@ def baseline(tmp_path_factory) -> tuple[dict, str, bytes]:
     return Episode(tmp_path_factory.mktemp("clean") / "run", "--without", "rerun_bridge").finish()
 
 
-KILLS = [("sim", 150), ("knowledge", 300), ("circumnutation", 450), ("arbiter", 600),
-         ("bend", 750), ("rerun_bridge", 850), ("reach", EXPLORED + 30),
+KILLS = [("sim", 80), ("knowledge", 160), ("circumnutation", 240), ("arbiter", 320),
+         ("bend", 400), ("rerun_bridge", 480), ("reach", EXPLORED + 30),
          ("resist", EXPLORED + 90)]
 """Each agent, and the tick after which it is killed: in the exploration, or in the
 reaching for the agents whose state matters there most."""
@@ -174,7 +174,8 @@ def test_a_second_launcher_of_the_same_arm_is_refused_naming_who_holds_it(tmp_pa
 def test_an_estop_holds_the_arm_across_a_kill_of_the_arbiter_until_cleared(tmp_path):
     """estop at tick 300: the goals hold; the arbiter killed and restarted still holds
     them (its journal), and so does the simulator on its own; `--clear` lets them move."""
-    episode = Episode(tmp_path / "run", "--without", "rerun_bridge", "--timeout", "600")
+    episode = Episode(tmp_path / "run", "--without", "rerun_bridge", "--timeout", "600",
+                      "--set", "controller.rotations=3")  # room for the estop's 600 ticks
     arbiter = episode.pid("arbiter")
     episode.at_tick(300)
     episode.session.put(keys.ESTOP.on("arm0"), encode(Estop(reason="test")))

@@ -25,8 +25,8 @@ from tests.conftest import ROOT, free_endpoint, python
 
 pytestmark = pytest.mark.timeout(900)
 
-SHORT = ("--seed", "5", "--set", "controller.rotations=3", "--without", "rerun_bridge")
-"""A shorter episode (3 rotations, 900 ticks of exploration, then the reaching)."""
+SHORT = ("--seed", "5", "--set", "controller.rotations=2", "--without", "rerun_bridge")
+"""A shorter episode (2 rotations, 600 ticks of exploration, then the reaching)."""
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +113,7 @@ def test_the_same_seed_gives_byte_identical_goals_quiet_and_beside_a_cpu_hog(
     quiet, quiet_goals, _ = episode(network, tmp_path, "quiet", *SHORT, "--strategy", strategy)
     loaded, loaded_goals, _ = episode(network, tmp_path, "hog", *SHORT, "--strategy", strategy,
                                       hog=True)
-    assert quiet["ticks"] > 900 and quiet["best_sensed_mm"] is not None
+    assert quiet["ticks"] > 600 and quiet["best_sensed_mm"] is not None
     assert loaded == quiet
     assert loaded_goals == quiet_goals
     BASELINES[strategy] = (quiet, quiet_goals)
@@ -125,9 +125,9 @@ LOSSES = ",".join([
     "bend:pull/bend@300",                 # a behaviour's pull
     "reach:tick/reach@400",               # a stage's word that it sent nothing
     "circumnutation:bend/cmd@500",        # an exploration command
-    "circumnutation:phase@900",           # the end of the exploration
-    "reach:resist/mode@901",              # the resistance switched on
-    "resist:pull/resist@950",             # the antagonists' pull
+    "circumnutation:phase@600",           # the end of the exploration
+    "reach:resist/mode@601",              # the resistance switched on
+    "resist:pull/resist@650",             # the antagonists' pull
 ])
 
 
@@ -176,7 +176,7 @@ def test_the_readme_wiggle_joins_from_a_second_launcher_and_pulls_every_tick(net
     finally:
         second.terminate()
         second_out = second.communicate(timeout=30)[0]
-    assert summary["ticks"] > 900 and summary["best_sensed_mm"] is not None, stdout
+    assert summary["ticks"] > 600 and summary["best_sensed_mm"] is not None, stdout
     assert "waiting" not in (tmp_path / "first" / "logs" / "arbiter.log").read_text()
     assert len(records) >= summary["ticks"]
     for record in records[1:summary["ticks"]]:  # record n: the pulls of tick n-1

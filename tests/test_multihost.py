@@ -20,8 +20,8 @@ from tests.conftest import ROOT, Launch, free_endpoint
 
 pytestmark = pytest.mark.timeout(600)
 
-EPISODE = ("--seed", "5", "--set", "controller.rotations=3", "--quiet", "--timeout", "300")
-"""Every launcher's flags: the same shorter episode (3 rotations, then the reaching)."""
+EPISODE = ("--seed", "5", "--set", "controller.rotations=2", "--quiet", "--timeout", "300")
+"""Every launcher's flags: the same shorter episode (2 rotations, then the reaching)."""
 WIGGLE = "tests.fixtures.wiggle"
 KNOWLEDGE = "knowledge.arm0.msgpack"
 """The knowledge agent's file, in the run folder of the launcher that runs it: every record of
