@@ -66,6 +66,17 @@ KNOWLEDGE_HISTORY = Key("knowledge/history", m.KnowledgeHistory)
 ALL = (*ALL, KNOWLEDGE_RECORD, KNOWLEDGE_BEST, KNOWLEDGE_HISTORY)
 
 
+EXPERIMENT_NEXT = Key("experiment/next", m.TrialSpec)
+"""Queryable of an experiment's runner, under `tendril/<experiment>/` as an arm's keys are
+under `tendril/<arm>/`: the next trial for the asking worker (`?worker=W`), or an error
+`wait` (every trial is out; one may come back) or `done`."""
+EXPERIMENT_RESULT = Key("experiment/result", m.TrialResult)
+"""A worker's result of a trial."""
+EXPERIMENT_WORKERS = "experiment/workers"
+"""Under it, the liveliness token of each worker (`experiment/workers/<worker>`): a trial
+whose worker's token goes away is handed out again."""
+
+
 def pull(behaviour: str) -> Key:
     """The key a behaviour publishes its tendon-pull contribution on."""
     return Key(f"pull/{behaviour}", m.Pull)

@@ -211,11 +211,12 @@ def _split(names: str | None) -> list[str]:
     return [n.strip() for n in (names or "").split(",") if n.strip()]
 
 
-def _die_with_parent() -> None:
-    """In the child, before exec: SIGHUP when the launcher dies (Linux prctl), on which an
-    agent stops without leaving the lockstep, for a restarted launcher to resume it."""
+def die_with_parent(sig: int = signal.SIGHUP) -> None:
+    """In a child, before exec: `sig` when its parent dies (Linux prctl; elsewhere
+    nothing). An agent takes SIGHUP when its launcher dies: it stops without leaving the
+    lockstep, for a restarted launcher to resume it."""
     with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGHUP)  # PR_SET_PDEATHSIG
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, sig)  # PR_SET_PDEATHSIG
 
 
 class Launcher:
@@ -391,7 +392,7 @@ class Launcher:
         resume = ["--resume"] if child.starts > 1 or self.args.resume else []
         child.proc = subprocess.Popen(
             [*child.argv, *resume], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent,
+            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent,
             text=True, bufsize=1, env={**os.environ, **child.env} if child.env else None,
         )
         child.pump = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)

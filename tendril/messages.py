@@ -236,6 +236,54 @@ class KnowledgeHistory(Message):
     records: tuple[KnowledgeRecord, ...]
 
 
+PhysicsName = Literal["kinematic", "mujoco"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrialSpec(Message):
+    """One trial of an experiment (sim.experiments): the runner's answer to a worker's
+    `experiment/next`. It runs as `launch.py --sim` on arm `<experiment>-<index>-<worker>`."""
+
+    experiment: str
+    index: int
+    scenario: str
+    placement: int
+    strategy: ResistModeName
+    seed: int
+    """`sim.seed`: the sensor noise of the trial; the same seeds for every strategy of a
+    placement, so that the strategies' trials pair."""
+    physics: PhysicsName
+    settings: tuple[str, ...]
+    """`key=value` (the value in TOML) for launch.py --set: the protocol's and its sweep's."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrialResult(Message):
+    """What a worker measured of one trial, from the trial's `sim/truth` (as motion capture
+    on the bench) and `episode/result`; `failure` says why there is no measurement."""
+
+    experiment: str
+    index: int
+    worker: str
+    failure: str
+    reached: bool
+    ticks: int
+    best_sensed_mm: float | None
+    final_distance_mm: float | None
+    best_distance_mm: float | None
+    """The paper's measure: the least true arm-to-target gap during the reaching phase."""
+    reach_time_s: float | None
+    """From the start of the reaching to the first contact (gap <= controller.contact_mm)."""
+    tip_sd_mm: float | None
+    """Stability over the last `sim.experiments.metrics.SETTLE_S` of the episode: the RMS
+    distance of the tip from its mean..."""
+    distance_sd_mm: float | None
+    """...the standard deviation of the gap..."""
+    tip_speed_mm_per_s: float | None
+    """...and the tip's mean speed."""
+    wall_s: float
+
+
 M = TypeVar("M", bound=Message)
 
 

@@ -1,0 +1,105 @@
+"""python -m sim.experiments: run an experiment's protocol, be a worker of one, or report.
+
+    python -m sim.experiments run PROTOCOL.toml [--workers N] [--out DIR] [--docs FILE]
+    python -m sim.experiments worker --connect ENDPOINT --experiment NAME [--out DIR]
+    python -m sim.experiments report RUN_DIR [--docs FILE]
+
+`run` writes `<out>/results.jsonl` as the trials end (started again on the same --out it
+runs only what is left), then `<out>/results.csv` (every field of every trial) and
+`<out>/report.md`; a tracked doc is written only when --docs names it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import socket
+import sys
+from functools import cache
+from pathlib import Path
+
+from sim.experiments import protocol as protocols
+from sim.experiments.runner import PROTOCOL, Runner, load_results
+from sim.experiments.stats import report
+from sim.experiments.worker import work
+from sim.scenarios import load_scenario
+
+
+@cache
+def reachable(scenario: str, placement: int) -> bool:
+    return load_scenario(scenario).placements[placement].reachable
+
+
+def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> str:
+    """results.csv and report.md in `out` (and the report at `docs`); the report's text."""
+    with (out / "results.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows({**r, "settings": ";".join(r["settings"])} for r in rows)
+    text = report(name, rows, reachable)
+    (out / "report.md").write_text(text)
+    if docs:
+        Path(docs).write_text(text)
+    return text
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim.experiments", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="run a protocol's trials")
+    run.add_argument("protocol", help="the protocol's TOML file (docs/experiments.md)")
+    run.add_argument("--workers", type=int, default=2,
+                     help="workers on this machine, one trial each at a time (default: "
+                     "%(default)s; 0: only workers that join from elsewhere)")
+    run.add_argument("--listen", metavar="ENDPOINT",
+                     help="the runner's router (default: a free port on 127.0.0.1; "
+                     "tcp/0.0.0.0:PORT lets workers on other machines join)")
+    run.add_argument("--out", help="the results' folder (default: runs/<name>-<time>)")
+    run.add_argument("--docs", metavar="FILE", help="also write the report there")
+    worker = commands.add_parser("worker", help="take trials from a runner")
+    worker.add_argument("--connect", required=True, metavar="ENDPOINT",
+                        help="the runner's router, as its first line says")
+    worker.add_argument("--experiment", required=True, help="the protocol's name")
+    worker.add_argument("--out", default="runs/worker",
+                        help="where the trials' run folders go (default: %(default)s)")
+    again = commands.add_parser("report", help="write the report of a run folder again")
+    again.add_argument("run_dir")
+    again.add_argument("--docs", metavar="FILE", help="also write the report there")
+    args = parser.parse_args(argv)
+
+    if args.command == "worker":
+        return work(args.connect, args.experiment, Path(args.out))
+    if args.command == "report":
+        out = Path(args.run_dir)
+        try:
+            chosen = protocols.load(out / PROTOCOL)
+        except protocols.ProtocolError as e:
+            parser.error(f"{out} is no experiment's folder: {e}")
+        rows = [r for _, r in sorted(load_results(out).items())]
+        if not rows:
+            parser.error(f"{out}: no results yet")
+        print(write_outputs(out, chosen.name, rows, args.docs))
+        return 0
+    try:
+        chosen = protocols.load(args.protocol)
+    except protocols.ProtocolError as e:
+        print(f"sim.experiments: {e}", file=sys.stderr)
+        return 2
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out or f"runs/{chosen.name}-{stamp}")
+    rows = Runner(chosen, out, args.listen or free_endpoint()).run(args.workers)
+    print(write_outputs(out, chosen.name, rows, args.docs))
+    print(f"sim.experiments: {len(rows)} trials in {out}/results.csv, report {out}/report.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

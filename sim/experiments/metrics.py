@@ -1,0 +1,61 @@
+"""What a trial measured: the paper's metric and the stability it credits to proportional
+pulling, from the trial's `sim/truth` ticks (what motion capture shows on the bench).
+
+The paper (IV.D, Table I) compares "the best reaching performance" of each trial: here
+the least true arm-to-target gap during the reaching phase, `best_distance_mm`. Its
+reaching-trial figure credits proportional pulling with a steadier arm: over the last
+SETTLE_S of the episode (the arm held at its final bend), the tip's RMS distance from its
+mean, the gap's standard deviation and the tip's mean speed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+SETTLE_S = 1.0
+"""The final stretch of an episode whose stability is measured."""
+
+
+@dataclass(frozen=True)
+class Measured:
+    best_distance_mm: float | None
+    reach_time_s: float | None
+    tip_sd_mm: float | None
+    distance_sd_mm: float | None
+    tip_speed_mm_per_s: float | None
+
+
+NOTHING = Measured(None, None, None, None, None)
+
+
+def measure(truth: Mapping[int, tuple[float, Sequence[float]]], reach_tick: int | None,
+            end_tick: int, tick_s: float, contact_mm: float) -> Measured:
+    """The measures of one lockstep episode: `truth` maps each tick to its (gap, tip);
+    the reaching starts at `reach_tick` (None: it never did) and the episode ends at
+    `end_tick`."""
+    if reach_tick is None:
+        return NOTHING
+    ticks = [n for n in range(reach_tick, end_tick + 1) if n in truth]
+    if not ticks:
+        return NOTHING
+    gaps = np.array([truth[n][0] for n in ticks])
+    contact = next((n for n, g in zip(ticks, gaps, strict=True) if g <= contact_mm), None)
+    settle = [n for n in ticks if n > end_tick - SETTLE_S / tick_s]
+    tips = np.array([truth[n][1] for n in settle], float)
+    speeds = np.linalg.norm(np.diff(tips, axis=0), axis=1) / tick_s
+    return Measured(
+        best_distance_mm=float(gaps.min()),
+        reach_time_s=None if contact is None else (contact - reach_tick) * tick_s,
+        tip_sd_mm=float(math.sqrt(np.mean(np.sum((tips - tips.mean(axis=0)) ** 2, axis=1)))),
+        distance_sd_mm=float(np.std([truth[n][0] for n in settle])),
+        tip_speed_mm_per_s=float(speeds.mean()) if len(speeds) else 0.0,
+    )
+
+
+def missing_ticks(truth: Mapping[int, object], end_tick: int) -> list[int]:
+    """The ticks 0..`end_tick` of which no truth was heard."""
+    return [n for n in range(end_tick + 1) if n not in truth]

@@ -1,0 +1,161 @@
+"""An experiment's protocol: what to run, declared in a TOML file (docs/experiments.md).
+
+    name = "paper"                    # the experiment's name: its runs/ folder, its keys
+    trials = 10                       # trials per cell
+    seed = 0                          # trial k of every cell has sim.seed = seed + k
+    physics = "kinematic"             # or "mujoco"
+    strategies = ["off", "constant", "proportional"]
+    settings = { "controller.rotations" = 6 }   # launch.py --set for every trial
+
+    [[scenarios]]
+    name = "paper_100"
+    placements = "all"                # or "observable", or a list of indexes
+
+    [sweep]                           # optional: every combination is a set of cells
+    "controller.contact_mm" = [3.0, 5.0]
+
+A cell is one sweep point, scenario, placement and strategy; its trials differ by seed
+(the sensor noise), and trial k has the same seed in every strategy of its placement, so
+that strategies compare paired over trials.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, get_args
+
+from sim.scenarios import ScenarioError, load_scenario
+from tendril import config
+from tendril.messages import PhysicsName, ResistModeName, TrialSpec
+
+KEYS = {"name", "trials", "seed", "physics", "strategies", "settings", "scenarios", "sweep"}
+NAME = re.compile(r"[A-Za-z0-9_-]+")
+"""An experiment's name is a key chunk: it prefixes its keys and its trials' arms."""
+
+
+class ProtocolError(ValueError):
+    """A protocol file that cannot be run; the text names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Protocol:
+    path: Path
+    name: str
+    trials: int
+    seed: int
+    physics: PhysicsName
+    strategies: tuple[ResistModeName, ...]
+    settings: dict[str, Any]
+    scenarios: tuple[tuple[str, tuple[int, ...]], ...]
+    """Each scenario's name and the indexes of its chosen placements."""
+    sweep: dict[str, list[Any]]
+
+    def sweep_points(self) -> list[dict[str, Any]]:
+        """Every combination of the sweep's values ({} alone without a sweep)."""
+        names = list(self.sweep)
+        return [dict(zip(names, values, strict=True))
+                for values in itertools.product(*(self.sweep[n] for n in names))]
+
+    def trial_specs(self) -> list[TrialSpec]:
+        """Every trial, numbered trial by trial (every cell's first trial, then every
+        cell's second...), within one by sweep point, scenario, placement, strategy: a
+        run cut short holds whole rounds of the cells."""
+        points = [tuple(f"{k}={config.toml_value(v)}" for k, v in {**self.settings,
+                                                                      **point}.items())
+                  for point in self.sweep_points()]
+        cells = [(settings, scenario, placement, strategy) for settings in points
+                 for scenario, placements in self.scenarios for placement in placements
+                 for strategy in self.strategies]
+        return [TrialSpec(experiment=self.name, index=n, scenario=scenario,
+                          placement=placement, strategy=strategy, seed=self.seed + k,
+                          physics=self.physics, settings=settings)
+                for n, (k, (settings, scenario, placement, strategy)) in enumerate(
+                    itertools.product(range(self.trials), cells))]
+
+
+def load(path: str | Path) -> Protocol:
+    """The protocol in the TOML file at `path`; ProtocolError naming what is wrong."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ProtocolError(f"protocol file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ProtocolError(f"{path}: not valid TOML: {e}") from None
+
+    def fail(key: str, why: str) -> ProtocolError:
+        return ProtocolError(f"{path}: {key}: {why}")
+
+    if unknown := set(data) - KEYS:
+        raise fail(", ".join(sorted(unknown)), f"unknown key (known: {', '.join(sorted(KEYS))})")
+    name = data.get("name", path.stem)
+    if not isinstance(name, str) or not NAME.fullmatch(name):
+        raise fail("name", f"{name!r}: letters, digits, '-' and '_' only (it is a key chunk)")
+    trials, seed = data.get("trials", 1), data.get("seed", 0)
+    if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
+        raise fail("trials", f"{trials!r}: a whole number of trials per cell, 1 or more")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise fail("seed", f"{seed!r}: a whole number, 0 or more")
+    physics = data.get("physics", "kinematic")
+    if physics not in get_args(PhysicsName):
+        raise fail("physics", f"{physics!r}: one of {', '.join(get_args(PhysicsName))}")
+    strategies = data.get("strategies", list(get_args(ResistModeName)))
+    if not isinstance(strategies, list) or not strategies or \
+            any(s not in get_args(ResistModeName) for s in strategies):
+        raise fail("strategies", f"{strategies!r}: a list of "
+                   f"{', '.join(get_args(ResistModeName))}")
+    settings = data.get("settings", {})
+    sweep = data.get("sweep", {})
+    if not isinstance(settings, dict):
+        raise fail("settings", "a table of config keys, e.g. { \"controller.rotations\" = 6 }")
+    if not isinstance(sweep, dict) or any(not isinstance(v, list) or not v
+                                          for v in sweep.values()):
+        raise fail("sweep", "a table of config keys, each with a list of values")
+    for point in Protocol(path, name, 1, 0, physics, (), {}, (), sweep).sweep_points():
+        try:
+            config.override(config.load(), {**settings, **point}, where=f"{path}: settings")
+        except config.ConfigError as e:
+            raise ProtocolError(str(e)) from None
+    return Protocol(path=path, name=name, trials=trials, seed=seed, physics=physics,
+                    strategies=tuple(strategies), settings=settings,
+                    scenarios=tuple(_scenarios(data.get("scenarios"), fail)), sweep=sweep)
+
+
+def _scenarios(entries: Any, fail) -> list[tuple[str, tuple[int, ...]]]:
+    if not isinstance(entries, list) or not entries:
+        raise fail("scenarios", "a list of tables, e.g. [[scenarios]] name = \"paper_100\"")
+    chosen = []
+    for i, entry in enumerate(entries):
+        where = f"scenarios[{i}]"
+        if not isinstance(entry, dict) or set(entry) - {"name", "placements"} or \
+                "name" not in entry:
+            raise fail(where, "a table with `name` and, optionally, `placements`")
+        try:
+            scenario = load_scenario(entry["name"])
+        except ScenarioError as e:
+            raise fail(f"{where}.name", str(e)) from None
+        wanted = entry.get("placements", "all")
+        count = len(scenario.placements)
+        if wanted == "all":
+            indexes = tuple(range(count))
+        elif wanted == "observable":
+            indexes = tuple(n for n, p in enumerate(scenario.placements) if p.observable)
+        elif isinstance(wanted, list) and all(isinstance(n, int) and 0 <= n < count
+                                              for n in wanted):
+            indexes = tuple(wanted)
+        else:
+            raise fail(f"{where}.placements", f"{wanted!r}: \"all\", \"observable\" or a list "
+                       f"of indexes below {count} ({scenario.name} has {count} placements)")
+        chosen.append((entry["name"], indexes))
+    return chosen
+
+
+def trial_config(spec: TrialSpec) -> config.Config:
+    """The config a trial runs with: the defaults, its settings over them."""
+    values = {k: tomllib.loads(f"v = {v}")["v"]
+              for k, v in (s.split("=", 1) for s in spec.settings)}
+    return config.override(config.load(), values)

@@ -1,0 +1,161 @@
+"""The statistics of an experiment's trials, and its report beside the paper's Table I.
+
+Per cell and per group of targets (reachable or not, as Table I clusters them): mean,
+standard deviation and a 95% confidence interval (Student's t). Between strategies, as
+Table I compares them, "A vs B" is B's value minus A's (negative: B comes closer), paired
+over trials: the same sweep point, scenario, placement and seed; with a paired t-test
+(SciPy's `ttest_rel`) and its two-sided p-value.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+from scipy import stats as scipy_stats
+
+STRATEGIES = ("off", "constant", "proportional")
+PAIRS = (("off", "constant"), ("off", "proportional"), ("constant", "proportional"))
+PAPER_TABLE_I = {
+    ("off", "constant"): {False: (-0.11, 1.37), True: (2.77, 0.57)},
+    ("off", "proportional"): {False: (-0.67, 0.81), True: (-0.53, 0.49)},
+    ("constant", "proportional"): {False: (-0.56, 0.58), True: (-3.31, 0.32)},
+}
+"""The paper's Table I: mean ± deviation of the second strategy's best distance minus the
+first's, mm, for targets not reachable (False) and reachable (True)."""
+METRICS = {
+    "best_distance_mm": "best distance in the reaching (mm; the paper's)",
+    "final_distance_mm": "final distance (mm)",
+    "reach_time_s": "time to contact (s)",
+    "tip_sd_mm": "tip RMS about its mean, last 1 s (mm)",
+    "distance_sd_mm": "distance SD, last 1 s (mm)",
+    "tip_speed_mm_per_s": "tip speed, last 1 s (mm/s)",
+}
+CONFIDENCE = 0.95
+
+
+@dataclass(frozen=True)
+class Summary:
+    n: int
+    mean: float
+    sd: float
+    ci: tuple[float, float]
+
+    def __str__(self) -> str:
+        low, high = self.ci
+        return f"{self.mean:.2f} ± {self.sd:.2f} [{low:.2f}, {high:.2f}] (n {self.n})"
+
+
+@dataclass(frozen=True)
+class Paired:
+    difference: Summary
+    p: float
+    """Two-sided p-value of the paired t-test; nan with fewer than two pairs or none
+    differing."""
+
+    def __str__(self) -> str:
+        return f"{self.difference}, p {self.p:.3g}"
+
+
+def summary(values: Sequence[float]) -> Summary | None:
+    """Mean, SD and the 95% t interval of `values`; None when there are none."""
+    n = len(values)
+    if n == 0:
+        return None
+    mean = statistics.fmean(values)
+    sd = statistics.stdev(values) if n > 1 else 0.0
+    half = scipy_stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * sd / math.sqrt(n) if n > 1 \
+        else math.nan
+    return Summary(n, mean, sd, (mean - half, mean + half))
+
+
+def paired(first: Sequence[float], second: Sequence[float]) -> Paired | None:
+    """`second` minus `first`, paired in order, with the paired t-test's p-value."""
+    differences = [b - a for a, b in zip(first, second, strict=True)]
+    s = summary(differences)
+    if s is None:
+        return None
+    p = math.nan
+    if len(differences) > 1 and any(differences):
+        p = float(scipy_stats.ttest_rel(second, first).pvalue)
+    return Paired(s, p)
+
+
+def pairing(row: dict) -> tuple:
+    """What pairs two strategies' trials: the sweep point, scenario, placement and seed."""
+    return (tuple(row["settings"]), row["scenario"], row["placement"], row["seed"])
+
+
+def pairs_of(rows: Iterable[dict], metric: str, a: str, b: str) -> tuple[list[float], list[float]]:
+    """The values of `metric` of strategies `a` and `b` on the same trials, in order."""
+    of = {s: {pairing(r): r[metric] for r in rows if r["strategy"] == s and not r["failure"]}
+          for s in (a, b)}
+    common = sorted(k for k in of[a].keys() & of[b].keys()
+                    if of[a][k] is not None and of[b][k] is not None)
+    return [of[a][k] for k in common], [of[b][k] for k in common]
+
+
+def values(rows: Iterable[dict], metric: str) -> list[float]:
+    return [r[metric] for r in rows if not r["failure"] and r[metric] is not None]
+
+
+def report(name: str, rows: list[dict], reachable: Callable[[str, int], bool]) -> str:
+    """The markdown report of an experiment's rows (sim.experiments.runner)."""
+    failed = [r for r in rows if r["failure"]]
+    points = sorted({tuple(r["settings"]) for r in rows})
+    lines = [f"# Experiment `{name}`", "",
+             f"{len(rows)} trials, {len(failed)} failed; strategies "
+             f"{', '.join(s for s in STRATEGIES if any(r['strategy'] == s for r in rows))}; "
+             f"{len({(r['scenario'], r['placement']) for r in rows})} placements; seeds "
+             f"{min(r['seed'] for r in rows)}-{max(r['seed'] for r in rows)}; physics "
+             f"{', '.join(sorted({r['physics'] for r in rows}))}.", "",
+             "Values: mean ± standard deviation [95% confidence interval] (n). \"A vs B\": "
+             "B's value minus A's, paired over trials (the same placement and seed), "
+             "negative where B comes closer; p: paired t-test, two-sided.", ""]
+    for point in points:
+        at = [r for r in rows if tuple(r["settings"]) == point]
+        if len(points) > 1 or point:
+            lines += [f"## Settings: {', '.join(point) or 'defaults'}", ""]
+        groups = {False: [r for r in at if not reachable(r["scenario"], r["placement"])],
+                  True: [r for r in at if reachable(r["scenario"], r["placement"])]}
+        lines += ["### Table I: best distance in the reaching, strategy against strategy", "",
+                  "| target | " + " | ".join(f"{a} vs {b}" for a, b in PAIRS) + " |",
+                  "|---" * (1 + len(PAIRS)) + "|"]
+        for is_reachable, group in groups.items():
+            cells = [paired(*pairs_of(group, "best_distance_mm", a, b)) for a, b in PAIRS]
+            lines.append(f"| {'reachable' if is_reachable else 'not reachable'} (here) | "
+                         + " | ".join(str(c) if c else "-" for c in cells) + " |")
+        for is_reachable in (False, True):
+            lines.append(f"| {'reachable' if is_reachable else 'not reachable'} (paper) | "
+                         + " | ".join("{:+.2f} ± {:.2f}".format(*PAPER_TABLE_I[p][is_reachable])
+                                      for p in PAIRS) + " |")
+        lines += ["", "### Each strategy", "",
+                  "| target | strategy | reached | " + " | ".join(METRICS.values()) + " |",
+                  "|---" * (3 + len(METRICS)) + "|"]
+        for is_reachable, group in groups.items():
+            for strategy in STRATEGIES:
+                mine = [r for r in group if r["strategy"] == strategy]
+                if not mine:
+                    continue
+                reached = sum(r["reached"] for r in mine if not r["failure"])
+                cells = [summary(values(mine, m)) for m in METRICS]
+                lines.append(f"| {'reachable' if is_reachable else 'not reachable'} | "
+                             f"{strategy} | {reached}/{len(mine)} | "
+                             + " | ".join(str(c) if c else "-" for c in cells) + " |")
+        lines += ["", "### Each cell: best distance in the reaching (mm)", "",
+                  "| scenario | placement | reachable | "
+                  + " | ".join(STRATEGIES) + " |", "|---" * (3 + len(STRATEGIES)) + "|"]
+        for scenario, placement in sorted({(r["scenario"], r["placement"]) for r in at}):
+            cell = [r for r in at if (r["scenario"], r["placement"]) == (scenario, placement)]
+            cells = [summary(values([r for r in cell if r["strategy"] == s],
+                                    "best_distance_mm")) for s in STRATEGIES]
+            lines.append(f"| {scenario} | {placement} | {reachable(scenario, placement)} | "
+                         + " | ".join(f"{c.mean:.2f} ± {c.sd:.2f}" if c else "-"
+                                      for c in cells) + " |")
+        lines.append("")
+    if failed:
+        lines += ["## Failed trials", "", "| trial | why |", "|---|---|"]
+        lines += [f"| {r['index']} | {r['failure'][:200]} |" for r in failed]
+    return "\n".join(lines) + "\n"

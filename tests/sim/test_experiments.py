@@ -1,0 +1,170 @@
+"""The experiment runner (issue 14): protocols, statistics, and trials run through a real
+router by worker processes, each trial a whole `launch.py --sim` episode."""
+
+import json
+import re
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from scipy import stats as scipy_stats
+
+from sim.experiments import protocol as protocols
+from sim.experiments.stats import paired, pairs_of, summary
+from tests.conftest import ROOT, free_endpoint, wait_for
+from tests.test_lockstep import cpu_hog
+
+pytestmark = pytest.mark.timeout(600)
+
+SMALL = """name = "small"
+trials = 1
+seed = 3
+strategies = ["off", "proportional"]
+settings = { "controller.rotations" = 1 }
+
+[[scenarios]]
+name = "default"
+placements = [0]
+"""
+"""Two trials: the default target, one rotation of exploration, no and proportional
+resistance on the same seed."""
+
+
+def write(tmp_path, text: str, name: str = "protocol.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_a_protocol_expands_into_trials_paired_by_seed(tmp_path):
+    path = write(tmp_path, SMALL.replace("trials = 1", "trials = 3") + """
+[sweep]
+"controller.contact_mm" = [3.0, 5.0]
+""")
+    specs = protocols.load(path).trial_specs()
+    assert len(specs) == 2 * 2 * 3  # sweep points x strategies x trials
+    assert [s.index for s in specs] == list(range(12))
+    assert [s.seed for s in specs] == [3] * 4 + [4] * 4 + [5] * 4  # trial by trial
+    assert [s.strategy for s in specs[:4]] == ["off", "proportional"] * 2  # the same seed
+    assert specs[0].settings == ("controller.rotations=1", "controller.contact_mm=3.0")
+    assert specs[2].settings[-1] == "controller.contact_mm=5.0"
+    assert protocols.trial_config(specs[2]).controller.contact_mm == 5.0
+
+
+@pytest.mark.parametrize(("old", "new", "said"), [
+    ("trials = 1", "trials = 1\nspeed = 2", "speed: unknown key"),
+    ('strategies = ["off", "proportional"]', 'strategies = ["off", "fast"]',
+     "strategies: ['off', 'fast']: a list of off, constant"),
+    ("controller.rotations", "controller.rotatons", "rotatons"),
+    ("placements = [0]", "placements = [99]", "scenarios[0].placements: [99]"),
+    ('name = "default"', 'name = "nowhere"', "scenarios[0].name: no scenario"),
+    ("placements = [0]", 'placements = [0]\n[sweep]\n"sim.seed" = 4',
+     "sweep: a table of config keys, each with a list of values"),
+])
+def test_a_wrong_protocol_is_refused_naming_the_file_and_the_key(tmp_path, old, new, said):
+    path = write(tmp_path, SMALL.replace(old, new, 1))
+    with pytest.raises(protocols.ProtocolError) as e:
+        protocols.load(path)
+    assert str(path) in str(e.value) and said in str(e.value), str(e.value)
+
+
+def test_strategies_pair_over_the_same_placement_and_seed():
+    def row(strategy, seed, best, placement=0):
+        return {"strategy": strategy, "seed": seed, "best_distance_mm": best,
+                "placement": placement, "scenario": "s", "settings": [], "failure": ""}
+
+    rows = [row("off", 0, 4.0), row("off", 1, 6.0), row("off", 2, 5.0),
+            row("proportional", 2, 3.0), row("proportional", 0, 3.5),
+            row("proportional", 1, 4.0), row("proportional", 9, 1.0)]  # seed 9: no pair
+    first, second = pairs_of(rows, "best_distance_mm", "off", "proportional")
+    assert (first, second) == ([4.0, 6.0, 5.0], [3.5, 4.0, 3.0])
+    result = paired(first, second)
+    assert result.difference.mean == pytest.approx(-1.5)  # proportional comes closer
+    assert result.p == pytest.approx(scipy_stats.ttest_rel(second, first).pvalue)
+    low, high = summary([-0.5, -2.0, -2.0]).ci
+    assert low < -1.5 < high
+
+
+def run(protocol, out, workers: int) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sim.experiments", "run", str(protocol),
+                           "--workers", str(workers), "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=500)
+
+
+def results(out) -> list[dict]:
+    """The rows of a run, without what depends on who ran them and when."""
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    return sorted(({k: v for k, v in r.items() if k not in ("worker", "wall_s")}
+                   for r in rows), key=lambda r: r["index"])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> tuple[object, list[dict]]:
+    """The small protocol run by one worker of the runner's own: (protocol file, rows)."""
+    folder = tmp_path_factory.mktemp("experiment")
+    protocol = write(folder, SMALL)
+    one = run(protocol, folder / "one", workers=1)
+    assert one.returncode == 0, one.stdout + one.stderr
+    rows = results(folder / "one")
+    assert [(r["strategy"], r["seed"], r["failure"]) for r in rows] == \
+        [("off", 3, ""), ("proportional", 3, "")]
+    assert all(r["best_distance_mm"] is not None and r["ticks"] > 300 for r in rows)
+    csv_lines = (folder / "one" / "results.csv").read_text().splitlines()
+    assert len(csv_lines) == 3 and "best_distance_mm" in csv_lines[0]
+    report = (folder / "one" / "report.md").read_text()
+    assert "off vs proportional" in report and "+2.77 ± 0.57" in report  # beside the paper's
+    again = run(protocol, folder / "one", workers=1)  # nothing left to run
+    assert again.returncode == 0 and "2 trials (2 done before)" in again.stdout, again.stdout
+    assert results(folder / "one") == rows
+    return protocol, rows
+
+
+def test_two_workers_beside_a_cpu_hog_give_the_same_results_as_one(reference, tmp_path):
+    protocol, rows = reference
+    with cpu_hog():
+        two = run(protocol, tmp_path / "two", workers=2)
+    assert two.returncode == 0, two.stdout + two.stderr
+    assert results(tmp_path / "two") == rows
+
+
+def test_workers_that_join_from_elsewhere_and_one_killed_mid_trial_lose_no_trial(
+        reference, tmp_path):
+    """The runner with no worker of its own; two join by --connect, as from other
+    machines; the first is killed during its trial, which the other then runs."""
+    protocol, rows = reference
+    endpoint = free_endpoint()
+    runner = subprocess.Popen([sys.executable, "-m", "sim.experiments", "run", str(protocol),
+                               "--workers", "0", "--listen", endpoint, "--out",
+                               str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+
+    def worker(name: str) -> subprocess.Popen:
+        log = (tmp_path / f"{name}.log").open("w")
+        return subprocess.Popen([sys.executable, "-m", "sim.experiments", "worker", "--connect",
+                                 endpoint, "--experiment", "small", "--out",
+                                 str(tmp_path / name)], cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT)
+
+    doomed = worker("doomed")
+    wait_for(lambda: "trial" in (tmp_path / "doomed.log").read_text(), 60,
+             "the first worker's trial")
+    arm_of_doomed = f"small-0-{socket.gethostname()}-{doomed.pid}"
+    wait_for(lambda: pgrep(arm_of_doomed), 30, "its episode")
+    time.sleep(2.0)  # mid-episode
+    doomed.kill()
+    survivor = worker("survivor")
+    output, _ = runner.communicate(timeout=400)
+    assert runner.returncode == 0, output
+    assert survivor.wait(60) == 0
+    assert re.search(r"worker \S+ went away with trial 0: back in the queue", output), output
+    assert results(tmp_path / "run") == rows
+    assert {r["worker"] for r in map(json.loads, (tmp_path / "run" / "results.jsonl")
+                                     .read_text().splitlines())} == \
+        {f"{socket.gethostname()}-{survivor.pid}"}
+    wait_for(lambda: not pgrep(arm_of_doomed), 30, "the killed worker's episode to stop")
+
+
+def pgrep(pattern: str) -> bool:
+    return subprocess.run(["pgrep", "-f", pattern], capture_output=True).returncode == 0
