@@ -329,13 +329,19 @@ def load(path: str | Path | None = None) -> Config:
     if path is None:
         return _checked(Config(), "<defaults>")
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, "config", ConfigError)
     return _checked(_build(Config, data, str(path), ""), str(path))
+
+
+def read_toml(path: Path, what: str, error: type[ValueError]) -> dict[str, Any]:
+    """The TOML file at `path`; `error` saying that the `what` file does not exist or is
+    not TOML."""
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{what} file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{path}: not valid TOML: {e}") from None
 
 
 def override(cfg: Config, settings: dict[str, Any], where: str = "--set") -> Config:

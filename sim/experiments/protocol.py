@@ -80,12 +80,7 @@ class Protocol:
 def load(path: str | Path) -> Protocol:
     """The protocol in the TOML file at `path`; ProtocolError naming what is wrong."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ProtocolError(f"protocol file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ProtocolError(f"{path}: not valid TOML: {e}") from None
+    data = config.read_toml(path, "protocol", ProtocolError)
 
     def fail(key: str, why: str) -> ProtocolError:
         return ProtocolError(f"{path}: {key}: {why}")
