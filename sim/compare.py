@@ -22,11 +22,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sim.scenarios import load_scenario
+from tendril.files import write_keeping_notes
 
 STRATEGIES = ("off", "constant", "proportional")
 PAIRS = (("off", "constant"), ("off", "proportional"), ("constant", "proportional"))
 ROOT = Path(__file__).resolve().parent.parent
-NOTES = "<!-- notes: kept when the report is regenerated -->"
 
 
 @dataclass(frozen=True)
@@ -167,14 +167,6 @@ def main(argv: list[str] | None = None) -> int:
 def write_report(path: Path, rows: list[tuple[Trial, dict]]) -> str:
     """Write the report to `path`, keeping the notes below its NOTES line."""
     return write_keeping_notes(path, report(rows))
-
-
-def write_keeping_notes(path: Path, text: str) -> str:
-    """Write `text` to `path`, followed by the notes below the NOTES line of the file there."""
-    old = path.read_text() if path.exists() else ""
-    notes = old[old.index(NOTES):] if NOTES in old else ""
-    path.write_text(text + ("\n" + notes if notes else ""))
-    return text
 
 
 if __name__ == "__main__":

@@ -32,10 +32,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.compare import ROOT, STRATEGIES, Trial, run_trials, write_keeping_notes
+from sim.compare import ROOT, STRATEGIES, Trial, run_trials
 from sim.scenarios import load_scenario
 from sim.workspace import sample
 from tendril.config import Config, Controller, Sim
+from tendril.files import write_keeping_notes
 from tendril.messages import Target
 
 SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)

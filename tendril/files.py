@@ -62,3 +62,15 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         with contextlib.suppress(OSError):
             temporary.unlink()
         raise disk_error(e, path, "write") from None
+
+
+NOTES = "<!-- notes: kept when the report is regenerated -->"
+"""In a generated report, the line below which the notes written by hand begin."""
+
+
+def write_keeping_notes(path: Path, text: str) -> str:
+    """Write `text` to `path`, followed by the notes below the NOTES line of the file there."""
+    old = path.read_text() if path.exists() else ""
+    notes = old[old.index(NOTES):] if NOTES in old else ""
+    write_atomic(path, text + ("\n" + notes if notes else ""))
+    return text

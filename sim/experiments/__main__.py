@@ -6,7 +6,8 @@
 
 `run` writes `<out>/results.jsonl` as the trials end (started again on the same --out it
 runs only what is left), then `<out>/results.csv` (every field of every trial) and
-`<out>/report.md`; a tracked doc is written only when --docs names it.
+`<out>/report.md`; a tracked doc is written only when --docs names it (its notes, below
+the line tendril.files.NOTES, kept).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from sim.experiments.runner import PROTOCOL, Runner, load_results
 from sim.experiments.stats import report
 from sim.experiments.worker import work
 from sim.scenarios import load_scenario
+from tendril.files import write_keeping_notes
 
 
 @cache
@@ -40,7 +42,7 @@ def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> s
     text = report(name, rows, reachable)
     (out / "report.md").write_text(text)
     if docs:
-        Path(docs).write_text(text)
+        write_keeping_notes(Path(docs), text)
     return text
 
 
