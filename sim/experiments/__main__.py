@@ -5,9 +5,9 @@
     python -m sim.experiments report RUN_DIR [--docs FILE]
 
 `run` writes `<out>/results.jsonl` as the trials end (started again on the same --out it
-runs only what is left), then `<out>/results.csv` (every field of every trial) and
-`<out>/report.md`; a tracked doc is written only when --docs names it (its notes, below
-the line tendril.files.NOTES, kept).
+runs only what is left), then `<out>/results.csv` (every field of every trial),
+`<out>/report.md` and its figures (sim.experiments.figures); a tracked doc is written
+only when --docs names it (its notes, below the line tendril.files.NOTES, kept).
 """
 
 from __future__ import annotations
@@ -15,12 +15,14 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
+import shutil
 import socket
 import sys
 from functools import cache
 from pathlib import Path
 
 from sim.experiments import protocol as protocols
+from sim.experiments.figures import draw
 from sim.experiments.runner import PROTOCOL, Runner, load_results
 from sim.experiments.stats import report
 from sim.experiments.worker import work
@@ -39,10 +41,20 @@ def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> s
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows({**r, "settings": ";".join(r["settings"])} for r in rows)
+    figures = draw(rows, reachable, out)
     text = report(name, rows, reachable)
-    (out / "report.md").write_text(text)
+
+    def with_figures(names: list[str]) -> str:
+        return text + "".join(f"\n![{f.stem}]({n})\n" for f, n in zip(figures, names,
+                                                                      strict=True))
+
+    (out / "report.md").write_text(with_figures([f.name for f in figures]))
     if docs:
-        write_keeping_notes(Path(docs), text)
+        doc = Path(docs)
+        beside = [f"{doc.stem}-{f.name}" for f in figures]
+        for f, name_there in zip(figures, beside, strict=True):
+            shutil.copyfile(f, doc.with_name(name_there))
+        write_keeping_notes(doc, with_figures(beside))
     return text
 
 
