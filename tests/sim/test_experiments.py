@@ -123,24 +123,13 @@ def reference(tmp_path_factory) -> tuple[object, list[dict]]:
     return protocol, rows
 
 
-def test_two_workers_beside_a_cpu_hog_give_the_same_results_as_one(reference, tmp_path):
-    protocol, rows = reference
-    with cpu_hog():
-        two = run(protocol, tmp_path / "two", workers=2)
-    assert two.returncode == 0, two.stdout + two.stderr
-    assert results(tmp_path / "two") == rows
-
-
-def test_workers_that_join_from_elsewhere_and_one_killed_mid_trial_lose_no_trial(
+def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_the_same(
         reference, tmp_path):
-    """The runner with no worker of its own; two join by --connect, as from other
-    machines; the first is killed during its trial, which the other then runs."""
+    """The runner with no worker of its own; two join by --connect, as from other machines,
+    and run the trials side by side beside a CPU hog; the first is killed during its
+    trial, which the other then runs too. The results are those of one worker alone."""
     protocol, rows = reference
     endpoint = free_endpoint()
-    runner = subprocess.Popen([sys.executable, "-m", "sim.experiments", "run", str(protocol),
-                               "--workers", "0", "--listen", endpoint, "--out",
-                               str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
 
     def worker(name: str) -> subprocess.Popen:
         log = (tmp_path / f"{name}.log").open("w")
@@ -149,22 +138,29 @@ def test_workers_that_join_from_elsewhere_and_one_killed_mid_trial_lose_no_trial
                                  str(tmp_path / name)], cwd=ROOT, stdout=log,
                                 stderr=subprocess.STDOUT)
 
-    doomed = worker("doomed")
-    wait_for(lambda: "trial" in (tmp_path / "doomed.log").read_text(), 60,
-             "the first worker's trial")
-    arm_of_doomed = f"small-0-{socket.gethostname()}-{doomed.pid}"
-    wait_for(lambda: pgrep(arm_of_doomed), 30, "its episode")
-    time.sleep(2.0)  # mid-episode
-    doomed.kill()
-    survivor = worker("survivor")
-    output, _ = runner.communicate(timeout=400)
+    with cpu_hog():
+        runner = subprocess.Popen(
+            [sys.executable, "-m", "sim.experiments", "run", str(protocol), "--workers", "0",
+             "--listen", endpoint, "--out", str(tmp_path / "run")], cwd=ROOT,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        doomed = worker("doomed")
+        wait_for(lambda: "trial" in (tmp_path / "doomed.log").read_text(), 60,
+                 "the first worker's trial")
+        survivor = worker("survivor")
+        trial = int(re.search(r"trial (\d+)", (tmp_path / "doomed.log").read_text()).group(1))
+        arm_of_doomed = f"small-{trial}-{socket.gethostname()}-{doomed.pid}"
+        wait_for(lambda: pgrep(arm_of_doomed), 30, "its episode")
+        time.sleep(2.0)  # mid-episode
+        doomed.kill()
+        output, _ = runner.communicate(timeout=400)
     assert runner.returncode == 0, output
     assert survivor.wait(60) == 0
-    assert re.search(r"worker \S+ went away with trial 0: back in the queue", output), output
+    assert re.search(rf"worker \S+ went away with trial {trial}: back in the queue", output), \
+        output
     assert results(tmp_path / "run") == rows
-    assert {r["worker"] for r in map(json.loads, (tmp_path / "run" / "results.jsonl")
-                                     .read_text().splitlines())} == \
-        {f"{socket.gethostname()}-{survivor.pid}"}
+    workers = {r["worker"] for r in map(json.loads, (tmp_path / "run" / "results.jsonl")
+                                        .read_text().splitlines())}
+    assert workers == {f"{socket.gethostname()}-{survivor.pid}"}
     wait_for(lambda: not pgrep(arm_of_doomed), 30, "the killed worker's episode to stop")
 
 
