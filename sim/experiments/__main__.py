@@ -5,7 +5,8 @@
     python -m sim.experiments report RUN_DIR [--docs FILE]
 
 `run` writes `<out>/results.jsonl` as the trials end (started again on the same --out it
-runs only what is left), then `<out>/results.csv` (every field of every trial),
+runs only what is left), then `<out>/results.csv` (every field of every trial, and its
+placement's tags),
 `<out>/report.md` and its figures (sim.experiments.figures); a tracked doc is written
 only when --docs names it (its notes, below the line tendril.files.NOTES, kept).
 """
@@ -35,12 +36,20 @@ def reachable(scenario: str, placement: int) -> bool:
     return load_scenario(scenario).placements[placement].reachable
 
 
+@cache
+def observable(scenario: str, placement: int) -> bool:
+    return load_scenario(scenario).placements[placement].observable
+
+
 def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> str:
     """results.csv and report.md in `out` (and the report at `docs`); the report's text."""
     with (out / "results.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        table = [{**r, "settings": ";".join(r["settings"]),
+                  "reachable": reachable(r["scenario"], r["placement"]),
+                  "observable": observable(r["scenario"], r["placement"])} for r in rows]
+        writer = csv.DictWriter(f, fieldnames=list(table[0]))
         writer.writeheader()
-        writer.writerows({**r, "settings": ";".join(r["settings"])} for r in rows)
+        writer.writerows(table)
     figures = draw(rows, reachable, out)
     text = report(name, rows, reachable)
 
