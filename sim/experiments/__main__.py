@@ -32,26 +32,29 @@ from tendril.files import write_keeping_notes
 
 
 @cache
-def reachable(scenario: str, placement: int) -> bool:
-    return load_scenario(scenario).placements[placement].reachable
+def tags(scenario: str, placement: int) -> tuple[bool, bool]:
+    """(reachable, observable) of a scenario's placement."""
+    place = load_scenario(scenario).placements[placement]
+    return place.reachable, place.observable
 
 
-@cache
-def observable(scenario: str, placement: int) -> bool:
-    return load_scenario(scenario).placements[placement].observable
+def group_of(scenario: str, placement: int) -> str | None:
+    """Table I's group of a placement; None when no sensor can see it."""
+    reachable, observable = tags(scenario, placement)
+    return None if not observable else "reachable" if reachable else "not reachable"
 
 
 def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> str:
     """results.csv and report.md in `out` (and the report at `docs`); the report's text."""
     with (out / "results.csv").open("w", newline="") as f:
         table = [{**r, "settings": ";".join(r["settings"]),
-                  "reachable": reachable(r["scenario"], r["placement"]),
-                  "observable": observable(r["scenario"], r["placement"])} for r in rows]
+                  **dict(zip(("reachable", "observable"), tags(r["scenario"], r["placement"]),
+                             strict=True))} for r in rows]
         writer = csv.DictWriter(f, fieldnames=list(table[0]))
         writer.writeheader()
         writer.writerows(table)
-    figures = draw(rows, reachable, out)
-    text = report(name, rows, reachable)
+    figures = draw(rows, group_of, out)
+    text = report(name, rows, group_of)
 
     def with_figures(names: list[str]) -> str:
         return text + "".join(f"\n![{f.stem}]({n})\n" for f, n in zip(figures, names,

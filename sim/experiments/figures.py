@@ -1,8 +1,8 @@
 """The figures of an experiment's report (matplotlib, PNG).
 
 - `strategies.png`: each trial's best distance in the reaching, per strategy, reachable
-  and not reachable targets apart as in Table I; a trial's strategies joined by a line
-  (the pairs the differences are taken over).
+  and not reachable targets apart as in Table I (those no sensor sees left out); a
+  trial's strategies joined by a line (the pairs the differences are taken over).
 - `placements.png`: the targets seen from above, a panel per scenario and strategy, each
   placement coloured by its mean best distance, a dot where every trial reached it, a cross where
   not; the arm's base at the centre.
@@ -10,16 +10,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 
-from sim.experiments.stats import STRATEGIES, pairing, values
+from sim.experiments.stats import GROUPS, STRATEGIES, Grouping, pairing, values
 from sim.scenarios import load_scenario
 
 FIGURES = ("strategies", "placements")
 
 
-def draw(rows: list[dict], reachable: Callable[[str, int], bool], folder: Path) -> list[Path]:
+def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
     """The figures of `rows` in `folder`; their paths."""
     import matplotlib
 
@@ -31,8 +30,8 @@ def draw(rows: list[dict], reachable: Callable[[str, int], bool], folder: Path) 
     paths = [folder / f"{name}.png" for name in FIGURES]
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
-    for ax, is_reachable in zip(axes, (True, False), strict=True):
-        group = [r for r in done if reachable(r["scenario"], r["placement"]) == is_reachable]
+    for ax, group_name in zip(axes, reversed(GROUPS), strict=True):
+        group = [r for r in done if group_of(r["scenario"], r["placement"]) == group_name]
         trials: dict[tuple, dict[str, float]] = {}
         for r in group:
             if r["best_distance_mm"] is not None:
@@ -47,8 +46,7 @@ def draw(rows: list[dict], reachable: Callable[[str, int], bool], folder: Path) 
             if mine:
                 ax.hlines(sum(mine) / len(mine), i - 0.25, i + 0.25, color="k", zorder=3)
         ax.set_xticks(range(len(strategies)), strategies)
-        ax.set_title(f"{'reachable' if is_reachable else 'not reachable'} targets "
-                     f"({len(trials)} trials)", fontsize=10)
+        ax.set_title(f"{group_name} targets ({len(trials)} trials)", fontsize=10)
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("best distance in the reaching, mm")
     fig.suptitle("Each trial's best distance; grey lines join one trial's strategies, "

@@ -1,6 +1,7 @@
 """The statistics of an experiment's trials, and its report beside the paper's Table I.
 
-Per cell and per group of targets (reachable or not, as Table I clusters them): mean,
+Per cell and per group of targets (reachable or not, as Table I clusters them, among the
+targets a sensor can see: with none seen the arm never reaches, whatever its strategy): mean,
 standard deviation and a 95% confidence interval (Student's t). Between strategies, as
 Table I compares them, "A vs B" is B's value minus A's (negative: B comes closer), paired
 over trials: the same sweep point, scenario, placement and seed; with a paired t-test
@@ -101,7 +102,12 @@ def values(rows: Iterable[dict], metric: str) -> list[float]:
     return [r[metric] for r in rows if not r["failure"] and r[metric] is not None]
 
 
-def report(name: str, rows: list[dict], reachable: Callable[[str, int], bool]) -> str:
+GROUPS = ("not reachable", "reachable")
+Grouping = Callable[[str, int], str | None]
+"""A placement's group of GROUPS by (scenario, placement index); None: not observable."""
+
+
+def report(name: str, rows: list[dict], group_of: Grouping) -> str:
     """The markdown report of an experiment's rows (sim.experiments.runner)."""
     failed = [r for r in rows if r["failure"]]
     points = sorted({tuple(r["settings"]) for r in rows})
@@ -118,40 +124,45 @@ def report(name: str, rows: list[dict], reachable: Callable[[str, int], bool]) -
         at = [r for r in rows if tuple(r["settings"]) == point]
         if len(points) > 1 or point:
             lines += [f"## Settings: {', '.join(point) or 'defaults'}", ""]
-        groups = {False: [r for r in at if not reachable(r["scenario"], r["placement"])],
-                  True: [r for r in at if reachable(r["scenario"], r["placement"])]}
+        groups = {g: [r for r in at if group_of(r["scenario"], r["placement"]) == g]
+                  for g in GROUPS}
+        unseen = {(r["scenario"], r["placement"]) for r in at
+                  if group_of(r["scenario"], r["placement"]) is None}
         lines += ["### Table I: best distance in the reaching, strategy against strategy", "",
                   "| target | " + " | ".join(f"{a} vs {b}" for a, b in PAIRS) + " |",
                   "|---" * (1 + len(PAIRS)) + "|"]
-        for is_reachable, group in groups.items():
+        for group_name, group in groups.items():
             cells = [paired(*pairs_of(group, "best_distance_mm", a, b)) for a, b in PAIRS]
-            lines.append(f"| {'reachable' if is_reachable else 'not reachable'} (here) | "
+            lines.append(f"| {group_name} (here) | "
                          + " | ".join(str(c) if c else "-" for c in cells) + " |")
-        for is_reachable in (False, True):
-            lines.append(f"| {'reachable' if is_reachable else 'not reachable'} (paper) | "
-                         + " | ".join("{:+.2f} ± {:.2f}".format(*PAPER_TABLE_I[p][is_reachable])
-                                      for p in PAIRS) + " |")
+        for group_name in GROUPS:
+            lines.append(f"| {group_name} (paper) | " + " | ".join(
+                "{:+.2f} ± {:.2f}".format(*PAPER_TABLE_I[p][group_name == "reachable"])
+                for p in PAIRS) + " |")
+        if unseen:
+            lines += ["", f"Left out: {len(unseen)} placements no sensor sees from any "
+                      "configuration (the exploration finds nothing, no strategy is used)."]
         lines += ["", "### Each strategy", "",
                   "| target | strategy | reached | " + " | ".join(METRICS.values()) + " |",
                   "|---" * (3 + len(METRICS)) + "|"]
-        for is_reachable, group in groups.items():
+        for group_name, group in groups.items():
             for strategy in STRATEGIES:
                 mine = [r for r in group if r["strategy"] == strategy]
                 if not mine:
                     continue
                 reached = sum(r["reached"] for r in mine if not r["failure"])
                 cells = [summary(values(mine, m)) for m in METRICS]
-                lines.append(f"| {'reachable' if is_reachable else 'not reachable'} | "
-                             f"{strategy} | {reached}/{len(mine)} | "
+                lines.append(f"| {group_name} | {strategy} | {reached}/{len(mine)} | "
                              + " | ".join(str(c) if c else "-" for c in cells) + " |")
         lines += ["", "### Each cell: best distance in the reaching (mm)", "",
-                  "| scenario | placement | reachable | "
+                  "| scenario | placement | target | "
                   + " | ".join(STRATEGIES) + " |", "|---" * (3 + len(STRATEGIES)) + "|"]
         for scenario, placement in sorted({(r["scenario"], r["placement"]) for r in at}):
             cell = [r for r in at if (r["scenario"], r["placement"]) == (scenario, placement)]
             cells = [summary(values([r for r in cell if r["strategy"] == s],
                                     "best_distance_mm")) for s in STRATEGIES]
-            lines.append(f"| {scenario} | {placement} | {reachable(scenario, placement)} | "
+            lines.append(f"| {scenario} | {placement} | "
+                         f"{group_of(scenario, placement) or 'not observable'} | "
                          + " | ".join(f"{c.mean:.2f} ± {c.sd:.2f}" if c else "-"
                                       for c in cells) + " |")
         lines.append("")
