@@ -29,7 +29,7 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
     strategies = [s for s in STRATEGIES if any(r["strategy"] == s for r in done)]
     paths = [folder / f"{name}.png" for name in FIGURES]
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     for ax, group_name in zip(axes, reversed(GROUPS), strict=True):
         group = [r for r in done if group_of(r["scenario"], r["placement"]) == group_name]
         trials: dict[tuple, dict[str, float]] = {}
