@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import statistics
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sim.scenarios import load_scenario
+from tendril.bus import free_endpoint
 from tendril.files import write_keeping_notes
 
 STRATEGIES = ("off", "constant", "proportional")
@@ -39,16 +39,10 @@ class Trial:
     strategy: str
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def run_trial(trial: Trial, out: Path, seed: int, settings: Sequence[str] = ()) -> dict:
     folder = out / f"{Path(trial.scenario).stem}-{trial.placement:02d}-{trial.strategy}"
     cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--quiet", "--overwrite",
-           "--listen", _free_endpoint(), "--out", str(folder), "--timeout", "600",
+           "--listen", free_endpoint(), "--out", str(folder), "--timeout", "600",
            "--scenario", trial.scenario, "--placement", str(trial.placement),
            "--strategy", trial.strategy, "--seed", str(seed),
            *(f"--set={item}" for item in settings),

@@ -12,6 +12,7 @@ passes the router's access control: a peer link between agents would bypass it.
 from __future__ import annotations
 
 import json
+import socket
 import time
 from collections.abc import Callable, Sequence
 
@@ -46,6 +47,13 @@ def await_history(changes: Callable[[], object], stopping: Callable[[], bool] = 
         if (state := changes()) != seen:
             seen, quiet_since = state, now
         time.sleep(0.01)
+
+
+def free_endpoint() -> str:
+    """A TCP endpoint on 127.0.0.1 at a port free now, for a router of this machine alone."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 class BusError(RuntimeError):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -15,15 +14,10 @@ from pathlib import Path
 import pytest
 
 from tendril import bus, keys
+from tendril.bus import free_endpoint
 from tendril.messages import Message, decode
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def wait_for(predicate: Callable[[], object], timeout_s: float, what: str) -> object:

@@ -17,7 +17,6 @@ import argparse
 import csv
 import datetime
 import shutil
-import socket
 import sys
 from functools import cache
 from pathlib import Path
@@ -28,6 +27,7 @@ from sim.experiments.runner import PROTOCOL, Runner, load_results
 from sim.experiments.stats import report
 from sim.experiments.worker import work
 from sim.scenarios import load_scenario
+from tendril.bus import free_endpoint
 from tendril.files import write_keeping_notes
 
 
@@ -68,12 +68,6 @@ def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> s
             shutil.copyfile(f, doc.with_name(name_there))
         write_keeping_notes(doc, with_figures(beside))
     return text
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def main(argv: list[str] | None = None) -> int:
