@@ -12,6 +12,7 @@ passes the router's access control: a peer link between agents would bypass it.
 from __future__ import annotations
 
 import json
+import os
 import socket
 import time
 from collections.abc import Callable, Sequence
@@ -61,9 +62,18 @@ class BusError(RuntimeError):
 
 
 def _config(mode: str, connect: Sequence[str], listen: Sequence[str]) -> zenoh.Config:
+    if os.environ.get("RUST_LOG"):  # Zenoh's own log (links, leases) to stderr, on request
+        zenoh.init_log_from_env_or("error")
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    if mode != "client":
+        # Peers and the router pass on what they hear of others' links (multihop gossip),
+        # so that a link lost between two agents that both keep their router's (a lease run
+        # out while one was stopped, a connection reset) is made again within a second. With
+        # one hop nobody hears of the loss, and the two never speak again (eclipse-zenoh
+        # 1.10.2; tests/test_faults.py cuts such links).
+        cfg.insert_json5("scouting/gossip/multihop", "true")
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:  # exit_on_failure: a peer's open waits for its router, or fails

@@ -38,7 +38,7 @@ class Episode:
 
     def __init__(self, out: Path, *args: str) -> None:
         self.out = out
-        endpoint = free_endpoint()
+        self.endpoint = endpoint = free_endpoint()
         self.launcher = Launch("--sim", "--listen", endpoint, "--out", str(out), *SHORT, *args)
         self.launcher.wait_line("router on", timeout_s=30)
         self.session = bus.open_session(endpoint, "client")
@@ -122,10 +122,33 @@ def test_each_agent_killed_in_turn_resumes_into_the_same_episode(baseline, tmp_p
     assert not (tmp_path / "run" / "journal").exists()  # the episode over, none is needed
 
 
-def test_a_knowledge_agent_paused_for_8_s_changes_nothing(baseline, tmp_path):
+def cut_peer_links(pid: int, router: str) -> int:
+    """Close every TCP connection of process `pid` but its router's (`ss -K`, as a reset
+    by the network would): its links to the other agents. How many were cut."""
+    router_port = ":" + router.rsplit(":", 1)[1]
+    listed = subprocess.run(["ss", "-tnpH", "state", "established"], capture_output=True,
+                            text=True, check=True).stdout.splitlines()
+    links = [(mine, theirs) for mine, theirs in
+             (line.split()[2:4] for line in listed if f"pid={pid}," in line)
+             if not mine.endswith(router_port) and not theirs.endswith(router_port)]
+    for mine, theirs in links:
+        subprocess.run(["ss", "-K", "-tn", "src", mine, "dst", theirs], capture_output=True)
+    left = subprocess.run(["ss", "-tnH", "state", "established"], capture_output=True,
+                          text=True, check=True).stdout.split("\n")
+    if not links or any(line.split()[2:4] == [mine, theirs]
+                        for line in left if line for mine, theirs in links):
+        pytest.skip("`ss -K` cannot close sockets here (it needs iproute2, root and a kernel "
+                    "with CONFIG_INET_DIAG_DESTROY)")
+    return len(links)
+
+
+def test_a_knowledge_agent_paused_for_8_s_then_cut_off_from_its_peers_changes_nothing(
+        baseline, tmp_path):
     """SIGSTOP for 8 s in the exploration (four lockstep time-outs, so the stages send their
     ticks again meanwhile): the simulator waits for its records, and reach's question comes
-    after; the episode is the clean one."""
+    after. Later every link of the knowledge agent to another agent is reset, its router's
+    kept: the links are made again (tendril.bus, multihop gossip), what was on them is sent
+    again, and the episode is the clean one."""
     episode = Episode(tmp_path / "run", "--without", "rerun_bridge")
     pid = episode.pid("knowledge")
     episode.at_tick(400)
@@ -135,6 +158,8 @@ def test_a_knowledge_agent_paused_for_8_s_changes_nothing(baseline, tmp_path):
     time.sleep(7.5)
     assert episode.tick == paused_at, "the world moved on without the knowledge base"
     os.kill(pid, signal.SIGCONT)
+    episode.at_tick(500)
+    assert cut_peer_links(pid, episode.endpoint) >= 5  # one to each other stage
     summary, goals, knowledge = episode.finish()
     assert (summary, goals, knowledge) == baseline
 
