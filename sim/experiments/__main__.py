@@ -3,12 +3,17 @@
     python -m sim.experiments run PROTOCOL.toml [--workers N] [--out DIR] [--docs FILE]
     python -m sim.experiments worker --connect ENDPOINT --experiment NAME [--out DIR]
     python -m sim.experiments report RUN_DIR [--docs FILE]
+    python -m sim.experiments trace PROTOCOL.toml --scenario S --placement N [--seed K]
 
 `run` writes `<out>/results.jsonl` as the trials end (started again on the same --out it
 runs only what is left), then `<out>/results.csv` (every field of every trial, and its
 placement's tags),
 `<out>/report.md` and its figures (sim.experiments.figures); a tracked doc is written
 only when --docs names it (its notes, below the line tendril.files.NOTES, kept).
+
+`trace` runs one cell's trials, a strategy each, with the Rerun bridge on, and draws the
+paper's figures of a trial (sim.experiments.figures.draw_trace) in `<out>/`, each
+strategy's run folder (and its `recording.rrd`) in `<out>/<strategy>/`.
 """
 
 from __future__ import annotations
@@ -22,9 +27,10 @@ from functools import cache
 from pathlib import Path
 
 from sim.experiments import protocol as protocols
-from sim.experiments.figures import draw
+from sim.experiments.figures import draw, draw_trace
 from sim.experiments.runner import PROTOCOL, Runner, load_results
 from sim.experiments.stats import report
+from sim.experiments.trace import TraceError, cell_specs, trace_cell
 from sim.experiments.worker import work
 from sim.scenarios import load_scenario
 from tendril.bus import free_endpoint
@@ -70,6 +76,23 @@ def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> s
     return text
 
 
+def run_trace(chosen: protocols.Protocol, args: argparse.Namespace, out: Path) -> int:
+    seed = chosen.seed if args.seed is None else args.seed
+    try:
+        traces = trace_cell(cell_specs(chosen, args.scenario, args.placement, seed), out)
+    except TraceError as e:
+        print(f"sim.experiments: {e}", file=sys.stderr)
+        return 2
+    figures = draw_trace(traces, out)
+    if args.docs:
+        doc = Path(args.docs)
+        for f in figures:
+            shutil.copyfile(f, doc.with_name(f"{doc.stem}-trace-{f.name}"))
+    print(f"sim.experiments: figures {', '.join(str(f) for f in figures)}; recordings "
+          f"{', '.join(str(out / t.spec.strategy / 'recording.rrd') for t in traces)}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim.experiments", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -93,6 +116,16 @@ def main(argv: list[str] | None = None) -> int:
     again = commands.add_parser("report", help="write the report of a run folder again")
     again.add_argument("run_dir")
     again.add_argument("--docs", metavar="FILE", help="also write the report there")
+    trace = commands.add_parser("trace", help="one cell's trials tick by tick, and their "
+                                "figures")
+    trace.add_argument("protocol", help="the protocol's TOML file")
+    trace.add_argument("--scenario", required=True, help="one of the protocol's scenarios")
+    trace.add_argument("--placement", type=int, required=True, help="its placement's index")
+    trace.add_argument("--seed", type=int, help="one of the protocol's seeds (default: its "
+                       "first)")
+    trace.add_argument("--out", help="the folder (default: runs/<name>-trace-<time>)")
+    trace.add_argument("--docs", metavar="FILE", help="also copy the figures beside this "
+                       "file, as <its stem>-trace-<figure>.png")
     args = parser.parse_args(argv)
 
     if args.command == "worker":
@@ -114,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim.experiments: {e}", file=sys.stderr)
         return 2
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    if args.command == "trace":
+        return run_trace(chosen, args, Path(args.out or f"runs/{chosen.name}-trace-{stamp}"))
     out = Path(args.out or f"runs/{chosen.name}-{stamp}")
     rows = Runner(chosen, out, args.listen or free_endpoint()).run(args.workers)
     print(write_outputs(out, chosen.name, rows, args.docs))

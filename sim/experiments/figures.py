@@ -6,24 +6,45 @@
 - `placements.png`: the targets seen from above, a panel per scenario and strategy, each
   placement coloured by its mean best distance, a dot where every trial reached it, a cross where
   not; the arm's base at the centre.
+
+The figures of one traced cell (sim.experiments.trace), after the paper's of a trial:
+- `exploration.png`: the tip's circumnutation orbit seen from above, and the targets.
+- `sections.png`: each section's bending angle and curvature over the episode.
+- `reaching.png`: the gap to the target, the tip's speed, each section's curvature and
+  the arm's bending angle over the reaching, the strategies overlaid.
+- `observation.png`: the closest point each reading implies against the true one.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from sim.experiments.stats import GROUPS, STRATEGIES, Grouping, pairing, values
+from sim.experiments.trace import Trace
 from sim.scenarios import load_scenario
 
 FIGURES = ("strategies", "placements")
+TRACE_FIGURES = ("exploration", "sections", "reaching", "observation")
+STYLES = ("-", "--", ":")
+"""One line style per section, proximal first."""
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
     """The figures of `rows` in `folder`; their paths."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     done = [r for r in rows if not r["failure"]]
     strategies = [s for s in STRATEGIES if any(r["strategy"] == s for r in done)]
@@ -86,5 +107,104 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
     fig.suptitle("Targets from above (the arm's base +). Dot: every trial reached; cross: "
                  "not every; grey: nothing sensed", fontsize=9)
     fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def draw_trace(traces: list[Trace], folder: Path) -> list[Path]:
+    """The figures of one cell's traces (a strategy each) in `folder`; their paths."""
+    plt = _pyplot()
+    paths = [folder / f"{name}.png" for name in TRACE_FIGURES]
+    first = traces[0]
+    spec = first.spec
+    cell = f"{spec.scenario} placement {spec.placement}, seed {spec.seed}, {spec.physics}"
+
+    fig, ax = plt.subplots(figsize=(5.6, 5.2))
+    explored = first.tip_mm[: first.reach_tick]
+    orbit = ax.scatter(explored[:, 0], explored[:, 1], c=first.t_s[: first.reach_tick], s=3,
+                       cmap="viridis")
+    for target in first.targets:
+        x, y, _ = target.center_mm
+        ax.add_patch(plt.Circle((x, y), target.radius_mm, fill=False, color="tab:red"))
+    ax.scatter(0, 0, s=40, c="k", marker="+")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("x, mm")
+    ax.set_ylabel("y, mm")
+    ax.grid(alpha=0.3)
+    fig.colorbar(orbit, ax=ax, label="time, s")
+    ax.set_title(f"Circumnutation: the tip from above ({cell}); targets red", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.6), sharex=True)
+    angle, curvature = first.sections()
+    for j in range(angle.shape[1]):
+        top.plot(first.t_s, np.degrees(angle[:, j]), STYLES[j % 3], label=f"section {j + 1}")
+        bottom.plot(first.t_s, curvature[:, j] * 1e3, STYLES[j % 3])
+    for ax in (top, bottom):
+        ax.axvline(first.reach_tick * first.cfg.sim.tick_s, color="0.5", lw=0.8)
+        ax.grid(alpha=0.3)
+    top.set_ylabel("bending angle, deg")
+    bottom.set_ylabel("curvature, 1/m")
+    bottom.set_xlabel("time, s (grey: the reaching begins)")
+    top.legend(fontsize=8)
+    top.set_title(f"Each section's bend, {spec.strategy} ({cell})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for colour, trace in zip(("tab:blue", "tab:orange", "tab:green"), traces, strict=False):
+        reach = slice(trace.reach_tick, None)
+        t = trace.t_s[reach] - trace.reach_tick * trace.cfg.sim.tick_s
+        axes[0].plot(t, trace.distance_mm[reach], color=colour, label=trace.spec.strategy)
+        axes[1].plot(t, trace.tip_speed_mm_per_s()[reach], color=colour)
+        for j, column in enumerate(trace.sections()[1][reach].T):
+            axes[2].plot(t, column * 1e3, STYLES[j % 3], color=colour)
+        axes[3].plot(t, np.degrees(trace.arm_bend_rad()[reach]), color=colour)
+    for ax, label in zip(axes, ("gap to the target, mm", "tip speed, mm/s",
+                                "curvature, 1/m (sections\n1-3: solid, dashed, dotted)",
+                                "arm bending angle, deg"), strict=True):
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("time since the reaching began, s")
+    axes[0].set_title(f"The reaching, strategy against strategy ({cell})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(paths[2], dpi=110)
+    plt.close(fig)
+
+    fig, (ax, ranges) = plt.subplots(1, 2, figsize=(10.5, 5.0))
+    origins, sensed, true = first.observations()
+    for a, b in zip(sensed, true, strict=True):
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="0.8", lw=0.5, zorder=1)
+    ax.scatter(sensed[:, 0], sensed[:, 1], s=5, label="sensed (on the axis)", zorder=2)
+    ax.scatter(true[:, 0], true[:, 1], s=5, label="true", zorder=3)
+    for target in first.targets:
+        x, y, _ = target.center_mm
+        ax.add_patch(plt.Circle((x, y), target.radius_mm, fill=False, color="tab:red"))
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("x, mm")
+    ax.set_ylabel("y, mm")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    apart = np.linalg.norm(sensed - true, axis=1)
+    ax.set_title(f"Closest point, from above: apart by {np.median(apart):.1f} mm (median)"
+                 if len(apart) else "No reading saw a target", fontsize=9)
+    sensed_mm = np.linalg.norm(sensed - origins, axis=1)
+    true_mm = np.linalg.norm(true - origins, axis=1)
+    ranges.scatter(true_mm, sensed_mm, s=5)
+    top = max([*sensed_mm, *true_mm, 1.0])
+    ranges.plot([0, top], [0, top], color="0.5", lw=0.8)
+    ranges.set_xlabel("true distance from the sensor to the target, mm")
+    ranges.set_ylabel("range sensed, mm")
+    ranges.grid(alpha=0.3)
+    ranges.set_title(f"{len(sensed)} readings: sensed range against the true one", fontsize=9)
+    fig.suptitle(f"What the readings tell of the target ({cell})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(paths[3], dpi=110)
     plt.close(fig)
     return paths

@@ -11,10 +11,12 @@ mean, the gap's standard deviation and the tip's mean speed.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+from tendril.messages import SimTruth
 
 SETTLE_S = 1.0
 """The final stretch of an episode whose stability is measured."""
@@ -32,9 +34,9 @@ class Measured:
 NOTHING = Measured(None, None, None, None, None)
 
 
-def measure(truth: Mapping[int, tuple[float, Sequence[float]]], reach_tick: int | None,
-            end_tick: int, tick_s: float, contact_mm: float) -> Measured:
-    """The measures of one lockstep episode: `truth` maps each tick to its (gap, tip);
+def measure(truth: Mapping[int, SimTruth], reach_tick: int | None, end_tick: int,
+            tick_s: float, contact_mm: float) -> Measured:
+    """The measures of one lockstep episode: `truth` maps each tick to its `sim/truth`;
     the reaching starts at `reach_tick` (None: it never did) and the episode ends at
     `end_tick`."""
     if reach_tick is None:
@@ -42,16 +44,16 @@ def measure(truth: Mapping[int, tuple[float, Sequence[float]]], reach_tick: int 
     ticks = [n for n in range(reach_tick, end_tick + 1) if n in truth]
     if not ticks:
         return NOTHING
-    gaps = np.array([truth[n][0] for n in ticks])
+    gaps = np.array([truth[n].distance_mm for n in ticks])
     contact = next((n for n, g in zip(ticks, gaps, strict=True) if g <= contact_mm), None)
     settle = [n for n in ticks if n > end_tick - SETTLE_S / tick_s]
-    tips = np.array([truth[n][1] for n in settle], float)
+    tips = np.array([truth[n].tip_mm for n in settle], float)
     speeds = np.linalg.norm(np.diff(tips, axis=0), axis=1) / tick_s
     return Measured(
         best_distance_mm=float(gaps.min()),
         reach_time_s=None if contact is None else (contact - reach_tick) * tick_s,
         tip_sd_mm=float(math.sqrt(np.mean(np.sum((tips - tips.mean(axis=0)) ** 2, axis=1)))),
-        distance_sd_mm=float(np.std([truth[n][0] for n in settle])),
+        distance_sd_mm=float(np.std([truth[n].distance_mm for n in settle])),
         tip_speed_mm_per_s=float(speeds.mean()) if len(speeds) else 0.0,
     )
 

@@ -47,7 +47,7 @@ class Observer:
     """The truth and the phase of one trial's arm, heard as they come."""
 
     def __init__(self, session: zenoh.Session, arm: str) -> None:
-        self.truth: dict[int, tuple[float, tuple[float, ...]]] = {}
+        self.truth: dict[int, SimTruth] = {}
         self.reach_tick: int | None = None
         self.lock = threading.Lock()
         self.subscribers = [
@@ -63,7 +63,7 @@ class Observer:
         except BadPayload:
             return
         with self.lock:
-            self.truth.setdefault(truth.tick, (truth.distance_mm, truth.tip_mm))
+            self.truth.setdefault(truth.tick, truth)
 
     def _phase(self, sample: zenoh.Sample) -> None:
         try:
@@ -79,16 +79,15 @@ class Observer:
             s.undeclare()
 
 
-def run_trial(session: zenoh.Session, endpoint: str, spec: TrialSpec, out: Path,
-              worker: str) -> TrialResult:
-    """Run `spec` as one episode (its launcher's run folder under `out`) and measure it."""
-    arm = f"{spec.experiment}-{spec.index}-{worker}"
-    folder = out / f"{spec.index:05d}"
+def run_episode(session: zenoh.Session, endpoint: str, spec: TrialSpec, folder: Path, arm: str,
+                *, recorded: bool = False) -> tuple[subprocess.CompletedProcess | None, Observer]:
+    """`spec`'s episode on `arm`, its launcher's run folder `folder` (with the Rerun bridge's
+    recording if `recorded`): how the launcher ended (None: it did not in time) and what
+    was heard of the arm."""
     observer = Observer(session, arm)
-    started = time.monotonic()
     cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--connect", endpoint,
            "--arm", arm, "--out", str(folder), "--overwrite", "--quiet",
-           "--timeout", str(TRIAL_TIMEOUT_S), "--without", "rerun_bridge",
+           "--timeout", str(TRIAL_TIMEOUT_S), *(() if recorded else ("--without", "rerun_bridge")),
            "--scenario", spec.scenario, "--placement", str(spec.placement),
            "--strategy", spec.strategy, "--seed", str(spec.seed), "--physics", spec.physics,
            *(f"--set={s}" for s in spec.settings)]
@@ -99,6 +98,15 @@ def run_trial(session: zenoh.Session, endpoint: str, spec: TrialSpec, out: Path,
     except subprocess.TimeoutExpired:
         done = None
     observer.close()
+    return done, observer
+
+
+def run_trial(session: zenoh.Session, endpoint: str, spec: TrialSpec, out: Path,
+              worker: str) -> TrialResult:
+    """Run `spec` as one episode (its launcher's run folder under `out`) and measure it."""
+    started, folder = time.monotonic(), out / f"{spec.index:05d}"
+    done, observer = run_episode(session, endpoint, spec, folder,
+                                 f"{spec.experiment}-{spec.index}-{worker}")
     wall_s = time.monotonic() - started
 
     def failed(why: str) -> TrialResult:

@@ -8,11 +8,16 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from scipy import stats as scipy_stats
 
+from agents import rerun_bridge as rb
 from sim.experiments import protocol as protocols
+from sim.experiments.figures import draw_trace
 from sim.experiments.stats import paired, pairs_of, summary
+from sim.experiments.trace import TraceError, cell_specs, section_bends, trace_cell
+from tests.agents.test_rerun_bridge import read
 from tests.conftest import ROOT, free_endpoint, wait_for
 from tests.test_lockstep import cpu_hog
 
@@ -166,3 +171,52 @@ def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_t
 
 def pgrep(pattern: str) -> bool:
     return subprocess.run(["pgrep", "-f", pattern], capture_output=True).returncode == 0
+
+
+def test_each_section_s_bend_is_read_off_the_backbone_of_a_known_arc():
+    """Three planar sections of 100 mm bent to 2, 5 and 8 per metre (the tangent turning
+    smoothly from one to the next), 10 points each, the whole tilted out of the xz-plane."""
+    kappa, per = np.array([2e-3, 5e-3, 8e-3]), 10
+    steps = np.repeat(kappa, per) * 10.0  # the tangent's turn along each 10 mm chord
+    heading = np.concatenate([[0.0], np.cumsum(steps)])[:-1] + steps / 2
+    chords = 10.0 * np.stack([np.sin(heading), np.zeros_like(heading), np.cos(heading)], 1)
+    tilt = np.array([[1.0, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]])
+    backbone = np.vstack([[0.0, 0, 0], np.cumsum(chords, axis=0)]) @ tilt.T
+    angle, curvature = section_bends(backbone[None], 3)
+    assert curvature[0] == pytest.approx(kappa, rel=1e-9)
+    assert angle[0] == pytest.approx(kappa * 100.0, rel=1e-9)
+    with pytest.raises(TraceError, match="31 chords does not split into 2"):
+        section_bends(np.vstack([backbone, backbone[-1:] + 1.0]), 2)
+
+
+def test_a_cell_not_in_the_protocol_is_refused_naming_its_cells(reference):
+    protocol, _ = reference
+    done = subprocess.run([sys.executable, "-m", "sim.experiments", "trace", str(protocol),
+                           "--scenario", "default", "--placement", "5"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "no trial of default placement 5 seed 3: its cells are default 0" in done.stderr
+
+
+def test_a_traced_cell_is_the_protocol_s_trials_with_their_figures_and_recordings(
+        reference, tmp_path):
+    """The small protocol's cell traced: each strategy's trace is its trial's episode (the
+    same best distance, to the bit), the four figures are drawn, and each strategy's Rerun
+    recording holds the sections' curvature over the episode."""
+    protocol, rows = reference
+    traces = trace_cell(cell_specs(protocols.load(protocol), "default", 0, 3), tmp_path)
+    assert [t.spec.strategy for t in traces] == [r["strategy"] for r in rows]
+    for trace, row in zip(traces, rows, strict=True):
+        assert len(trace.tip_mm) == row["ticks"] + 1
+        assert float(trace.distance_mm[trace.reach_tick:].min()) == row["best_distance_mm"]
+        origins, sensed, true = trace.observations()
+        assert len(sensed) == sum(r.sensed_mm is not None for r in trace.records) > 100
+        ranges = np.linalg.norm(sensed - origins, axis=1)
+        assert np.allclose(ranges, [r.sensed_mm for r in trace.records if r.sensed_mm])
+        (target,) = trace.targets
+        on_it = np.linalg.norm(true - target.center_mm, axis=1)
+        assert np.allclose(on_it, target.radius_mm)  # the true points are on the surface
+        recorded = read(tmp_path / row["strategy"] / rb.RECORDING)[rb.CURVATURE]
+        assert max(r["tick"] for r in recorded if "tick" in r) > 0.9 * row["ticks"]
+    for figure in draw_trace(traces, tmp_path):
+        assert figure.read_bytes()[:4] == b"\x89PNG", figure
