@@ -34,6 +34,8 @@ METRICS = {
     "distance_sd_mm": "distance SD, last 1 s (mm)",
     "tip_speed_mm_per_s": "tip speed, last 1 s (mm/s)",
 }
+STABILITY = ("tip_sd_mm", "distance_sd_mm", "tip_speed_mm_per_s")
+"""The steadiness the paper credits to proportional pulling, tested pair by pair too."""
 CONFIDENCE = 0.95
 
 
@@ -142,6 +144,14 @@ def report(name: str, rows: list[dict], group_of: Grouping) -> str:
         if unseen:
             lines += ["", f"Left out: {len(unseen)} placements no sensor sees from any "
                       "configuration (the exploration finds nothing, no strategy is used)."]
+        lines += ["", "### Stability, strategy against strategy", "",
+                  "| target | measure | " + " | ".join(f"{a} vs {b}" for a, b in PAIRS) + " |",
+                  "|---" * (2 + len(PAIRS)) + "|"]
+        for group_name, group in groups.items():
+            for metric in STABILITY:
+                cells = [paired(*pairs_of(group, metric, a, b)) for a, b in PAIRS]
+                lines.append(f"| {group_name} | {METRICS[metric]} | "
+                             + " | ".join(str(c) if c else "-" for c in cells) + " |")
         lines += ["", "### Each strategy", "",
                   "| target | strategy | reached | " + " | ".join(METRICS.values()) + " |",
                   "|---" * (3 + len(METRICS)) + "|"]
