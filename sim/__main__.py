@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from sim.world import Reading, placement_of, world_for
+from sim.world import Reading, placed_targets, placement_of, world_for
 from tendril import keys
 from tendril.agent import LOG_DROPS_EVERY, LOG_FIRST_DROPS, Agent, every, on
 from tendril.journal import JournalError
@@ -68,7 +68,7 @@ class Simulator(Agent):
                       "physics", self.cfg.sim.scenario, placement.name, placement.reachable,
                       placement.observable,
                       "lockstep" if self.cfg.sim.lockstep else "realtime", self.cfg.sim.physics)
-        self.world = world_for(self.cfg, placement.targets)
+        self.world = world_for(self.cfg, placed_targets(self.cfg))
         self.goal_mm = np.zeros(MOTORS)
         """The goal the motors follow, taken through `limited`..."""
         self.wanted_mm = np.zeros(MOTORS)

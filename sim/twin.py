@@ -39,7 +39,7 @@ from sim.vl53l0x_emulator import (
     EmulatedTCA9548A,
     EmulatedVL53L0X,
 )
-from sim.world import Scene, placement_of
+from sim.world import Scene, placed_targets
 from tendril import keys
 from tendril.agent import Agent, every
 from tendril.config import Sensors
@@ -84,8 +84,7 @@ class Twin(Agent):
             self.fail(f"the I2C socket path {socket_path} is longer than a Unix socket "
                       f"path can be ({MAX_SOCKET_PATH} bytes): pick a shorter --out")
             return
-        placement = placement_of(cfg)
-        self.scene = Scene(cfg, placement.targets)
+        self.scene = Scene(cfg, placed_targets(cfg))
         rng = np.random.default_rng(cfg.sim.seed)
         turn = motors.ticks_per_rev
         self.rest_ticks = rng.integers(-REST_TURNS * turn, REST_TURNS * turn, len(motors.ids))
@@ -103,7 +102,7 @@ class Twin(Agent):
                       f"{', '.join(map(str, cfg.sensors.mux_channels))}")
         self.log.info("servos %s at %d baud on %s (-> %s); sensors at %s on %s; scenario %s, "
                       "placement %s", list(motors.ids), motors.baudrate, self.tty,
-                      self.bus.port, where, socket_path, cfg.sim.scenario, placement.name)
+                      self.bus.port, where, socket_path, cfg.sim.scenario, cfg.sim.placement)
 
     @every(lambda cfg: cfg.sim.tick_s)
     def follow(self) -> None:

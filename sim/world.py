@@ -31,6 +31,9 @@ from tendril.messages import MOTORS, MotorState, Proximity, SimTruth, Target
 if TYPE_CHECKING:
     from sim.physical_world import PhysicalWorld
 
+TARGET_JITTER_STREAM = 1
+"""The targets' jitter draws from the seed's stream 1 (the sensors' noise from its own)."""
+
 
 @dataclass(frozen=True)
 class Reading:
@@ -62,6 +65,17 @@ def placement_of(cfg: Config) -> Placement:
         raise ScenarioError(f"{scenario.path}: sim.placement = {cfg.sim.placement}, but the "
                             f"scenario has {len(scenario.placements)} placements")
     return scenario.placements[cfg.sim.placement]
+
+
+def placed_targets(cfg: Config) -> tuple[Target, ...]:
+    """The episode's targets: its placement's, each jittered by sim.target_jitter_mm (a
+    normal draw per axis from the seed's own stream, apart from the sensors' noise)."""
+    targets = placement_of(cfg).targets
+    if not cfg.sim.target_jitter_mm:
+        return targets
+    rng = np.random.default_rng([cfg.sim.seed, TARGET_JITTER_STREAM])
+    return tuple(Target(center_mm=tuple(float(c) for c in np.add(t.center_mm, rng.normal(
+        0.0, cfg.sim.target_jitter_mm, 3))), radius_mm=t.radius_mm) for t in targets)
 
 
 class Scene:

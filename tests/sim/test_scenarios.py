@@ -10,6 +10,8 @@ import pytest
 
 from sim import scenarios as sc
 from sim.workspace import sample
+from sim.world import placed_targets, placement_of
+from tendril import config
 from tendril.config import Config, Sensors
 from tendril.kinematics import body_radius_mm
 from tendril.messages import Target
@@ -178,3 +180,22 @@ def test_empty_placements_and_missing_files(tmp_path: Path) -> None:
         sc.load_scenario("nosuch")
     with pytest.raises(sc.ScenarioError, match=r"gone\.toml does not exist"):
         sc.load_scenario(tmp_path / "gone.toml")
+
+
+def test_targets_are_jittered_by_the_seed_alone_and_only_when_asked():
+    """sim.target_jitter_mm moves each target by a draw of the seed's own stream: the same
+    seed the same world, another seed another, 0 the scenario's."""
+    nominal = placement_of(config.load()).targets
+    assert placed_targets(config.load()) == nominal
+    jittered = {seed: placed_targets(config.override(
+        config.load(), {"sim.target_jitter_mm": 2.0, "sim.seed": seed})) for seed in (1, 2)}
+    again = placed_targets(config.override(config.load(), {"sim.target_jitter_mm": 2.0,
+                                                           "sim.seed": 1}))
+    assert again == jittered[1] != jittered[2]
+    for targets in jittered.values():
+        moved = [np.subtract(t.center_mm, n.center_mm) for t, n in zip(targets, nominal,
+                                                                      strict=True)]
+        assert all(0 < np.linalg.norm(m) < 12.0 for m in moved), moved
+        assert [t.radius_mm for t in targets] == [n.radius_mm for n in nominal]
+    with pytest.raises(config.ConfigError, match=r"'sim\.target_jitter_mm' must not be negative"):
+        config.override(config.load(), {"sim.target_jitter_mm": -1.0})
