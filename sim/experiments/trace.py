@@ -26,7 +26,7 @@ from sim.experiments.protocol import Protocol, trial_config
 from sim.experiments.worker import run_episode
 from tendril import bus, kinematics
 from tendril.config import Config
-from tendril.messages import KnowledgeRecord, SimTruth, TrialSpec
+from tendril.messages import KnowledgeRecord, SimTruth, Target, TrialSpec
 
 FloatArray = NDArray[np.float64]
 
@@ -47,7 +47,7 @@ class Trace:
     backbone_mm: FloatArray
     """(ticks, points, 3)"""
     distance_mm: FloatArray
-    targets: tuple
+    targets: tuple[Target, ...]
     records: list[KnowledgeRecord]
 
     @property
