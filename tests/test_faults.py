@@ -10,6 +10,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -125,6 +126,8 @@ def test_each_agent_killed_in_turn_resumes_into_the_same_episode(baseline, tmp_p
 def cut_peer_links(pid: int, router: str) -> int:
     """Close every TCP connection of process `pid` but its router's (`ss -K`, as a reset
     by the network would): its links to the other agents. How many were cut."""
+    if shutil.which("ss") is None:
+        pytest.skip("`ss` is missing: install iproute2")
     router_port = ":" + router.rsplit(":", 1)[1]
     listed = subprocess.run(["ss", "-tnpH", "state", "established"], capture_output=True,
                             text=True, check=True).stdout.splitlines()
@@ -135,8 +138,8 @@ def cut_peer_links(pid: int, router: str) -> int:
         subprocess.run(["ss", "-K", "-tn", "src", mine, "dst", theirs], capture_output=True)
     left = subprocess.run(["ss", "-tnH", "state", "established"], capture_output=True,
                           text=True, check=True).stdout.split("\n")
-    if not links or any(line.split()[2:4] == [mine, theirs]
-                        for line in left if line for mine, theirs in links):
+    if any(line.split()[2:4] == [mine, theirs] for line in left if line
+           for mine, theirs in links):
         pytest.skip("`ss -K` cannot close sockets here (it needs iproute2, root and a kernel "
                     "with CONFIG_INET_DIAG_DESTROY)")
     return len(links)
