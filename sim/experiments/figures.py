@@ -4,8 +4,8 @@
   and not reachable targets apart as in Table I (those no sensor sees left out); a
   trial's strategies joined by a line (the pairs the differences are taken over).
 - `placements.png`: the targets seen from above, a panel per scenario and strategy, each
-  placement coloured by its mean best distance, a dot where every trial reached it, a cross where
-  not; the arm's base at the centre.
+  placement coloured by its mean best distance, a dot where every trial reached it, a cross
+  where not, grey where no sensor can see it; the arm's base at the centre.
 
 The figures of one traced cell (sim.experiments.trace), after the paper's of a trial:
 - `exploration.png`: the tip's circumnutation orbit seen from above, and the targets.
@@ -90,7 +90,7 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
                 best = values(mine, "best_distance_mm")
                 for target in placements[index].targets:
                     x, y, _ = target.center_mm
-                    if not best:
+                    if not best or group_of(scenario, index) is None:
                         ax.scatter(x, y, s=30, c="0.75", marker="s")
                         continue
                     colour = plt.cm.viridis_r(norm(min(sum(best) / len(best), 20.0)))
@@ -105,7 +105,7 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
     fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap="viridis_r"), ax=axes.ravel().tolist(),
                  label="mean best distance, mm")
     fig.suptitle("Targets from above (the arm's base +). Dot: every trial reached; cross: "
-                 "not every; grey: nothing sensed", fontsize=9)
+                 "not every; grey: no sensor can see it", fontsize=9)
     fig.savefig(paths[1], dpi=110)
     plt.close(fig)
     return paths
