@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -18,6 +21,49 @@ from tendril.bus import free_endpoint
 from tendril.messages import Message, decode
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers", "alone: a realtime test, whose outcome the machine's load changes: under "
+        "pytest-xdist (`pytest -n 2`) the other workers wait while it runs")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The whole-episode tests (tests/test_*.py) first, the others after, each file's in
+    its order: under pytest-xdist the long files start early and the short ones fill the
+    end, instead of one long file running last beside an idle worker."""
+    items.sort(key=lambda item: item.path.parent != ROOT / "tests")
+
+
+@contextlib.contextmanager
+def machine_share(alone: bool) -> Iterator[None]:
+    """Hold this test's share of the machine: all of it for a test marked `alone`, a
+    share beside the other tests (of this run's workers, or another run's) otherwise. A
+    turnstile taken first keeps the others from slipping in new tests while one marked
+    `alone` waits for theirs to end."""
+    locks = Path(tempfile.gettempdir()) / f"tendril-tests-{os.getuid()}"
+    with locks.with_suffix(".turnstile").open("a") as turnstile, \
+            locks.with_suffix(".machine").open("a") as machine:
+        fcntl.flock(turnstile, fcntl.LOCK_EX)
+        fcntl.flock(machine, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        if not alone:
+            fcntl.flock(turnstile, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(machine, fcntl.LOCK_UN)
+            fcntl.flock(turnstile, fcntl.LOCK_UN)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> object:
+    """Under pytest-xdist, each test (its fixtures' setup and teardown too) in its share
+    of the machine (machine_share)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return (yield)
+    with machine_share(item.get_closest_marker("alone") is not None):
+        return (yield)
 
 
 def wait_for(predicate: Callable[[], object], timeout_s: float, what: str) -> object:

@@ -13,7 +13,7 @@ import pytest
 from tendril import config
 from tests.conftest import ROOT, free_endpoint
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.timeout(600), pytest.mark.alone]  # on the wall clock
 
 EPISODE_S = 300
 """Generous: the whole episode takes about a minute (6 rotations of 100 steps of 60 ms,

@@ -45,6 +45,7 @@ def test_an_unobservable_target_ends_not_reached(tmp_path):
     assert summary["final_distance_mm"] > 50.0
 
 
+@pytest.mark.alone
 def test_a_realtime_episode_explores_and_reaches_on_the_wall_clock(tmp_path):
     """As on the arm: every agent on events, the simulator stepping every 20 ms of wall
     time. Two rotations, from 67 mm away at rest."""

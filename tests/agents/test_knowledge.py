@@ -303,6 +303,7 @@ def sensed_at(t: float, range_mm: float) -> Proximity:
     return Proximity(t=t, range_mm=(None, range_mm, 60.0), status=(NO_TARGET, 0, 0))
 
 
+@pytest.mark.alone
 def test_a_realtime_reading_waits_for_the_motors_state_of_its_time(spawn, client, tmp_path):
     """On the wall clock each `t` is when the value was measured: the record takes the
     commands sent by the reading's time and the motor pulls interpolated to it, once a

@@ -318,6 +318,7 @@ STREAM_S = 10.0
 """The backlog this guards against had goals 26 s late after 10 s of the stream."""
 
 
+@pytest.mark.alone
 @BAUD_RATES
 def test_under_a_50_hz_goal_stream_the_servos_get_a_goal_at_most_two_cycles_old(
         spawn, client, bus, config):

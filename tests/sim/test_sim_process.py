@@ -89,6 +89,7 @@ def test_lockstep_advances_one_tick_per_goal_and_tracks_it(spawn, client, bench)
     assert truth.slack == tuple(model.shape.slack) and not truth.slack[6]
 
 
+@pytest.mark.alone
 def test_realtime_steps_on_the_wall_clock_toward_the_latest_goal(spawn, client, bench):
     listen = Listen(client, keys.MOTOR_STATE, keys.CLOCK)
     spawn("sim", "--config", bench(lockstep=False))
