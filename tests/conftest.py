@@ -31,8 +31,8 @@ def pytest_configure(config: pytest.Config) -> None:
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The whole-episode tests (tests/test_*.py) first, the others after, each file's in
-    its order: under pytest-xdist the long files start early and the short ones fill the
-    end, instead of one long file running last beside an idle worker."""
+    its order: under pytest-xdist the long ones start early and the short ones fill the
+    end."""
     items.sort(key=lambda item: item.path.parent != ROOT / "tests")
 
 

@@ -20,7 +20,7 @@ from tendril import keys
 from tendril.messages import Clock, MotorGoal, SimDisturb, Target, encode
 from tests.test_lockstep import episode, network  # noqa: F401 (the module's router)
 
-pytestmark = pytest.mark.timeout(900)
+pytestmark = [pytest.mark.timeout(900), pytest.mark.alone]  # rates on the wall clock
 
 SHORT = ("--seed", "5", "--set", "controller.rotations=2", "--without", "rerun_bridge")
 """600 ticks of exploration, then the reaching: about 8 s of ticks."""

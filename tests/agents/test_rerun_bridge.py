@@ -243,6 +243,7 @@ def bridge_live(client) -> AgentInfo:
                     20, "the bridge to be live")
 
 
+@pytest.mark.alone
 def test_a_bad_payload_is_dropped_and_counted_and_the_bridge_goes_on(spawn, client, tmp_path):
     bridge = spawn("agents.rerun_bridge", "--run-dir", str(tmp_path))
     bridge_live(client)
@@ -272,6 +273,7 @@ def test_a_bad_payload_is_dropped_and_counted_and_the_bridge_goes_on(spawn, clie
     assert logged[0]["sim_time"] == 500_000_000 and "tick" not in logged[0]  # realtime
 
 
+@pytest.mark.alone
 def test_a_bridge_that_falls_behind_lets_the_oldest_go_counts_it_and_goes_on(
         spawn, client, tmp_path):
     """More messages in one round than may wait (`--queue 50`): the newest are logged."""
