@@ -25,8 +25,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
-        "markers", "alone: a realtime test, whose outcome the machine's load changes: under "
-        "pytest-xdist (`pytest -n 2`) the other workers wait while it runs")
+        "markers", "alone: a test on the wall clock (a realtime episode, a rate, a "
+        "deadline), whose outcome the machine's load changes: under pytest-xdist the other "
+        "workers wait while it runs")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
