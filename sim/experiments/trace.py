@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.knowledge import load as load_records
+from sim.experiments.metrics import missing_ticks
 from sim.experiments.protocol import Protocol, trial_config
 from sim.experiments.worker import run_episode
 from tendril import bus, kinematics
@@ -153,7 +154,7 @@ def trace_cell(specs: list[TrialSpec], out: Path) -> list[Trace]:
 def _trace(spec: TrialSpec, truth: dict[int, SimTruth], reach_tick: int | None,
            folder: Path) -> Trace:
     ticks = max(truth) + 1 if truth else 0
-    if reach_tick is None or sorted(truth) != list(range(ticks)):
+    if reach_tick is None or missing_ticks(truth, ticks - 1):
         raise TraceError(f"the {spec.strategy} episode was not heard whole (ticks heard "
                          f"{len(truth)} of {ticks}, reaching from {reach_tick})")
     return Trace(
