@@ -68,7 +68,7 @@ class Simulator(Agent):
                       "physics", self.cfg.sim.scenario, placement.name, placement.reachable,
                       placement.observable,
                       "lockstep" if self.cfg.sim.lockstep else "realtime", self.cfg.sim.physics)
-        self.world = world_for(self.cfg, placed_targets(self.cfg))
+        self.world = world_for(self.cfg, placed_targets(self.cfg, placement))
         self.goal_mm = np.zeros(MOTORS)
         """The goal the motors follow, taken through `limited`..."""
         self.wanted_mm = np.zeros(MOTORS)

@@ -39,7 +39,7 @@ from sim.vl53l0x_emulator import (
     EmulatedTCA9548A,
     EmulatedVL53L0X,
 )
-from sim.world import Scene, placed_targets
+from sim.world import Scene, placed_targets, placement_of
 from tendril import keys
 from tendril.agent import Agent, every
 from tendril.config import Sensors
@@ -84,7 +84,7 @@ class Twin(Agent):
             self.fail(f"the I2C socket path {socket_path} is longer than a Unix socket "
                       f"path can be ({MAX_SOCKET_PATH} bytes): pick a shorter --out")
             return
-        self.scene = Scene(cfg, placed_targets(cfg))
+        self.scene = Scene(cfg, placed_targets(cfg, placement_of(cfg)))
         rng = np.random.default_rng(cfg.sim.seed)
         turn = motors.ticks_per_rev
         self.rest_ticks = rng.integers(-REST_TURNS * turn, REST_TURNS * turn, len(motors.ids))

@@ -67,10 +67,10 @@ def placement_of(cfg: Config) -> Placement:
     return scenario.placements[cfg.sim.placement]
 
 
-def placed_targets(cfg: Config) -> tuple[Target, ...]:
-    """The episode's targets: its placement's, each jittered by sim.target_jitter_mm (a
+def placed_targets(cfg: Config, placement: Placement) -> tuple[Target, ...]:
+    """The episode's targets: its `placement`'s, each jittered by sim.target_jitter_mm (a
     normal draw per axis from the seed's own stream, apart from the sensors' noise)."""
-    targets = placement_of(cfg).targets
+    targets = placement.targets
     if not cfg.sim.target_jitter_mm:
         return targets
     rng = np.random.default_rng([cfg.sim.seed, TARGET_JITTER_STREAM])

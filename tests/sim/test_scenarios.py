@@ -185,12 +185,14 @@ def test_empty_placements_and_missing_files(tmp_path: Path) -> None:
 def test_targets_are_jittered_by_the_seed_alone_and_only_when_asked():
     """sim.target_jitter_mm moves each target by a draw of the seed's own stream: the same
     seed the same world, another seed another, 0 the scenario's."""
-    nominal = placement_of(config.load()).targets
-    assert placed_targets(config.load()) == nominal
+    placement = placement_of(config.load())
+    nominal = placement.targets
+    assert placed_targets(config.load(), placement) == nominal
     jittered = {seed: placed_targets(config.override(
-        config.load(), {"sim.target_jitter_mm": 2.0, "sim.seed": seed})) for seed in (1, 2)}
+        config.load(), {"sim.target_jitter_mm": 2.0, "sim.seed": seed}), placement)
+        for seed in (1, 2)}
     again = placed_targets(config.override(config.load(), {"sim.target_jitter_mm": 2.0,
-                                                           "sim.seed": 1}))
+                                                           "sim.seed": 1}), placement)
     assert again == jittered[1] != jittered[2]
     for targets in jittered.values():
         moved = [np.subtract(t.center_mm, n.center_mm) for t, n in zip(targets, nominal,
