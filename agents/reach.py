@@ -7,7 +7,8 @@ we also investigate the effect on the curvature by activating the resistance to
 the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
 strategy, move the bend smoothly to the best configuration, then keep growing
 toward the stimulus while the sensed distance falls, stopping at contact or when
-it rises; report the episode. The best configuration is the one the arm was in
+it rises (`controller.growth`; the paper's text names no such step); report the
+episode. The best configuration is the one the arm was in
 when it sensed best (its motor pulls, read back as a bend), not the command of
 that moment, which the servos were still following. With `controller.reach_goal =
 "sensed_surface"` (beyond the paper, agents/surface.py) the goal is instead the least
@@ -139,7 +140,7 @@ class Reach(Agent):
         if c.reach_goal == "best_record":
             for _ in range(c.settle_ticks):
                 reading = yield goal
-            final = yield from self.grow(goal, reading)
+            final = (yield from self.grow(goal, reading)) if c.growth else goal
             for _ in range(c.settle_ticks):
                 reading = yield final
         else:

@@ -6,7 +6,7 @@ Generates one single-target placement per azimuth, distance and height for each 
 diameter, tags each as the scenarios are tagged (`sim.workspace`: reachable, observable by
 the arm model) and also as reachable or not under the strategy's resistance (the arm
 bent and resisting at rest: proportional resistance shortens its reach), runs one
-`launch.py --sim` episode per placement (as `sim.compare` does) and writes to a new folder
+`launch.py --sim` episode per placement, `--jobs` at once, and writes to a new folder
 under runs/: the generated scenario (`sweep.toml`), one row per placement (`sweep.csv`),
 a report (`sweep.md`: the fraction reached of the placements the strategy can reach and
 observe, and every failure) and the map (`sweep.png`: final distance over the workspace,
@@ -24,20 +24,26 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import shutil
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import get_args
 
-from sim.compare import ROOT, STRATEGIES, Trial, run_trials
 from sim.scenarios import load_scenario
 from sim.workspace import sample
+from tendril.bus import free_endpoint
 from tendril.config import Config, Controller, Sim
 from tendril.files import write_keeping_notes
-from tendril.messages import Target
+from tendril.messages import ResistModeName, Target
+
+ROOT = Path(__file__).resolve().parent.parent
 
 SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
 """The target surface's distance from the arm's axis: at the tip's reach of bends of about
@@ -198,6 +204,38 @@ def draw(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def run_episode(scenario: Path, placement: int, out: Path, args: argparse.Namespace) -> dict:
+    """One placement's `launch.py --sim` episode in `out`, without the Rerun bridge (the
+    sweep needs only the summaries); its summary."""
+    folder = out / f"{placement:03d}"
+    cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--quiet", "--overwrite",
+           "--listen", free_endpoint(), "--out", str(folder), "--timeout", "600",
+           "--scenario", str(scenario), "--placement", str(placement),
+           "--strategy", args.strategy, "--seed", str(args.seed),
+           *(f"--set={item}" for item in args.set), "--without", "rerun_bridge"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{folder} failed:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
+    return json.loads((folder / "summary.json").read_text())
+
+
+def run_episodes(scenario: Path, chosen: Sequence[int], out: Path,
+                 args: argparse.Namespace) -> dict[int, dict]:
+    """Each chosen placement's summary, `args.jobs` episodes at once, with a line as each
+    one ends: the time so far and an estimate of the time left."""
+    results: dict[int, dict] = {}
+    start = time.monotonic()
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = [pool.submit(run_episode, scenario, i, out, args) for i in chosen]
+        for n, (i, future) in enumerate(zip(chosen, futures, strict=True), 1):
+            results[i] = r = future.result()
+            elapsed = time.monotonic() - start
+            print(f"[{n}/{len(chosen)}] placement {i}: {r['final_distance_mm']:.1f} mm"
+                  f"{'' if r['reached'] else ' (not reached)'} ({elapsed:.0f} s, about "
+                  f"{elapsed / n * (len(chosen) - n):.0f} s left)", flush=True)
+    return results
+
+
 def run(args: argparse.Namespace, sizes: list[float], out: Path) -> list[dict]:
     """Run the sweep's episodes into `out`; its rows, also written to sweep.csv."""
     out.mkdir(parents=True, exist_ok=True)
@@ -206,14 +244,11 @@ def run(args: argparse.Namespace, sizes: list[float], out: Path) -> list[dict]:
     (out / "sweep.toml").write_text(scenario_text(sweep, cfg))
     (out / "settings.txt").write_text("".join(f"{item}\n" for item in args.set))
     scenario = load_scenario(out / "sweep.toml")
-    trials = [Trial(str(out / "sweep.toml"), i, pl.name, pl.reachable, pl.observable,
-                    args.strategy)
-              for i, pl in enumerate(scenario.placements)
+    chosen = [i for i, pl in enumerate(scenario.placements)
               if not args.reachable_only or (pl.reachable and pl.observable)]
-    print(f"sim.sweep: {len(trials)} episodes of {len(sweep)} placements into {out}",
+    print(f"sim.sweep: {len(chosen)} episodes of {len(sweep)} placements into {out}",
           flush=True)
-    summaries = run_trials(trials, out / "episodes", args.seed, args.set, args.jobs)
-    results = {t.placement: r for t, r in zip(trials, summaries, strict=True)}
+    results = run_episodes(out / "sweep.toml", chosen, out / "episodes", args)
     resisted = sample(cfg, strategy=args.strategy)
     rows = []
     for i, (pl, sp) in enumerate(zip(scenario.placements, sweep, strict=True)):
@@ -254,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="target diameters in mm, comma-separated (default: %(default)s)")
     p.add_argument("--reachable-only", action="store_true",
                    help="run only the placements tagged reachable and observable")
-    p.add_argument("--strategy", default="proportional", choices=STRATEGIES,
+    p.add_argument("--strategy", default="proportional", choices=get_args(ResistModeName),
                    help="the resistance while reaching (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=2, help="episodes at once (default: %(default)s)")

@@ -203,6 +203,10 @@ class Controller:
     """Ticks to move from the last explored configuration to the best one."""
     settle_ticks: int = 40
     """Ticks to wait for the servos to arrive before judging a configuration."""
+    growth: bool = True
+    """Tropism, with `reach_goal = "best_record"`: after arriving at the best record, grow
+    the bend toward the stimulus while the sensed distance falls (False: hold the best
+    record's bend, as the paper's text alone says)."""
     growth_step_mm: float = 0.25
     """Tropism: amplitude added per growth step while the sensed distance falls."""
     growth_ticks: int = 5

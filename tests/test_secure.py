@@ -26,6 +26,8 @@ FORGED = 1000
 """Forged messages of each kind the remote behaviour sends."""
 MARK = 33.0
 """The pull of every forged message, which no agent sends."""
+BLOCK = zenoh.CongestionControl.BLOCK
+"""How the tests put: none let go on the way, however loaded the machine."""
 
 
 @pytest.fixture(scope="module")
@@ -166,7 +168,7 @@ def forge(session: zenoh.Session, arm: str = "arm0") -> None:
               keys.pull("bend"): encode(Pull(pull_mm=(MARK,) * 9))}
     for _ in range(FORGED):
         for key, payload in forged.items():
-            session.put(key.on(arm), payload)
+            session.put(key.on(arm), payload, congestion_control=BLOCK)
 
 
 def test_a_remote_behaviour_reaches_no_one_but_with_its_own_pull(secure_router, lab):
@@ -193,7 +195,7 @@ def test_a_remote_behaviour_reaches_no_one_but_with_its_own_pull(secure_router, 
     forge(wiggle)
     own = encode(Pull(pull_mm=(1.0,) + (0.0,) * 8))
     for _ in range(FORGED):
-        wiggle.put(keys.pull("wiggle").on("arm0"), own)
+        wiggle.put(keys.pull("wiggle").on("arm0"), own, congestion_control=BLOCK)
     wait_for(lambda: len(pulls) >= FORGED, 10, f"{FORGED} pulls of wiggle at the arbiter")
     time.sleep(0.5)  # anything forged still on the way
     assert (len(goals), len(estops), len(results)) == (0, 0, 0)

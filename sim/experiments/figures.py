@@ -6,6 +6,9 @@
 - `placements.png`: the targets seen from above, a panel per scenario and strategy, each
   placement coloured by its mean best distance, a dot where every trial reached it, a cross
   where not, grey where no sensor can see it; the arm's base at the centre.
+- `sensitivity.png`, with more than one sweep point or variant: each of the paper's
+  conclusions (stats.CLAIMS) as the paired difference on reachable targets, with its 95%
+  interval, setting by setting; the paper's value dashed.
 
 The figures of one traced cell (sim.experiments.trace), after the paper's of a trial:
 - `exploration.png`: the tip's circumnutation orbit seen from above, and the targets.
@@ -21,7 +24,20 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.experiments.stats import GROUPS, STRATEGIES, Grouping, pairing, values
+from sim.experiments.stats import (
+    CLAIMS,
+    GROUPS,
+    METRICS,
+    PAPER_TABLE_I,
+    STRATEGIES,
+    Grouping,
+    paired,
+    pairing,
+    pairs_of,
+    point_labels,
+    sweep_points,
+    values,
+)
 from sim.experiments.trace import Trace
 from sim.scenarios import load_scenario
 
@@ -108,7 +124,43 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
                  "not every; grey: no sensor can see it", fontsize=9)
     fig.savefig(paths[1], dpi=110)
     plt.close(fig)
+    if len(sweep_points(done)) > 1:
+        paths.append(_draw_sensitivity(plt, done, group_of, folder / "sensitivity.png"))
     return paths
+
+
+def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path) -> Path:
+    points = sweep_points(rows)
+    reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
+    fig, axes = plt.subplots(1, len(CLAIMS), figsize=(3.6 * len(CLAIMS), 4.2 + 0.12 *
+                                                       max(len(p) for p in point_labels(points))),
+                             sharey=False)
+    for ax, (a, b, metric, words) in zip(axes, CLAIMS, strict=True):
+        for x, point in enumerate(points):
+            c = paired(*pairs_of([r for r in reachable if tuple(r["settings"]) == point],
+                                 metric, a, b))
+            if c is None:
+                continue
+            low, high = c.difference.ci
+            mean = c.difference.mean
+            ax.errorbar([x], [mean], yerr=[[mean - low], [high - mean]] if c.difference.n > 1
+                        else None, fmt="o", color="k" if x == 0 else "tab:blue", capsize=3)
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        if metric == "best_distance_mm":
+            ax.axhline(PAPER_TABLE_I[(a, b)][True][0], color="tab:red", ls="--", lw=1,
+                       label="paper")
+            ax.legend(fontsize=8)
+        ax.set_xticks(range(len(points)), point_labels(points), rotation=60, ha="right",
+                      fontsize=7)
+        ax.set_title(f"{a} vs {b}\n({words})", fontsize=8)
+        ax.set_ylabel(f"B minus A: {METRICS[metric]}", fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle("The paper's conclusions on reachable targets, setting by setting "
+                 "(mean and 95% interval of the paired difference)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def draw_trace(traces: list[Trace], folder: Path) -> list[Path]:

@@ -9,10 +9,15 @@
 
     [[scenarios]]
     name = "paper_100"
-    placements = "all"                # or "observable", or a list of indexes
+    placements = "all"                # or "observable", "reachable", or a list of indexes
 
     [sweep]                           # optional: every combination is a set of cells
     "controller.contact_mm" = [3.0, 5.0]
+
+    [[variants]]                      # optional: each a set of cells, one setting changed
+    label = "defaults"                # at a time (a sensitivity's design), times the sweep
+    [[variants]]
+    "controller.restore_mm" = 4.0
 
 A cell is one sweep point, scenario, placement and strategy; its trials differ by seed
 (the sensor noise), and trial k has the same seed in every strategy of its placement, so
@@ -32,7 +37,8 @@ from sim.scenarios import ScenarioError, load_scenario
 from tendril import config
 from tendril.messages import PhysicsName, ResistModeName, TrialSpec
 
-KEYS = {"name", "trials", "seed", "physics", "strategies", "settings", "scenarios", "sweep"}
+KEYS = {"name", "trials", "seed", "physics", "strategies", "settings", "scenarios", "sweep",
+        "variants"}
 NAME = re.compile(r"[A-Za-z0-9_-]+")
 """An experiment's name is a key chunk: it prefixes its keys and its trials' arms."""
 
@@ -53,11 +59,15 @@ class Protocol:
     scenarios: tuple[tuple[str, tuple[int, ...]], ...]
     """Each scenario's name and the indexes of its chosen placements."""
     sweep: dict[str, list[Any]]
+    variants: tuple[dict[str, Any], ...] = ({},)
+    """The settings each variant changes ({} alone without variants)."""
 
     def sweep_points(self) -> list[dict[str, Any]]:
-        """Every combination of the sweep's values ({} alone without a sweep)."""
+        """Every variant with every combination of the sweep's values ({} alone without
+        either)."""
         names = list(self.sweep)
-        return [dict(zip(names, values, strict=True))
+        return [{**variant, **dict(zip(names, values, strict=True))}
+                for variant in self.variants
                 for values in itertools.product(*(self.sweep[n] for n in names))]
 
     def trial_specs(self) -> list[TrialSpec]:
@@ -110,14 +120,30 @@ def load(path: str | Path) -> Protocol:
     if not isinstance(sweep, dict) or any(not isinstance(v, list) or not v
                                           for v in sweep.values()):
         raise fail("sweep", "a table of config keys, each with a list of values")
-    for point in Protocol(path, name, 1, 0, physics, (), {}, (), sweep).sweep_points():
+    variants = tuple(_variants(data.get("variants", [{}]), fail))
+    for point in Protocol(path, name, 1, 0, physics, (), {}, (), sweep,
+                          variants).sweep_points():
         try:
             config.override(config.load(), {**settings, **point}, where=f"{path}: settings")
         except config.ConfigError as e:
             raise ProtocolError(str(e)) from None
     return Protocol(path=path, name=name, trials=trials, seed=seed, physics=physics,
                     strategies=tuple(strategies), settings=settings,
-                    scenarios=tuple(_scenarios(data.get("scenarios"), fail)), sweep=sweep)
+                    scenarios=tuple(_scenarios(data.get("scenarios"), fail)), sweep=sweep,
+                    variants=variants)
+
+
+def _variants(entries: Any, fail) -> list[dict[str, Any]]:
+    """Each variant's settings (its `label`, which only names it here, left out)."""
+    if not isinstance(entries, list) or not entries or \
+            any(not isinstance(v, dict) for v in entries):
+        raise fail("variants", "a list of tables of config keys, e.g. [[variants]] "
+                   "\"controller.restore_mm\" = 4.0 (an empty one: `label = \"defaults\"`)")
+    chosen = [{k: v for k, v in entry.items() if k != "label"} for entry in entries]
+    for i, variant in enumerate(chosen):
+        if variant in chosen[:i]:
+            raise fail(f"variants[{i}]", "the same settings as an earlier variant")
+    return chosen
 
 
 def _scenarios(entries: Any, fail) -> list[tuple[str, tuple[int, ...]]]:
@@ -139,12 +165,16 @@ def _scenarios(entries: Any, fail) -> list[tuple[str, tuple[int, ...]]]:
             indexes = tuple(range(count))
         elif wanted == "observable":
             indexes = tuple(n for n, p in enumerate(scenario.placements) if p.observable)
+        elif wanted == "reachable":
+            indexes = tuple(n for n, p in enumerate(scenario.placements)
+                            if p.observable and p.reachable)
         elif isinstance(wanted, list) and all(isinstance(n, int) and 0 <= n < count
                                               for n in wanted):
             indexes = tuple(wanted)
         else:
-            raise fail(f"{where}.placements", f"{wanted!r}: \"all\", \"observable\" or a list "
-                       f"of indexes below {count} ({scenario.name} has {count} placements)")
+            raise fail(f"{where}.placements", f"{wanted!r}: \"all\", \"observable\", "
+                       f"\"reachable\" or a list of indexes below {count} "
+                       f"({scenario.name} has {count} placements)")
         chosen.append((entry["name"], indexes))
     return chosen
 

@@ -37,6 +37,22 @@ METRICS = {
 STABILITY = ("tip_sd_mm", "distance_sd_mm", "tip_speed_mm_per_s")
 """The steadiness the paper credits to proportional pulling, tested pair by pair too."""
 CONFIDENCE = 0.95
+SIGNIFICANT = 0.05
+CLAIMS = (("off", "constant", "best_distance_mm", "constant resistance comes farther than none"),
+          ("constant", "proportional", "best_distance_mm",
+           "proportional resistance comes closer than constant"),
+          ("off", "proportional", "best_distance_mm", "proportional resistance comes closer "
+           "than none"),
+          ("off", "proportional", "tip_speed_mm_per_s", "proportional resistance holds the "
+           "tip steadier than none"))
+"""The paper's conclusions on reachable targets: (A, B, metric, in words); each says that
+B minus A has the sign of Table I's (the steadiness: B's is lower)."""
+
+
+def claimed_sign(a: str, b: str, metric: str) -> float:
+    """The sign the paper gives "A vs B" on reachable targets."""
+    return math.copysign(1.0, PAPER_TABLE_I[(a, b)][True][0]) if metric == "best_distance_mm" \
+        else -1.0
 
 
 @dataclass(frozen=True)
@@ -109,10 +125,70 @@ Grouping = Callable[[str, int], str | None]
 """A placement's group of GROUPS by (scenario, placement index); None: not observable."""
 
 
+def sweep_points(rows: Iterable[dict]) -> list[tuple[str, ...]]:
+    """The settings of the rows' sweep points, in the protocol's order."""
+    first: dict[tuple[str, ...], int] = {}
+    for r in rows:
+        point = tuple(r["settings"])
+        first[point] = min(first.get(point, r["index"]), r["index"])
+    return sorted(first, key=first.__getitem__)
+
+
+def point_labels(points: Sequence[tuple[str, ...]]) -> list[str]:
+    """Each point by the settings not common to all ("defaults" where none)."""
+    common = set.intersection(*(set(p) for p in points)) if points else set()
+    return [", ".join(s for s in p if s not in common) or "defaults" for p in points]
+
+
+def sensitivity(rows: list[dict], group_of: Grouping) -> list[str]:
+    """How the paper's conclusions (CLAIMS) move over the sweep points, on reachable
+    targets: each difference per point, and at how many points each conclusion holds."""
+    points = sweep_points(rows)
+    if len(points) < 2:
+        return []
+    reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
+    found = {(point, claim): paired(*pairs_of(
+        [r for r in reachable if tuple(r["settings"]) == point], claim[2], claim[0], claim[1]))
+        for point in points for claim in CLAIMS}
+    labels = point_labels(points)
+    lines = ["## Sensitivity: the paper's conclusions, setting by setting", "",
+             "On reachable targets, \"A vs B\" as in Table I (mean [95% interval], p); the "
+             "paper's value beside the heading.", "",
+             "| settings | " + " | ".join(
+                 f"{a} vs {b}" + (f" ({PAPER_TABLE_I[(a, b)][True][0]:+.2f})"
+                                  if m == "best_distance_mm" else f", {METRICS[m]}")
+                 for a, b, m, _ in CLAIMS) + " |", "|---" * (1 + len(CLAIMS)) + "|"]
+    for point, label in zip(points, labels, strict=True):
+        cells = []
+        for claim in CLAIMS:
+            c = found[(point, claim)]
+            cells.append("-" if c is None else f"{c.difference.mean:+.2f} "
+                         f"[{c.difference.ci[0]:+.2f}, {c.difference.ci[1]:+.2f}], "
+                         f"p {c.p:.2g} (n {c.difference.n})")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "Which conclusions survive (the paper's sign; significant: p < "
+              f"{SIGNIFICANT}):", ""]
+    for claim in CLAIMS:
+        sign = claimed_sign(*claim[:3])
+        tested = [(label, found[(p, claim)]) for p, label in zip(points, labels, strict=True)
+                  if found[(p, claim)] is not None]
+        holds = [label for label, c in tested if c.difference.mean * sign > 0]
+        strong = [label for label, c in tested
+                  if c.difference.mean * sign > 0 and c.p < SIGNIFICANT]
+        against = [label for label, c in tested
+                   if c.difference.mean * sign < 0 and c.p < SIGNIFICANT]
+        lines.append(f"- {claim[3][0].upper()}{claim[3][1:]}: the paper's sign at "
+                     f"{len(holds)} of {len(tested)} settings, significantly at {len(strong)}"
+                     + (f" ({'; '.join(strong)})" if strong else "")
+                     + (f"; significantly the other way at {'; '.join(against)}"
+                        if against else "") + ".")
+    return [*lines, ""]
+
+
 def report(name: str, rows: list[dict], group_of: Grouping) -> str:
     """The markdown report of an experiment's rows (sim.experiments.runner)."""
     failed = [r for r in rows if r["failure"]]
-    points = sorted({tuple(r["settings"]) for r in rows})
+    points = sweep_points(rows)
     lines = [f"# Experiment `{name}`", "",
              f"{len(rows)} trials, {len(failed)} failed; strategies "
              f"{', '.join(s for s in STRATEGIES if any(r['strategy'] == s for r in rows))}; "
@@ -122,6 +198,7 @@ def report(name: str, rows: list[dict], group_of: Grouping) -> str:
              "Values: mean ± standard deviation [95% confidence interval] (n). \"A vs B\": "
              "B's value minus A's, paired over trials (the same placement and seed), "
              "negative where B comes closer; p: paired t-test, two-sided.", ""]
+    lines += sensitivity(rows, group_of)
     for point in points:
         at = [r for r in rows if tuple(r["settings"]) == point]
         if len(points) > 1 or point:

@@ -25,6 +25,7 @@ import msgpack
 import numpy as np
 import pyarrow as pa
 import pytest
+import zenoh
 from PIL import Image
 from rerun.chunk import RrdReader
 from rerun.experimental import ViewerClient
@@ -287,7 +288,8 @@ def test_a_bridge_that_falls_behind_lets_the_oldest_go_counts_it_and_goes_on(
                                  hw_error=(0,) * 9, torque_on=True))
 
     burst = [state(n) for n in range(2000)]
-    publisher = client.declare_publisher(key)
+    # none let go before the bridge's ring, however loaded the machine
+    publisher = client.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     for payload in burst:  # far faster than the bridge's round of 0.5 s
         publisher.put(payload)
     wait_for(lambda: bridge_info(client).dropped_payloads > 0, 10,

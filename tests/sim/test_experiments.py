@@ -15,8 +15,10 @@ from scipy import stats as scipy_stats
 from agents import rerun_bridge as rb
 from sim.experiments import protocol as protocols
 from sim.experiments.figures import draw_trace
-from sim.experiments.stats import paired, pairs_of, summary
+from sim.experiments.stats import paired, pairs_of, sensitivity, summary
 from sim.experiments.trace import TraceError, cell_specs, section_bends, trace_cell
+from sim.scenarios import load_scenario
+from tendril.config import load as load_config
 from tests.agents.test_rerun_bridge import read
 from tests.conftest import ROOT, free_endpoint, wait_for
 from tests.test_lockstep import cpu_hog
@@ -58,6 +60,32 @@ def test_a_protocol_expands_into_trials_paired_by_seed(tmp_path):
     assert protocols.trial_config(specs[2]).controller.contact_mm == 5.0
 
 
+def test_variants_change_one_setting_at_a_time_and_reachable_picks_table_i_s_targets(
+        tmp_path):
+    path = write(tmp_path, SMALL.replace("placements = [0]", 'placements = [0]\n'
+                                         '[[scenarios]]\nname = "paper_100"\n'
+                                         'placements = "reachable"') + """
+[[variants]]
+label = "defaults"
+[[variants]]
+"controller.growth" = false
+[[variants]]
+"controller.restore_mm" = 4.0
+""")
+    chosen = protocols.load(path)
+    paper_100 = load_scenario("paper_100").placements
+    assert dict(chosen.scenarios)["paper_100"] == tuple(
+        n for n, p in enumerate(paper_100) if p.reachable and p.observable) != ()
+    specs = chosen.trial_specs()
+    cells = len(chosen.strategies) * (1 + len(dict(chosen.scenarios)["paper_100"]))
+    assert len(specs) == 3 * cells
+    assert [s.settings for s in specs[::cells]] == [
+        ("controller.rotations=1",), ("controller.rotations=1", "controller.growth=false"),
+        ("controller.rotations=1", "controller.restore_mm=4.0")]
+    assert protocols.trial_config(specs[cells]).controller.growth is False
+    assert protocols.trial_config(specs[2 * cells]).controller.growth is True
+
+
 @pytest.mark.parametrize(("old", "new", "said"), [
     ("trials = 1", "trials = 1\nspeed = 2", "speed: unknown key"),
     ('strategies = ["off", "proportional"]', 'strategies = ["off", "fast"]',
@@ -67,6 +95,10 @@ def test_a_protocol_expands_into_trials_paired_by_seed(tmp_path):
     ('name = "default"', 'name = "nowhere"', "scenarios[0].name: no scenario"),
     ("placements = [0]", 'placements = [0]\n[sweep]\n"sim.seed" = 4',
      "sweep: a table of config keys, each with a list of values"),
+    ("placements = [0]", 'placements = [0]\n[[variants]]\n"controller.growth" = 1',
+     "controller.growth"),
+    ("placements = [0]", 'placements = [0]\n[[variants]]\nlabel = "a"\n[[variants]]\n'
+     'label = "b"', "variants[1]: the same settings as an earlier variant"),
 ])
 def test_a_wrong_protocol_is_refused_naming_the_file_and_the_key(tmp_path, old, new, said):
     path = write(tmp_path, SMALL.replace(old, new, 1))
@@ -90,6 +122,30 @@ def test_strategies_pair_over_the_same_placement_and_seed():
     assert result.p == pytest.approx(scipy_stats.ttest_rel(second, first).pvalue)
     low, high = summary([-0.5, -2.0, -2.0]).ci
     assert low < -1.5 < high
+
+
+def test_the_sensitivity_says_at_which_settings_each_conclusion_of_the_paper_holds():
+    """Constant comes 2 mm farther than proportional at the defaults, 2 mm closer with a
+    restoring length of 4 mm (seed by seed, with a spread): the report counts both."""
+    rows = []
+    for point, constant_mm in (((), 7.0), (("controller.restore_mm=4.0",), 3.0)):
+        for seed in range(4):
+            for strategy, best in (("off", 5.0), ("constant", constant_mm + 0.1 * seed),
+                                   ("proportional", 5.0 - 0.1 * seed)):
+                rows.append({"index": len(rows), "settings": list(point), "strategy": strategy,
+                             "scenario": "s", "placement": 0, "seed": seed, "failure": "",
+                             "best_distance_mm": best, "tip_speed_mm_per_s": 1.0})
+    lines = sensitivity(rows, lambda scenario, placement: "reachable")
+    table = [line for line in lines if line.startswith("| defaults") or
+             line.startswith("| controller.restore_mm=4.0")]
+    assert table[0].split(" | ")[2].startswith("-2.30 [") and \
+        table[1].split(" | ")[2].startswith("+1.70 [")
+    assert ("- Proportional resistance comes closer than constant: the paper's sign at 1 of "
+            "2 settings, significantly at 1 (defaults); significantly the other way at "
+            "controller.restore_mm=4.0.") in lines
+    assert ("- Proportional resistance holds the tip steadier than none: the paper's sign at "
+            "0 of 2 settings, significantly at 0.") in lines  # no difference: no sign
+    assert sensitivity([r for r in rows if not r["settings"]], lambda s, p: "reachable") == []
 
 
 def run(protocol, out, workers: int) -> subprocess.CompletedProcess:
@@ -168,6 +224,24 @@ def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_t
                                         .read_text().splitlines())}
     assert workers == {f"{socket.gethostname()}-{survivor.pid}"}
     wait_for(lambda: not pgrep(arm_of_doomed), 30, "the killed worker's episode to stop")
+
+
+def test_without_growth_the_reaching_holds_the_best_record_s_bend(reference, tmp_path):
+    """The reference's proportional trial as a variant with `controller.growth = false`:
+    the same exploration and best record; the reaching then holds that bend, so the
+    episode is shorter by the growth's whole steps."""
+    _, rows = reference
+    protocol = write(tmp_path, SMALL.replace('["off", "proportional"]', '["proportional"]')
+                     + '[[variants]]\n"controller.growth" = false\n')
+    done = run(protocol, tmp_path / "run", workers=1)
+    assert done.returncode == 0, done.stdout + done.stderr
+    [held] = results(tmp_path / "run")
+    [grown] = [r for r in rows if r["strategy"] == "proportional"]
+    assert held["settings"] == ["controller.rotations=1", "controller.growth=false"]
+    assert held["best_sensed_mm"] == grown["best_sensed_mm"]  # the same exploration
+    growth_ticks = load_config().controller.growth_ticks
+    steps, rest = divmod(grown["ticks"] - held["ticks"], growth_ticks)
+    assert steps >= 1 and rest == 0, (grown["ticks"], held["ticks"])
 
 
 def pgrep(pattern: str) -> bool:
