@@ -31,10 +31,8 @@ from sim.experiments.stats import (
     PAPER_TABLE_I,
     STRATEGIES,
     Grouping,
-    paired,
+    claim_differences,
     pairing,
-    pairs_of,
-    point_labels,
     sweep_points,
     values,
 )
@@ -130,30 +128,25 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
 
 
 def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path) -> Path:
-    points = sweep_points(rows)
-    reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
-    fig, axes = plt.subplots(1, len(CLAIMS), figsize=(3.6 * len(CLAIMS), 4.2 + 0.12 *
-                                                       max(len(p) for p in point_labels(points))),
-                             sharey=False)
-    for ax, (a, b, metric, words) in zip(axes, CLAIMS, strict=True):
-        for x, point in enumerate(points):
-            c = paired(*pairs_of([r for r in reachable if tuple(r["settings"]) == point],
-                                 metric, a, b))
-            if c is None:
+    found = claim_differences(rows, group_of)
+    labels = list(found)
+    fig, axes = plt.subplots(1, len(CLAIMS), figsize=(
+        3.6 * len(CLAIMS), 4.2 + 0.12 * max(len(label) for label in labels)))
+    for ax, claim in zip(axes, CLAIMS, strict=True):
+        for x, label in enumerate(labels):
+            if (d := found[label][claim]) is None:
                 continue
-            low, high = c.difference.ci
-            mean = c.difference.mean
-            ax.errorbar([x], [mean], yerr=[[mean - low], [high - mean]] if c.difference.n > 1
+            (low, high), mean = d.difference.ci, d.difference.mean
+            ax.errorbar([x], [mean], yerr=[[mean - low], [high - mean]] if d.difference.n > 1
                         else None, fmt="o", color="k" if x == 0 else "tab:blue", capsize=3)
         ax.axhline(0.0, color="0.5", lw=0.8)
-        if metric == "best_distance_mm":
-            ax.axhline(PAPER_TABLE_I[(a, b)][True][0], color="tab:red", ls="--", lw=1,
-                       label="paper")
+        if claim.metric == "best_distance_mm":
+            ax.axhline(PAPER_TABLE_I[(claim.a, claim.b)][True][0], color="tab:red", ls="--",
+                       lw=1, label="paper")
             ax.legend(fontsize=8)
-        ax.set_xticks(range(len(points)), point_labels(points), rotation=60, ha="right",
-                      fontsize=7)
-        ax.set_title(f"{a} vs {b}\n({words})", fontsize=8)
-        ax.set_ylabel(f"B minus A: {METRICS[metric]}", fontsize=8)
+        ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
+        ax.set_title(f"{claim.a} vs {claim.b}\n({claim.words.lower()})", fontsize=8)
+        ax.set_ylabel(f"B minus A: {METRICS[claim.metric]}", fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle("The paper's conclusions on reachable targets, setting by setting "
                  "(mean and 95% interval of the paired difference)", fontsize=9)

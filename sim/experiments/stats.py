@@ -38,21 +38,30 @@ STABILITY = ("tip_sd_mm", "distance_sd_mm", "tip_speed_mm_per_s")
 """The steadiness the paper credits to proportional pulling, tested pair by pair too."""
 CONFIDENCE = 0.95
 SIGNIFICANT = 0.05
-CLAIMS = (("off", "constant", "best_distance_mm", "constant resistance comes farther than none"),
-          ("constant", "proportional", "best_distance_mm",
-           "proportional resistance comes closer than constant"),
-          ("off", "proportional", "best_distance_mm", "proportional resistance comes closer "
-           "than none"),
-          ("off", "proportional", "tip_speed_mm_per_s", "proportional resistance holds the "
-           "tip steadier than none"))
-"""The paper's conclusions on reachable targets: (A, B, metric, in words); each says that
-B minus A has the sign of Table I's (the steadiness: B's is lower)."""
 
 
-def claimed_sign(a: str, b: str, metric: str) -> float:
-    """The sign the paper gives "A vs B" on reachable targets."""
-    return math.copysign(1.0, PAPER_TABLE_I[(a, b)][True][0]) if metric == "best_distance_mm" \
-        else -1.0
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's conclusions on reachable targets: B's `metric` minus A's has
+    the sign `sign`."""
+
+    a: str
+    b: str
+    metric: str
+    sign: float
+    words: str
+
+
+CLAIMS = (Claim("off", "constant", "best_distance_mm", +1.0,
+                "Constant resistance comes farther than none"),
+          Claim("constant", "proportional", "best_distance_mm", -1.0,
+                "Proportional resistance comes closer than constant"),
+          Claim("off", "proportional", "best_distance_mm", -1.0,
+                "Proportional resistance comes closer than none"),
+          Claim("off", "proportional", "tip_speed_mm_per_s", -1.0,
+                "Proportional resistance holds the tip steadier than none"))
+"""Table I's signs (its reachable row), and the steadiness the paper credits to
+proportional pulling (IV.D)."""
 
 
 @dataclass(frozen=True)
@@ -140,45 +149,46 @@ def point_labels(points: Sequence[tuple[str, ...]]) -> list[str]:
     return [", ".join(s for s in p if s not in common) or "defaults" for p in points]
 
 
+def claim_differences(rows: list[dict], group_of: Grouping
+                      ) -> dict[str, dict[Claim, Paired | None]]:
+    """Each claim's paired difference on reachable targets, by sweep point's label, in the
+    protocol's order."""
+    points = sweep_points(rows)
+    reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
+    return {label: {c: paired(*pairs_of([r for r in reachable if tuple(r["settings"]) == point],
+                                        c.metric, c.a, c.b)) for c in CLAIMS}
+            for point, label in zip(points, point_labels(points), strict=True)}
+
+
 def sensitivity(rows: list[dict], group_of: Grouping) -> list[str]:
     """How the paper's conclusions (CLAIMS) move over the sweep points, on reachable
     targets: each difference per point, and at how many points each conclusion holds."""
-    points = sweep_points(rows)
-    if len(points) < 2:
+    found = claim_differences(rows, group_of)
+    if len(found) < 2:
         return []
-    reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
-    found = {(point, claim): paired(*pairs_of(
-        [r for r in reachable if tuple(r["settings"]) == point], claim[2], claim[0], claim[1]))
-        for point in points for claim in CLAIMS}
-    labels = point_labels(points)
     lines = ["## Sensitivity: the paper's conclusions, setting by setting", "",
              "On reachable targets, \"A vs B\" as in Table I (mean [95% interval], p); the "
              "paper's value beside the heading.", "",
              "| settings | " + " | ".join(
-                 f"{a} vs {b}" + (f" ({PAPER_TABLE_I[(a, b)][True][0]:+.2f})"
-                                  if m == "best_distance_mm" else f", {METRICS[m]}")
-                 for a, b, m, _ in CLAIMS) + " |", "|---" * (1 + len(CLAIMS)) + "|"]
-    for point, label in zip(points, labels, strict=True):
-        cells = []
-        for claim in CLAIMS:
-            c = found[(point, claim)]
-            cells.append("-" if c is None else f"{c.difference.mean:+.2f} "
-                         f"[{c.difference.ci[0]:+.2f}, {c.difference.ci[1]:+.2f}], "
-                         f"p {c.p:.2g} (n {c.difference.n})")
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+                 f"{c.a} vs {c.b}" + (f" ({PAPER_TABLE_I[(c.a, c.b)][True][0]:+.2f})"
+                                      if c.metric == "best_distance_mm"
+                                      else f", {METRICS[c.metric]}")
+                 for c in CLAIMS) + " |", "|---" * (1 + len(CLAIMS)) + "|"]
+    for label, at in found.items():
+        lines.append(f"| {label} | " + " | ".join(
+            "-" if d is None else f"{d.difference.mean:+.2f} [{d.difference.ci[0]:+.2f}, "
+            f"{d.difference.ci[1]:+.2f}], p {d.p:.2g} (n {d.difference.n})"
+            for d in at.values()) + " |")
     lines += ["", "Which conclusions survive (the paper's sign; significant: p < "
               f"{SIGNIFICANT}):", ""]
     for claim in CLAIMS:
-        sign = claimed_sign(*claim[:3])
-        tested = [(label, found[(p, claim)]) for p, label in zip(points, labels, strict=True)
-                  if found[(p, claim)] is not None]
-        holds = [label for label, c in tested if c.difference.mean * sign > 0]
-        strong = [label for label, c in tested
-                  if c.difference.mean * sign > 0 and c.p < SIGNIFICANT]
-        against = [label for label, c in tested
-                   if c.difference.mean * sign < 0 and c.p < SIGNIFICANT]
-        lines.append(f"- {claim[3][0].upper()}{claim[3][1:]}: the paper's sign at "
-                     f"{len(holds)} of {len(tested)} settings, significantly at {len(strong)}"
+        tested = {label: at[claim] for label, at in found.items() if at[claim] is not None}
+        holds = [label for label, d in tested.items() if d.difference.mean * claim.sign > 0]
+        strong = [label for label in holds if tested[label].p < SIGNIFICANT]
+        against = [label for label, d in tested.items()
+                   if d.difference.mean * claim.sign < 0 and d.p < SIGNIFICANT]
+        lines.append(f"- {claim.words}: the paper's sign at {len(holds)} of {len(tested)} "
+                     f"settings, significantly at {len(strong)}"
                      + (f" ({'; '.join(strong)})" if strong else "")
                      + (f"; significantly the other way at {'; '.join(against)}"
                         if against else "") + ".")
