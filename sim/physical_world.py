@@ -20,9 +20,9 @@ import numpy as np
 from sim.mujoco_arm import PhysicalArm
 from sim.proximity_model import ProximityModel
 from sim.servo_model import ServoBank
-from sim.world import Reading, bench_reading
+from sim.world import Reading, bench_reading, calibration_error_mm
 from tendril.config import Config
-from tendril.messages import MOTORS, SimTruth, Target
+from tendril.messages import SimTruth, Target
 
 
 class PhysicalWorld:
@@ -32,8 +32,9 @@ class PhysicalWorld:
         self.cfg = cfg
         self.sensors = ProximityModel(cfg.sensors, np.random.default_rng(cfg.sim.seed))
         self.servos = ServoBank(cfg.motors)
-        self.tendon_offset_mm = np.zeros(MOTORS)
-        """A disturbance: tendon length lost (+) or gained (-) since calibration."""
+        self.tendon_offset_mm = calibration_error_mm(cfg)
+        """Tendon length lost (+) or gained (-) since calibration: its error, until a
+        disturbance (`sim/disturb`) sets it."""
         self.targets = targets
         self.arm = PhysicalArm(cfg, targets)
         self.t_s = 0.0

@@ -33,6 +33,8 @@ if TYPE_CHECKING:
 
 TARGET_JITTER_STREAM = 1
 """The targets' jitter draws from the seed's stream 1 (the sensors' noise from its own)."""
+TENDON_JITTER_STREAM = 2
+"""The tendons' jitter draws from the seed's stream 2."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,15 @@ def placed_targets(cfg: Config, placement: Placement) -> tuple[Target, ...]:
         0.0, cfg.sim.target_jitter_mm, 3))), radius_mm=t.radius_mm) for t in targets)
 
 
+def calibration_error_mm(cfg: Config) -> np.ndarray:
+    """Each tendon's length lost (+) or gained (-) at calibration: a normal draw of
+    sim.tendon_jitter_mm from the seed's own stream, zeros without jitter."""
+    if not cfg.sim.tendon_jitter_mm:
+        return np.zeros(MOTORS)
+    rng = np.random.default_rng([cfg.sim.seed, TENDON_JITTER_STREAM])
+    return rng.normal(0.0, cfg.sim.tendon_jitter_mm, MOTORS)
+
+
 class Scene:
     """The bench without its servos: the arm's shape from the tendon pulls, what its
     sensors see of the targets, and the truth of it. The simulator's `World` drives it with
@@ -86,8 +97,9 @@ class Scene:
     def __init__(self, cfg: Config, targets: tuple[Target, ...]) -> None:
         self.cfg = cfg
         self.sensors = ProximityModel(cfg.sensors, np.random.default_rng(cfg.sim.seed))
-        self.tendon_offset_mm = np.zeros(MOTORS)
-        """A disturbance: tendon length lost (+) or gained (-) since calibration."""
+        self.tendon_offset_mm = calibration_error_mm(cfg)
+        """Tendon length lost (+) or gained (-) since calibration: its error, until a
+        disturbance (`sim/disturb`) sets it."""
         self._body_radius_mm = kinematics.body_radius_mm(cfg.robot, POINTS_PER_SECTION)
         self.move_targets(targets)
 

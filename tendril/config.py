@@ -237,11 +237,15 @@ class Sim:
     lockstep: bool = True
     """Advance one tick only when the goal of the last one has arrived (DESIGN section 5)."""
     seed: int = 0
-    """Seeds the sensors' noise and the targets' jitter, each its own stream."""
+    """Seeds the sensors' noise, the targets' and the tendons' jitter, each its own stream."""
     target_jitter_mm: float = 0.0
     """Each target's centre moved by this standard deviation along each axis, drawn from the
     seed: set back on the bench by hand between trials, as the paper's were. 0: where the
     scenario puts it."""
+    tendon_jitter_mm: float = 0.0
+    """Each tendon's length off its calibrated zero by this standard deviation, drawn from
+    the seed: the arm re-tensioned between trials, so that the pulls the motors report are
+    not quite the tendons'. 0: every tendon at its zero."""
     scenario: str = "default"
     """A name in sim/scenarios/ or a path to a scenario TOML file."""
     placement: int = 0
@@ -485,8 +489,9 @@ def _checked(cfg: Config, where: str) -> Config:
                 "ray_rings"):
         if getattr(cfg.mujoco, key) < 0:
             raise ConfigError(f"{where}: 'mujoco.{key}' must not be negative")
-    if cfg.sim.target_jitter_mm < 0:
-        raise ConfigError(f"{where}: 'sim.target_jitter_mm' must not be negative")
+    for key in ("target_jitter_mm", "tendon_jitter_mm"):
+        if getattr(cfg.sim, key) < 0:
+            raise ConfigError(f"{where}: 'sim.{key}' must not be negative")
     if cfg.motors.max_pull_mm >= 2.0 * math.pi * cfg.motors.spool_radius_mm:
         raise ConfigError(f"{where}: 'motors.max_pull_mm' ({cfg.motors.max_pull_mm}) must be "
                           "less than one spool turn (2 pi motors.spool_radius_mm): the driver "

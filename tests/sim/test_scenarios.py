@@ -10,7 +10,7 @@ import pytest
 
 from sim import scenarios as sc
 from sim.workspace import sample
-from sim.world import placed_targets, placement_of
+from sim.world import Scene, calibration_error_mm, placed_targets, placement_of
 from tendril import config
 from tendril.config import Config, Sensors
 from tendril.kinematics import body_radius_mm
@@ -201,3 +201,30 @@ def test_targets_are_jittered_by_the_seed_alone_and_only_when_asked():
         assert [t.radius_mm for t in targets] == [n.radius_mm for n in nominal]
     with pytest.raises(config.ConfigError, match=r"'sim\.target_jitter_mm' must not be negative"):
         config.override(config.load(), {"sim.target_jitter_mm": -1.0})
+
+
+def test_tendons_are_off_their_zero_by_the_seed_alone_and_only_when_asked():
+    """sim.tendon_jitter_mm: each tendon's calibration error, a draw of the seed's own
+    stream (the sensors' noise and the targets' jitter keep theirs); the arm at rest is
+    then bent a little, the same for the same seed."""
+    def jittered(seed: int, jitter_mm: float = 0.3) -> config.Config:
+        return config.override(config.load(), {"sim.tendon_jitter_mm": jitter_mm,
+                                               "sim.seed": seed})
+
+    assert not calibration_error_mm(config.load()).any()
+    errors = {seed: calibration_error_mm(jittered(seed)) for seed in (1, 2)}
+    assert np.array_equal(calibration_error_mm(jittered(1)), errors[1])
+    assert not np.array_equal(errors[1], errors[2])
+    assert 0.0 < np.abs(errors[1]).max() < 0.3 * 5
+    placement = placement_of(config.load())
+    moved = {"sim.target_jitter_mm": 2.0, "sim.seed": 1}
+    assert placed_targets(config.override(jittered(1), moved), placement) == \
+        placed_targets(config.override(config.load(), moved), placement)
+    targets = placement_of(config.load()).targets
+    straight = Scene(config.load(), targets).arm(np.zeros(9)).tip_mm
+    at_rest = {seed: Scene(jittered(seed), targets).arm(np.zeros(9)).tip_mm for seed in (1, 2)}
+    assert np.array_equal(Scene(jittered(1), targets).arm(np.zeros(9)).tip_mm, at_rest[1])
+    assert 0.0 < np.linalg.norm(np.subtract(at_rest[1], straight)) < 20.0
+    assert not np.array_equal(at_rest[1], at_rest[2])
+    with pytest.raises(config.ConfigError, match=r"'sim\.tendon_jitter_mm' must not be negative"):
+        config.override(config.load(), {"sim.tendon_jitter_mm": -0.1})
