@@ -8,12 +8,12 @@ the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
 strategy, move the bend smoothly to the best configuration, then keep growing
 toward the stimulus while the sensed distance falls, stopping at contact or when
 it rises (`controller.growth`; the paper's text names no such step); report the
-episode. The best configuration is the one the arm was in
-when it sensed best (its motor pulls, read back as a bend), not the command of
-that moment, which the servos were still following. With `controller.reach_goal =
-"sensed_surface"` (beyond the paper, agents/surface.py) the goal is instead the least
-bend, held against the resistance, that touches the surface the whole exploration sensed
-(the records from `knowledge/history`), held ARRIVE_TICKS, with no growth after it.
+episode. The best configuration is the one the arm was in when it sensed best (its
+motor pulls, read back as a bend), not the command of that moment, which the servos
+were still following. With `controller.reach_goal = "sensed_surface"` (beyond the
+paper, agents/surface.py) the goal is instead the least bend, held against the
+resistance, that touches the surface the whole exploration sensed (the records from
+`knowledge/history`), held ARRIVE_TICKS, with no growth after it.
 
 The best configuration is taken from the knowledge agent only: from the session whose
 Zenoh id the knowledge agent's own info gives (`agents/knowledge/info`, an answer whose
