@@ -130,28 +130,30 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
 def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path) -> Path:
     found = claim_differences(rows, group_of)
     labels = list(found)
-    fig, axes = plt.subplots(1, len(CLAIMS), figsize=(
-        3.6 * len(CLAIMS), 4.2 + 0.12 * max(len(label) for label in labels)))
+    fig, axes = plt.subplots(1, len(CLAIMS), sharey=True, figsize=(
+        3.2 * len(CLAIMS) + 0.07 * max(len(label) for label in labels),
+        1.6 + 0.35 * len(labels)))
     for ax, claim in zip(axes, CLAIMS, strict=True):
-        for x, label in enumerate(labels):
+        for y, label in enumerate(labels):
             if (d := found[label][claim]) is None:
                 continue
             (low, high), mean = d.difference.ci, d.difference.mean
-            ax.errorbar([x], [mean], yerr=[[mean - low], [high - mean]] if d.difference.n > 1
-                        else None, fmt="o", color="k" if x == 0 else "tab:blue", capsize=3)
-        ax.axhline(0.0, color="0.5", lw=0.8)
+            ax.errorbar([mean], [y], xerr=[[mean - low], [high - mean]] if d.difference.n > 1
+                        else None, fmt="o", color="k" if y == 0 else "tab:blue", capsize=3)
+        ax.axvline(0.0, color="0.5", lw=0.8)
         if claim.metric == "best_distance_mm":
-            ax.axhline(PAPER_TABLE_I[(claim.a, claim.b)][True][0], color="tab:red", ls="--",
+            ax.axvline(PAPER_TABLE_I[(claim.a, claim.b)][True][0], color="tab:red", ls="--",
                        lw=1, label="paper")
-            ax.legend(fontsize=8)
-        ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
-        ax.set_title(f"{claim.a} vs {claim.b}\n({claim.words.lower()})", fontsize=8)
-        ax.set_ylabel(f"B minus A: {METRICS[claim.metric]}", fontsize=8)
-        ax.grid(axis="y", alpha=0.3)
+            ax.legend(fontsize=7, loc="lower right")
+        ax.set_title(f"{claim.a} vs {claim.b}\n{claim.words.lower()}", fontsize=8)
+        ax.set_xlabel(f"B minus A: {METRICS[claim.metric]}", fontsize=7)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(range(len(labels)), labels, fontsize=7)
+    axes[0].invert_yaxis()
     fig.suptitle("The paper's conclusions on reachable targets, setting by setting "
                  "(mean and 95% interval of the paired difference)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the settings' long labels
     plt.close(fig)
     return path
 
