@@ -6,6 +6,7 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
+import os
 import signal
 import statistics
 import subprocess
@@ -87,6 +88,15 @@ def start(spawn, client, config_path: str):
     wait_for(lambda: states.last or proc.poll() is not None, START_S, "the first motor/state")
     assert proc.poll() is None, proc.stdout.read()
     return proc, states
+
+
+def logged_so_far(proc: subprocess.Popen) -> str:
+    """What a running driver has written to its output so far, without waiting for more."""
+    os.set_blocking(proc.stdout.fileno(), False)
+    try:
+        return proc.stdout.read() or ""
+    finally:
+        os.set_blocking(proc.stdout.fileno(), True)
 
 
 def baudrate_of(bus: DynamixelBus) -> int:
@@ -410,7 +420,7 @@ def test_a_rebooted_servo_is_set_up_again_with_its_zero_within_a_second(driver, 
     """Servo 15 sits at turn 24 of its count; rebooted, it counts within one turn again, its
     RAM back to defaults (torque off, indirect addresses its own). No state published says
     anything but the truth."""
-    _, states = driver
+    proc, states = driver
     pull = (10.0,) * 9
     client.put(keys.MOTOR_GOAL.on("arm0"), encode(MotorGoal(pull_mm=pull)))
     wait_for(lambda: states.last.pull_mm == pytest.approx(pull, abs=0.05), 10, "the pulls")
@@ -419,8 +429,12 @@ def test_a_rebooted_servo_is_set_up_again_with_its_zero_within_a_second(driver, 
         servo.power_cycle()
         rebooted_at = time.monotonic()
     assert servo.present_ticks < 4096 + servo.peek(xm430.HOMING_OFFSET)
-    seen = wait_for(lambda: next((m for m in states() if m.rebooted[4]), None), 5,
-                    "motor/state saying servo 15 rebooted")
+    try:
+        seen = wait_for(lambda: next((m for m in states() if m.rebooted[4]), None), 5,
+                        "motor/state saying servo 15 rebooted")
+    except pytest.fail.Exception as e:  # once seen in CI, not here: what did the driver say?
+        pytest.fail(f"{e}; {len(states)} states, the newest {states.last}; driver running: "
+                    f"{proc.poll() is None}; its log:\n{logged_so_far(proc)}")
     heard_at = time.monotonic()
     assert heard_at - rebooted_at <= 1.0
     assert seen.pull_mm[4] == pytest.approx(10.0, abs=0.05) and seen.torque_on
