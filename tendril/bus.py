@@ -122,12 +122,18 @@ def peer_listen_endpoint(connect: str) -> str:
 
 
 def open_session(connect: str, mode: str = "peer", secure: config.Security | None = None,
-                 user: str | None = None) -> zenoh.Session:
+                 user: str | None = None, *, block_puts: bool = False) -> zenoh.Session:
     """A session joined to the router at `connect` (a Zenoh endpoint, e.g. tcp/127.0.0.1:7447).
-    With `secure` enabled: a client over TLS as identity `user` (default `secure.user`)."""
+    With `secure` enabled: a client over TLS as identity `user` (default `secure.user`).
+    `block_puts`: every put of the session waits for room in a full queue instead of being
+    let go (Zenoh's default for a put): for a tool whose every message must arrive."""
     me = _identity(connect, secure, user or (secure.user if secure else ""))
     mode = "client" if me else mode
     cfg = _config(mode, [connect], [peer_listen_endpoint(connect)] if mode == "peer" else [])
+    if block_puts:  # whatever each put asks for (the qos/network overwrite, zenoh 1.x)
+        cfg.insert_json5("qos/network", json.dumps([{
+            "messages": ["put"], "flows": ["egress"],
+            "overwrite": {"congestion_control": "block"}}]))
     if me:
         _secure(cfg, me, "connect")
     try:

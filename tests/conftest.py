@@ -137,7 +137,8 @@ def router() -> Iterator[str]:
 
 @pytest.fixture
 def client(router: str):
-    session = bus.open_session(router, "client")
+    """The tests' session: none of its puts is let go on a loaded machine."""
+    session = bus.open_session(router, "client", block_puts=True)
     yield session
     session.close()
 

@@ -200,3 +200,31 @@ def test_sessions_reconnect_to_a_router_that_comes_back(mode, tmp_path):
         for proc in routers:
             proc.kill()
             proc.wait()
+
+
+def test_a_session_that_blocks_its_puts_loses_none_of_a_burst_beside_a_cpu_hog(router):
+    """300 puts of 1 MB to a subscriber that takes 20 ms over each, on a loaded machine:
+    with `block_puts` every one arrives; with Zenoh's default some are let go."""
+    from tendril import bus
+    from tests.test_lockstep import cpu_hog
+
+    heard: list[int] = []
+    listener = bus.open_session(router, "client")
+    listener.declare_subscriber("test/burst", lambda _: (heard.append(1), time.sleep(0.02)))
+    payload = bytes(1_000_000)
+
+    def burst(block_puts: bool) -> int:
+        heard.clear()
+        sender = bus.open_session(router, "client", block_puts=block_puts)
+        time.sleep(0.5)  # the subscription is known
+        for _ in range(300):
+            sender.put("test/burst", payload)
+        bus.await_history(lambda: len(heard), quiet_s=1.0, wait_s=30.0)
+        sender.close()
+        return len(heard)
+
+    with cpu_hog():
+        blocked, dropped = burst(block_puts=True), burst(block_puts=False)
+    listener.close()
+    assert blocked == 300
+    assert dropped < 300  # the control: the load does let puts go without it
