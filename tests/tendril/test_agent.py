@@ -80,11 +80,10 @@ def test_a_payload_above_the_bound_is_dropped_unread_and_every_drop_is_one_short
     agent = spawn("tests.fixtures.listener")
     wait_for(lambda: info_of(client, "listener"), 15, "the listener to come up")
     key = keys.BEND_CMD.on("arm0")
-    block = zenoh.CongestionControl.BLOCK  # a megabyte is not let go on a loaded machine
-    client.put(key, b"\x00" * 1_000_000, congestion_control=block)
+    client.put(key, b"\x00" * 1_000_000)  # the client's puts block: none is let go
     quoting = {"t": 0.0, "tick": -1, "direction_rad": 0.0, "amplitude_mm": 1.0,
                "source": "x", "x" * 60_000: 1}  # "unknown [...]" names the field
-    client.put(key, msgpack.packb(quoting), congestion_control=block)
+    client.put(key, msgpack.packb(quoting))
     wait_for(lambda: info_of(client, "listener").dropped_payloads == 2, 10, "2 drops")
     agent.send_signal(signal.SIGTERM)
     out, _ = agent.communicate(timeout=10)
