@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import functools
 import itertools
 import logging
@@ -54,6 +53,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -79,6 +79,7 @@ from tendril.messages import (
     SimDisturb,
     SimTruth,
     Target,
+    as_dict,
     decode,
 )
 
@@ -505,7 +506,7 @@ class Recorder:
         self.state(PHASE, msg.phase)
 
     def episode(self, msg: EpisodeResult) -> None:
-        fields = ", ".join(f"{k} {v}" for k, v in dataclasses.asdict(msg).items()
+        fields = ", ".join(f"{k} {v}" for k, v in as_dict(msg).items()
                            if k not in ("t", "tick"))
         self.log(f"{LOGS}/episode", rr.TextLog(f"episode done: {fields}", level="INFO"))
 
@@ -749,7 +750,7 @@ class RerunBridge(Agent):
 
     def info(self) -> AgentInfo:
         subscribes = () if self.recorder is None else ("**", keys.AGENTS_ANY)
-        return dataclasses.replace(super().info(), subscribes=subscribes)
+        return msgspec.structs.replace(super().info(), subscribes=subscribes)
 
     def query_agents(self) -> None:
         """Off the main thread: every live agent's info each time one comes or goes, and

@@ -24,9 +24,9 @@ goes on stepping, the goals are not taken.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
+import msgspec
 import numpy as np
 
 from sim.world import Reading, placed_targets, placement_of, world_for
@@ -84,7 +84,7 @@ class Simulator(Agent):
         self.sent_at = time.monotonic()
         if not self.lockstep:
             now = time.time()
-            reading = Reading(*(dataclasses.replace(m, t=now) for m in (
+            reading = Reading(*(msgspec.structs.replace(m, t=now) for m in (
                 reading.state, reading.proximity, reading.truth)))
         self.publish(keys.MOTOR_STATE, reading.state)
         self.publish(keys.SENSOR_PROXIMITY, reading.proximity)

@@ -101,6 +101,8 @@ class Scene:
         """Tendon length lost (+) or gained (-) since calibration: its error, until a
         disturbance (`sim/disturb`) sets it."""
         self._body_radius_mm = kinematics.body_radius_mm(cfg.robot, POINTS_PER_SECTION)
+        self._solved: tuple[np.ndarray, kinematics.Forward] | None = None
+        """The newest pulls solved (the disturbance added), and the shape solved."""
         self.move_targets(targets)
 
     def move_targets(self, targets: tuple[Target, ...]) -> None:
@@ -108,10 +110,15 @@ class Scene:
         self._centres, self._radii = target_arrays(targets)
 
     def arm(self, pull_mm: np.ndarray) -> kinematics.Forward:
-        """The arm's shape with the servos at `pull_mm` (the disturbance added)."""
-        effective = np.asarray(pull_mm) + self.tendon_offset_mm
-        return kinematics.forward(np.maximum(effective, 0.0), self.cfg.robot, self.cfg.sensors,
-                                  POINTS_PER_SECTION)
+        """The arm's shape with the servos at `pull_mm` (the disturbance added); solved
+        once per pulls: a step starts from the shape the step before ended with."""
+        effective = np.maximum(np.asarray(pull_mm) + self.tendon_offset_mm, 0.0)
+        if self._solved is not None and np.array_equal(self._solved[0], effective):
+            return self._solved[1]
+        arm = kinematics.forward(effective, self.cfg.robot, self.cfg.sensors,
+                                 POINTS_PER_SECTION)
+        self._solved = (effective, arm)
+        return arm
 
     def read_sensors(self, arm: kinematics.Forward, t: float) -> tuple[list[float | None],
                                                                        list[int]]:

@@ -31,7 +31,6 @@ come in, on the link they take, or on how loaded the machine is.
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 import os
@@ -39,6 +38,8 @@ import threading
 from collections import Counter
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
+
+import msgspec
 
 from tendril import keys
 from tendril.config import Arbiter
@@ -375,9 +376,9 @@ class Stage:
         carries `tick`, a later one (the simulator's next) keeps its own; a `t` left at
         0 is `now()`."""
         if msg.tick < tick:
-            return dataclasses.replace(msg, tick=tick, t=msg.t or now())
+            return msgspec.structs.replace(msg, tick=tick, t=msg.t or now())
         if msg.tick == -1 and msg.t == 0.0:
-            return dataclasses.replace(msg, t=now())
+            return msgspec.structs.replace(msg, t=now())
         return msg
 
     def route(self, msg: Message, *, immediate: bool, member: bool) -> Route:

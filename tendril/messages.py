@@ -1,35 +1,47 @@
 """Every message of the network, defined once, with its msgpack codec (docs/protocol.md).
 
-A message is a frozen dataclass; its type hints are its schema. `decode` accepts
-only a msgpack map with exactly the message's fields, of the right types,
-vector lengths and finite values, and raises `BadPayload` with the reason
-otherwise. `encode` checks the same on the way out, so no agent can send what
-no agent would accept.
+A message is a frozen msgspec Struct; its type hints are its schema, which msgspec checks
+in C as it decodes the msgpack map straight into the message. `decode` accepts only a map
+with exactly the message's fields, of the right types, vector lengths and finite values,
+and raises `BadPayload` with the reason otherwise. `encode` checks the same on the way
+out, so no agent can send what no agent would accept. The wire is a plain msgpack map, as
+any msgpack library writes and reads it, the base's `t` and `tick` first (hence every
+message class's `kw_only=True`: msgspec puts the fields of a class without it first).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
+import functools
+import operator
+import re
+import sys
 import types
 import typing
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from functools import cache
 from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
 
-import msgpack
+import msgspec
 
 SECTIONS = 3
 MOTORS = 9
 SENSORS = 3
 
-Floats9 = Annotated[tuple[float, ...], MOTORS]
-Ints9 = Annotated[tuple[int, ...], MOTORS]
-Bools9 = Annotated[tuple[bool, ...], MOTORS]
-Point = Annotated[tuple[float, ...], 3]
-Ranges = Annotated[tuple[float | None, ...], SENSORS]
-Statuses = Annotated[tuple[int, ...], SENSORS]
+Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
+"""A float that is neither NaN nor infinite (NaN fails both bounds)."""
+
+
+def vector(item: Any, length: int) -> Any:
+    """A tuple of exactly `length` values of `item`."""
+    return Annotated[tuple[item, ...], msgspec.Meta(min_length=length, max_length=length)]
+
+
+Floats9 = vector(Finite, MOTORS)
+Ints9 = vector(int, MOTORS)
+Bools9 = vector(bool, MOTORS)
+Bools3 = vector(bool, SECTIONS)
+Point = vector(Finite, 3)
+Ranges = vector(Finite | None, SENSORS)
+Statuses = vector(int, SENSORS)
 
 ResistModeName = Literal["off", "constant", "proportional"]
 PhaseName = Literal["explore", "reach", "done"]
@@ -39,27 +51,23 @@ class BadPayload(ValueError):
     """A payload that is not a valid message; the text says why."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class Message:
+class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Fields every payload carries: `t`, seconds on the sender's clock (simulated time
     under the simulator), and `tick`, the lockstep tick or -1 outside lockstep."""
 
-    t: float = 0.0
+    t: Finite = 0.0
     tick: int = -1
 
 
-@dataclass(frozen=True, kw_only=True)
-class Clock(Message):
+class Clock(Message, kw_only=True):
     """The simulator's tick in lockstep: just `t` and `tick`."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class MotorGoal(Message):
+class MotorGoal(Message, kw_only=True):
     pull_mm: Floats9
 
 
-@dataclass(frozen=True, kw_only=True)
-class MotorState(Message):
+class MotorState(Message, kw_only=True):
     pull_mm: Floats9
     current_ma: Floats9
     temperature_c: Floats9
@@ -70,8 +78,7 @@ class MotorState(Message):
     with their zero restored; their values are read after that."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class Proximity(Message):
+class Proximity(Message, kw_only=True):
     """VL53L0X ranges; None where the sensor sees no target (its status says why)."""
 
     range_mm: Ranges
@@ -85,30 +92,27 @@ class Proximity(Message):
         return min(valid, default=None)
 
 
-@dataclass(frozen=True)
-class Target:
+class Target(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     center_mm: Point
-    radius_mm: float
+    radius_mm: Finite
 
 
-@dataclass(frozen=True, kw_only=True)
-class SimTruth(Message):
+class SimTruth(Message, kw_only=True):
     """The simulator's ground truth: what motion capture would show on the bench."""
 
     backbone_mm: tuple[Point, ...]
     tip_mm: Point
     targets: tuple[Target, ...]
-    distance_mm: float
+    distance_mm: Finite
     """Arm to nearest target surface; 0 at contact."""
     contact: bool
     slack: Bools9
     """Tendons that carry no tension: their pull asked a segment to lengthen."""
-    clamped: Annotated[tuple[bool, ...], SECTIONS]
+    clamped: Bools3
     """Sections held at their rest or solid length."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class SimDisturb(Message):
+class SimDisturb(Message, kw_only=True):
     """A disturbance injected into the simulator, for the robustness experiments."""
 
     tendon_offset_mm: Floats9
@@ -117,33 +121,28 @@ class SimDisturb(Message):
     """Where the targets are now; nil leaves them where they are."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class BendCmd(Message):
-    direction_rad: float
-    amplitude_mm: float
+class BendCmd(Message, kw_only=True):
+    direction_rad: Finite
+    amplitude_mm: Finite
     source: str
 
 
-@dataclass(frozen=True, kw_only=True)
-class Pull(Message):
+class Pull(Message, kw_only=True):
     """One behaviour's contribution to the tendon pulls, composed by the arbiter."""
 
     pull_mm: Floats9
 
 
-@dataclass(frozen=True, kw_only=True)
-class ResistMode(Message):
+class ResistMode(Message, kw_only=True):
     mode: ResistModeName
-    restore_mm: float
+    restore_mm: Finite
 
 
-@dataclass(frozen=True, kw_only=True)
-class Phase(Message):
+class Phase(Message, kw_only=True):
     phase: PhaseName
 
 
-@dataclass(frozen=True, kw_only=True)
-class Estop(Message):
+class Estop(Message, kw_only=True):
     """Stop the arm, latched until an operator clears it (`tendril estop --clear`)."""
 
     reason: str
@@ -151,27 +150,24 @@ class Estop(Message):
     """True: the operator clears the latched estop; the arm may move again."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class EpisodeResult(Message):
+class EpisodeResult(Message, kw_only=True):
     strategy: str
     reached: bool
-    best_sensed_mm: float | None
-    final_distance_mm: float | None
+    best_sensed_mm: Finite | None
+    final_distance_mm: Finite | None
     ticks: int
-    wall_s: float
+    wall_s: Finite
     failure: str = ""
     """Why the episode could not be carried out ("" when it was), e.g. "knowledge
     unavailable: ..."; a failed episode is not a result about reaching."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class Log(Message):
+class Log(Message, kw_only=True):
     level: str
     msg: str
 
 
-@dataclass(frozen=True, kw_only=True)
-class AgentInfo(Message):
+class AgentInfo(Message, kw_only=True):
     """The reply of an agent's `agents/<name>/info` queryable."""
 
     name: str
@@ -185,8 +181,7 @@ class AgentInfo(Message):
     this agent (agents.reach takes `knowledge/best` only from the knowledge agent's)."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class KnowledgeRecord(Message):
+class KnowledgeRecord(Message, kw_only=True):
     """One entry of the knowledge base, paper III.B (iii) "learning from history": the
     bending configuration, the resistance-to-bending configuration and the sensory data
     at one proximity reading, whose `t` and `tick` it carries. The reply of `knowledge/best`.
@@ -195,14 +190,14 @@ class KnowledgeRecord(Message):
 
     phase: str
     """The controller's phase (`phase`) when the configuration was commanded."""
-    direction_rad: float
+    direction_rad: Finite
     """The principal direction of bending (`bend/cmd`)."""
-    amplitude_mm: float
+    amplitude_mm: Finite
     bend_source: str
     """Which behaviour sent the bend command, e.g. circumnutation or reach."""
     resist_mode: str
     """Resistance to bending (`resist/mode`): off / constant / proportional."""
-    restore_mm: float
+    restore_mm: Finite
     pull_names: tuple[str, ...]
     """The behaviours whose `pull/<name>` contributions were heard, sorted by name..."""
     pull_mm: tuple[Floats9, ...]
@@ -211,26 +206,23 @@ class KnowledgeRecord(Message):
     """The tendon pulls the motors reported (`motor/state`)."""
     range_mm: Ranges
     """The reading's three ranges (`sensor/proximity`), None where a sensor sees nothing."""
-    sensed_mm: float | None
+    sensed_mm: Finite | None
     """The least valid range of the three; None when no sensor sees a target."""
 
 
-@dataclass(frozen=True)
-class Sent:
+class Sent(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     key: str
     count: int
 
 
-@dataclass(frozen=True, kw_only=True)
-class TickDone(Message):
+class TickDone(Message, kw_only=True):
     """A stage's word that it has sent all it will send for `tick` (docs/protocol.md,
     Lockstep): how many messages on each relative key, keys without a message left out."""
 
     sent: tuple[Sent, ...]
 
 
-@dataclass(frozen=True, kw_only=True)
-class KnowledgeHistory(Message):
+class KnowledgeHistory(Message, kw_only=True):
     """The reply of `knowledge/history`: records in the order they were stored."""
 
     records: tuple[KnowledgeRecord, ...]
@@ -239,8 +231,7 @@ class KnowledgeHistory(Message):
 PhysicsName = Literal["kinematic", "mujoco"]
 
 
-@dataclass(frozen=True, kw_only=True)
-class TrialSpec(Message):
+class TrialSpec(Message, kw_only=True):
     """One trial of an experiment (sim.experiments): the runner's answer to a worker's
     `experiment/next`. It runs as `launch.py --sim` on arm `<experiment>-<index>-<worker>`."""
 
@@ -257,8 +248,7 @@ class TrialSpec(Message):
     """`key=value` (the value in TOML) for launch.py --set: the protocol's and its sweep's."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class TrialResult(Message):
+class TrialResult(Message, kw_only=True):
     """What a worker measured of one trial, from the trial's `sim/truth` (as motion capture
     on the bench) and `episode/result`; `failure` says why there is no measurement."""
 
@@ -268,20 +258,20 @@ class TrialResult(Message):
     failure: str
     reached: bool
     ticks: int
-    best_sensed_mm: float | None
-    final_distance_mm: float | None
-    best_distance_mm: float | None
+    best_sensed_mm: Finite | None
+    final_distance_mm: Finite | None
+    best_distance_mm: Finite | None
     """The paper's measure: the least true arm-to-target gap during the reaching phase."""
-    reach_time_s: float | None
+    reach_time_s: Finite | None
     """From the start of the reaching to the first contact (gap <= controller.contact_mm)."""
-    tip_sd_mm: float | None
+    tip_sd_mm: Finite | None
     """Stability over the last `sim.experiments.metrics.SETTLE_S` of the episode: the RMS
     distance of the tip from its mean..."""
-    distance_sd_mm: float | None
+    distance_sd_mm: Finite | None
     """...the standard deviation of the gap..."""
-    tip_speed_mm_per_s: float | None
+    tip_speed_mm_per_s: Finite | None
     """...and the tip's mean speed."""
-    wall_s: float
+    wall_s: Finite
 
 
 M = TypeVar("M", bound=Message)
@@ -289,162 +279,83 @@ M = TypeVar("M", bound=Message)
 
 def encode(msg: Message) -> bytes:
     """The msgpack bytes of `msg`; numpy arrays and scalars become plain lists and numbers."""
-    data = as_dict(msg)
-    _check_fields(type(msg), data)
-    return msgpack.packb(data, use_bin_type=True)
+    payload = _ENCODER.encode(msg)
+    _check(type(msg), payload)
+    return payload
 
 
 def decode(cls: type[M], payload: bytes) -> M:
     """The `cls` message in `payload`, or `BadPayload` saying what is wrong with it."""
-    try:
-        data = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as e:  # msgpack raises several unrelated types on garbage
-        raise BadPayload(f"not msgpack: {type(e).__name__}: {e}") from None
-    return cls(**_check_fields(cls, data))
+    _check(cls, payload)
+    return _decoder(cls).decode(payload)
 
 
 def as_dict(msg: Message) -> dict[str, Any]:
     """The message as the plain map that goes on the wire."""
-    return {f.name: _plain(getattr(msg, f.name)) for f in _fields(type(msg))}
-
-
-@cache
-def _fields(cls: type) -> tuple[dataclasses.Field, ...]:
-    return dataclasses.fields(cls)
-
-
-@cache
-def _schema(cls: type) -> dict[str, Checker]:
-    """A checker per field of `cls`, compiled once from its type hints."""
-    hints = typing.get_type_hints(cls, include_extras=True)
-    return {name: _checker(hint) for name, hint in hints.items()}
-
-
-def _check_fields(cls: type, data: Any) -> dict[str, Any]:
-    if not isinstance(data, dict):
-        raise BadPayload(f"{cls.__name__}: payload must be a map, got {type(data).__name__}")
-    schema = _schema(cls)
-    if data.keys() != schema.keys():
-        missing = schema.keys() - data.keys()
-        extra = data.keys() - schema.keys()
-        parts = [f"missing {sorted(missing)}"] * bool(missing)
-        parts += [f"unknown {sorted(map(str, extra))}"] * bool(extra)
-        raise BadPayload(f"{cls.__name__}: {', '.join(parts)}")
-    return {name: check(data[name], name) for name, check in schema.items()}
-
-
-Checker = Callable[[Any, str], Any]
-"""`check(value, where)`: `value` converted to its field's type (lists to tuples, maps to
-dataclasses), or BadPayload naming `where`."""
-
-
-@cache
-def _checker(hint: Any) -> Checker:
-    """The checker of a field of type `hint`, built once per type."""
-    origin = get_origin(hint)
-    if origin is Annotated:
-        inner, length = get_args(hint)
-        return _sized(_checker(inner), length)
-    if origin is tuple:
-        item = get_args(hint)[0]
-        fast = {float: _all_floats, int: _all_ints}.get(item)
-        return _items(_checker(item), fast)
-    if origin is types.UnionType:  # X | None
-        (inner,) = (a for a in get_args(hint) if a is not type(None))
-        return _optional(_checker(inner))
-    if origin is Literal:
-        return _one_of(get_args(hint))
-    if dataclasses.is_dataclass(hint):
-        return lambda value, where: hint(**_check_fields(hint, value))
-    if hint is float:
-        return _float
-    if hint is int:
-        return _int
-    if hint in (bool, str):
-        return _instance(hint)
-    raise TypeError(f"unsupported message field type {hint!r}")
-
-
-def _sized(inner: Checker, length: int) -> Checker:
-    def check(value: Any, where: str) -> Any:
-        if isinstance(value, list | tuple) and len(value) != length:
-            raise BadPayload(f"{where}: needs {length} values, got {len(value)}")
-        return inner(value, where)
-    return check
-
-
-def _items(item: Checker, fast: Callable[[Sequence], bool] | None = None) -> Checker:
-    """A checker of lists of `item`; `fast(value)`, when given, says in one pass that
-    every value is already right (all floats and finite, say), the usual case."""
-    def check(value: Any, where: str) -> tuple:
-        if not isinstance(value, list | tuple):
-            raise BadPayload(f"{where}: must be a list, got {type(value).__name__}")
-        if fast is not None and fast(value):
-            return tuple(value)
-        try:
-            return tuple([item(v, where) for v in value])
-        except BadPayload:  # again, to name the value's index
-            for i, v in enumerate(value):
-                item(v, f"{where}[{i}]")
-            raise
-    return check
-
-
-def _all_floats(values: Sequence) -> bool:
-    return all(type(v) is float for v in values) and math.isfinite(sum(values))
-
-
-def _all_ints(values: Sequence) -> bool:
-    return all(type(v) is int for v in values)
-
-
-def _optional(inner: Checker) -> Checker:
-    return lambda value, where: None if value is None else inner(value, where)
-
-
-def _one_of(names: tuple[str, ...]) -> Checker:
-    def check(value: Any, where: str) -> Any:
-        if value not in names:
-            raise BadPayload(f"{where}: must be one of {names}, got {value!r}")
-        return value
-    return check
-
-
-def _float(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise BadPayload(f"{where}: must be a number, got {type(value).__name__}")
-    if not math.isfinite(value):
-        raise BadPayload(f"{where}: must be finite, got {value}")
-    return float(value)
-
-
-def _int(value: Any, where: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise BadPayload(f"{where}: must be an integer, got {type(value).__name__}")
-    return value
-
-
-def _instance(kind: type) -> Checker:
-    def check(value: Any, where: str) -> Any:
-        if not isinstance(value, kind):
-            raise BadPayload(f"{where}: must be {kind.__name__}, got {type(value).__name__}")
-        return value
-    return check
+    return msgspec.to_builtins(msg, enc_hook=_plain)
 
 
 def _plain(value: Any) -> Any:
-    """`value` as msgpack takes it: messages as maps, sequences and numpy arrays as lists,
-    numpy scalars as numbers."""
-    if type(value) in (float, int, bool, str, bytes) or value is None:
-        return value
-    if dataclasses.is_dataclass(value):
-        return as_dict(value)
-    if hasattr(value, "tolist"):  # numpy arrays and scalars
-        value = value.tolist()
-    if isinstance(value, list | tuple):
-        if all(type(v) is float for v in value):
-            return list(value)
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    return value
+    """What msgspec cannot encode itself: numpy arrays and scalars, as lists and numbers."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise NotImplementedError(f"cannot encode {type(value).__name__} in a message")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_plain)
+
+
+@cache
+def _decoder(cls: type) -> msgspec.msgpack.Decoder:
+    return msgspec.msgpack.Decoder(cls)
+
+
+def _check(cls: type, payload: bytes) -> None:
+    """BadPayload unless `payload` is exactly a `cls`: checked against its twin whose every
+    field is required, because msgspec fills a missing field that has a default."""
+    try:
+        _required(cls).decode(payload)
+    except msgspec.ValidationError as e:
+        raise BadPayload(f"{cls.__name__}: {_reason(str(e))}") from None
+    except msgspec.DecodeError as e:
+        raise BadPayload(f"not msgpack: {e}") from None
+
+
+@cache
+def _required(cls: type) -> msgspec.msgpack.Decoder:
+    return msgspec.msgpack.Decoder(_twin(cls))
+
+
+@cache
+def _twin(cls: type) -> type:
+    """`cls` with every field required, nested messages' too."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    return msgspec.defstruct(cls.__name__, [(n, _strict(hints[n])) for n in cls.__struct_fields__],
+                             forbid_unknown_fields=True)
+
+
+def _strict(hint: Any) -> Any:
+    if isinstance(hint, type) and issubclass(hint, msgspec.Struct):
+        return _twin(hint)
+    origin, args = get_origin(hint), get_args(hint)
+    if origin is Annotated:
+        return Annotated[(_strict(args[0]), *hint.__metadata__)]
+    if origin is tuple:
+        return tuple[tuple(a if a is Ellipsis else _strict(a) for a in args)]
+    if origin in (types.UnionType, typing.Union):
+        return functools.reduce(operator.or_, map(_strict, args))
+    return hint
+
+
+_WORDING = [
+    (re.compile(r"`float` [<>]= [-+]?1\.7976931348623157e\+308"), "a finite `float`"),
+    (re.compile(r"of length [<>]= (\d+)"), r"of \1 values"),
+]
+"""msgspec's reasons in the project's words: a bound of Finite says "finite", a bound of
+`vector` the length it needs."""
+
+
+def _reason(text: str) -> str:
+    for pattern, words in _WORDING:
+        text = pattern.sub(words, text)
+    return text

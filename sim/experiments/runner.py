@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -27,7 +27,7 @@ import zenoh
 from sim.experiments.protocol import Protocol
 from sim.experiments.protocol import load as load_protocol
 from tendril import bus, keys
-from tendril.messages import BadPayload, TrialResult, decode, encode
+from tendril.messages import BadPayload, TrialResult, as_dict, decode, encode
 
 RESULTS = "results.jsonl"
 PROTOCOL = "protocol.toml"
@@ -112,7 +112,7 @@ class Runner:
                 if self.failures[index] < ATTEMPTS:
                     self.pending.appendleft(index)
                     return
-            row = {**asdict(self.specs[index]), **asdict(result)}
+            row = {**as_dict(self.specs[index]), **as_dict(result)}
             row.pop("t"), row.pop("tick")
             self.rows[index] = row
             spec = self.specs[index]

@@ -82,7 +82,7 @@ def test_a_payload_above_the_bound_is_dropped_unread_and_every_drop_is_one_short
     key = keys.BEND_CMD.on("arm0")
     client.put(key, b"\x00" * 1_000_000)  # the client's puts block: none is let go
     quoting = {"t": 0.0, "tick": -1, "direction_rad": 0.0, "amplitude_mm": 1.0,
-               "source": "x", "x" * 60_000: 1}  # "unknown [...]" names the field
+               "source": "x", "x" * 60_000: 1}  # "unknown field `...`" names it
     client.put(key, msgpack.packb(quoting))
     wait_for(lambda: info_of(client, "listener").dropped_payloads == 2, 10, "2 drops")
     agent.send_signal(signal.SIGTERM)
@@ -90,7 +90,7 @@ def test_a_payload_above_the_bound_is_dropped_unread_and_every_drop_is_one_short
     drops = [line for line in out.splitlines() if "dropped payload" in line]
     assert len(drops) == 2, out[-2000:]
     assert "1000000 bytes, above network.max_payload_bytes (65536)" in drops[0]
-    assert "unknown ['xxx" in drops[1]
+    assert "unknown field `xxx" in drops[1]
     assert all(len(line) < 400 for line in out.splitlines()), max(map(len, out.splitlines()))
 
 

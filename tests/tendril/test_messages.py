@@ -1,13 +1,13 @@
 """Property tests of the codec: every valid message round-trips, nothing else gets in."""
 
 import contextlib
-import dataclasses
 import math
 import types
 import typing
 from typing import Annotated, Literal, get_args, get_origin
 
 import msgpack
+import msgspec
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -20,20 +20,36 @@ finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 ints = st.integers(-(2**63), 2**63 - 1)
 
 
+def is_message(hint) -> bool:
+    return isinstance(hint, type) and issubclass(hint, msgspec.Struct)
+
+
+def vector(hint) -> tuple[object, int] | None:
+    """(item type, length) of a fixed-length vector (messages.vector), else None."""
+    if get_origin(hint) is not Annotated:
+        return None
+    inner, meta = get_args(hint)
+    if meta.min_length is None:
+        return None
+    assert meta.min_length == meta.max_length
+    return get_args(inner)[0], meta.min_length
+
+
 def valid(hint) -> st.SearchStrategy:
     """Values that the schema `hint` accepts."""
     origin = get_origin(hint)
-    if origin is Annotated:
-        inner, length = get_args(hint)
-        item = get_args(inner)[0]
+    if (vec := vector(hint)) is not None:
+        item, length = vec
         return st.lists(valid(item), min_size=length, max_size=length).map(tuple)
+    if origin is Annotated:  # messages.Finite
+        return finite
     if origin is tuple:
         return st.lists(valid(get_args(hint)[0]), max_size=5).map(tuple)
-    if origin is types.UnionType:
+    if origin in (types.UnionType, typing.Union):
         return st.one_of(*(st.none() if a is type(None) else valid(a) for a in get_args(hint)))
     if origin is Literal:
         return st.sampled_from(get_args(hint))
-    if dataclasses.is_dataclass(hint):
+    if is_message(hint):
         fields = typing.get_type_hints(hint, include_extras=True)
         return st.fixed_dictionaries({n: valid(h) for n, h in fields.items()}).map(
             lambda kw: hint(**kw))
@@ -62,9 +78,8 @@ def test_random_bytes_are_rejected_with_the_error_type(cls, payload):
 def corrupt_value(hint) -> st.SearchStrategy:
     """A value of the wrong type, length or finiteness for `hint`."""
     origin = get_origin(hint)
-    if origin is Annotated:
-        inner, length = get_args(hint)
-        item = get_args(inner)[0]
+    if (vec := vector(hint)) is not None:
+        item, length = vec
         wrong_length = st.integers(0, length + 3).filter(lambda n: n != length).flatmap(
             lambda n: st.lists(valid(item), min_size=n, max_size=n))
         one_bad_item = st.tuples(st.lists(valid(item), min_size=length, max_size=length),
@@ -74,13 +89,15 @@ def corrupt_value(hint) -> st.SearchStrategy:
     if origin is tuple:
         return st.one_of(ints, st.lists(corrupt_value(get_args(hint)[0]), min_size=1,
                                                   max_size=2))
-    if origin is types.UnionType:
+    if origin is Annotated:  # messages.Finite
+        return corrupt_value(float)
+    if origin in (types.UnionType, typing.Union):
         (inner,) = (a for a in get_args(hint) if a is not type(None))
         return corrupt_value(inner).filter(lambda v: v is not None)
     if origin is Literal:
         return st.one_of(st.text(max_size=8).filter(lambda s: s not in get_args(hint)),
                          ints)
-    if dataclasses.is_dataclass(hint):
+    if is_message(hint):
         return st.one_of(ints, st.lists(ints, max_size=2), st.just({}))
     return {
         float: st.one_of(st.sampled_from([math.nan, math.inf, -math.inf]), st.text(max_size=3),
