@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import queue
 import signal
@@ -61,6 +62,9 @@ TICK_DONE = -1
 EXIT_FATAL = 2
 """The exit code of an agent that a restart cannot help (a full disk, a journal that cannot
 be resumed, a namesake already live): the launcher does not restart it."""
+LOOK_EVERY_S = 0.02
+"""How often the main loop looks for new members and for ticks waited on too long (every
+message handled looks for new members too)."""
 NAMESAKE_WAIT_S = 15.0
 """--resume: how long a restarted agent waits for its predecessor's token to go (a machine
 that vanished is noticed after Zenoh's lease, 10 s)."""
@@ -185,12 +189,24 @@ class Agent:
         self._stage = Stage(self.name, tuple(self._outputs), cfg.arbiter.lockstep_timeout_s,
                             cfg.arbiter.lockstep_window)
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        """(agent, input slot, key, payload, attachment) to handle, None to stop: shared by
+        the agents of one process, whose thread handles them in turn (`serve`)."""
+        self._peers: tuple[Agent, ...] = ()
+        """The other agents of this process (tendril.compose), which hear what it sends."""
+        self._full_keys: dict[str, str] = {}
+        """The full key of each output (and of the TickDone's)."""
+        self._local_routes: dict[str, list[tuple[Agent, tuple[int, ...]]]] = {}
+        """Per output, the peers that take it, with their inputs it matches (`_routes`)."""
+        self.endpoint: str = args.connect or cfg.network.endpoint
         self._stopping = False
         """A plain flag, not an Event: set from signal handlers, which may come again while
         one runs (the kernel repeats a parent's death signal), where a lock would deadlock."""
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._membership = Membership(self.name, self._waited)
         self._journaled_members: dict[str, frozenset[str]] = {}
+        self._members: dict[str, frozenset[str]] = {}
+        self._members_asked: tuple[int, bool, bool] | None = None
+        """What `members` was last asked with: its answer holds while they are the same."""
         self._done_subscribers: dict[str, zenoh.Subscriber] = {}
         self._journal: Journal | None = None
         self._muted = False
@@ -224,7 +240,7 @@ class Agent:
         if msg.tick >= 0:
             self._stage.outbox.add(msg.tick, key.expr, payload)  # sent when the tick is done
         elif not self._muted:
-            self._publishers[key.expr].put(payload)
+            self._send(key.expr, payload)
 
     def send_again(self) -> None:
         """Send again everything of the newest tick sent, its TickDone included (the
@@ -273,42 +289,26 @@ class Agent:
 
     def run(self) -> int:
         """Open the session, serve until stopped, close the session; the exit code."""
-        self._setup_logging()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.stop())
-        signal.signal(signal.SIGHUP, lambda *_: self._orphan())
-        endpoint = self.args.connect or self.cfg.network.endpoint
-        try:
-            self.session = bus.open_session(endpoint, self.args.mode or self.cfg.network.mode,
-                                            self.cfg.security, self.name)
-        except bus.BusError as e:
-            self.log.error("%s", e)
-            return 1
-        try:
-            self._declare()
-            self._await_members()
-            self._refuse_a_namesake()
-            self.setup()
-            self._open_journal()
-            if not self._exit_code:  # live only once set up: a failed start is not a crash
-                self._tokens.append(self.session.liveliness().declare_token(
-                    f"{keys.prefix(self.arm)}/{keys.agent(self.name)}"))
-                self.log.info("%s live on %s (pid %d)", self.name, endpoint, os.getpid())
-                self._loop()
-            if not self._exit_code and not self._orphaned:
-                self._tick_done.put(encode(TickDone(t=self.now(), tick=LEAVING, sent=())))
-            self.teardown()
-            return self._exit_code
-        except (DiskError, JournalError, NameTaken) as e:
-            self.log.error("%s", e)
-            return EXIT_FATAL
-        except Exception:
-            self.log.critical("stopped by an error:\n%s", traceback.format_exc())
-            return 1
-        finally:
-            if self._journal is not None:
-                self._journal.close()
-            self.session.close()
+        return serve([self])
+
+    def _start(self) -> None:
+        """From a session with the liveliness history in: set up, open the journal, and say
+        the agent is live (only once set up: a failed start is not a crash)."""
+        self.members()
+        self._refuse_a_namesake()
+        self.setup()
+        self._open_journal()
+        if not self._exit_code:
+            self._tokens.append(self.session.liveliness().declare_token(
+                f"{keys.prefix(self.arm)}/{keys.agent(self.name)}"))
+            self.log.info("%s live on %s (pid %d)", self.name, self.endpoint, os.getpid())
+
+    def _finish(self) -> None:
+        """On the way out: say the agent leaves the lockstep (unless it failed, or is to be
+        resumed), then its teardown."""
+        if not self._exit_code and not self._orphaned:
+            self._tick_done.put(encode(TickDone(t=self.now(), tick=LEAVING, sent=())))
+        self.teardown()
 
     def _refuse_a_namesake(self) -> None:
         """NameTaken when an agent of this name is live on the arm already (with --resume,
@@ -385,10 +385,12 @@ class Agent:
         block = zenoh.CongestionControl.BLOCK
         for expr, key in self._outputs.items():
             self._publishers[expr] = s.declare_publisher(key.on(arm), congestion_control=block)
+            self._full_keys[expr] = key.on(arm)
             token = f"{keys.prefix(arm)}/{keys.publisher_token(self.name, key)}"
             self._tokens.append(s.liveliness().declare_token(token))
         self._tick_done = s.declare_publisher(keys.tick_done(self.name).on(arm),
                                               congestion_control=block)
+        self._full_keys[self._stage.outbox.done_key] = keys.tick_done(self.name).on(arm)
         self._subscribers = [s.liveliness().declare_subscriber(
             f"{keys.prefix(arm)}/{keys.AGENTS_ANY}", self._track_agents(), history=True)]
         for index, spec in enumerate(self._inputs):
@@ -406,10 +408,10 @@ class Agent:
 
         def enqueue(sample: zenoh.Sample) -> None:
             if (size := len(sample.payload)) > limit:
-                put((index, str(sample.key_expr), size, None))
+                put((self, index, str(sample.key_expr), size, None))
                 return
             attachment = sample.attachment
-            put((index, str(sample.key_expr), sample.payload.to_bytes(),
+            put((self, index, str(sample.key_expr), sample.payload.to_bytes(),
                  attachment.to_bytes() if attachment is not None else None))
 
         return _direct(enqueue)
@@ -429,59 +431,27 @@ class Agent:
 
         return _direct(update)
 
-    def _await_members(self) -> None:
-        """Let the liveliness history (who publishes what) come in before the agent goes
-        live, and so before its first tick: a stage that ran a tick without knowing of a
-        member would not have waited for it (nor could it tell a namesake). Done once no
-        token came for a while."""
-        bus.await_history(lambda: self._membership.changes, lambda: self._stopping)
-        self.members()
-
     def members(self) -> dict[str, frozenset[str]]:
         """The agents this stage waits for in lockstep, each with the keys it publishes of
         them (`Membership`). From the main thread only: it subscribes to the TickDone of
         each new member."""
+        asked = (self._membership.changes, self._stage.running, self._muted)
+        if asked == self._members_asked:  # nothing came or went since
+            return self._members
         members = self._membership.members(self._stage.running)
         for agent in members.keys() - self._done_subscribers.keys():
             self._done_subscribers[agent] = self.session.declare_subscriber(
-                keys.tick_done(agent).on(self.arm), self._enqueue(TICK_DONE))
+                keys.tick_done(agent).on(self.arm), self._enqueue(TICK_DONE),
+                allowed_origin=zenoh.Locality.REMOTE)
         if self._stage.running and members != self._journaled_members and not self._muted:
             self._journal.members(members)
             self._journaled_members = members
+        self._members_asked, self._members = asked, members
         return members
 
-    def _loop(self) -> None:
-        start = time.monotonic()
-        due = [start + t.period_s for t in self._timers]
-        prefix_len = len(keys.prefix(self.arm)) + 1
-        while not self._stopping:
-            wait = min(due, default=start + 3600) - time.monotonic()
-            try:
-                item = self._inbox.get(timeout=min(max(wait, 0.0), 0.1))
-            except queue.Empty:
-                item = None
-            # everything queued before the timers: a slow timer (a bus cycle) then acts on
-            # the newest message, not on one of a growing backlog
-            for _ in range(self._inbox.qsize() if item is not None else 0):
-                self._handle(item, prefix_len)
-                if (item := self._inbox.get_nowait()) is None:  # stop() was called
-                    break
-            if item is not None:
-                self._handle(item, prefix_len)
-            self.members()  # subscribes to the TickDone of a member that just came
-            now = time.monotonic()
-            self._warn_if_waiting(now)
-            for i, timer in enumerate(self._timers):
-                if now >= due[i] and not self._stopping:
-                    due[i] = max(due[i] + timer.period_s, now)
-                    self.tick, self._tick_t = -1, None  # a timer answers no tick
-                    self._call(timer.handler, timer.out)
-                    self._send_held(-1)
-
-    def _handle(self, item: tuple[int, str, bytes | int, bytes | None], prefix_len: int
-                ) -> None:
+    def _handle(self, index: int, full_key: str, payload: bytes | int,
+                attachment: bytes | None, prefix_len: int) -> None:
         """Handle a queued sample: its payload, or the size of one too large to read."""
-        index, full_key, payload, attachment = item
         if isinstance(payload, int):
             self.drop(full_key[prefix_len:], f"{payload} bytes, above network."
                       f"max_payload_bytes ({self.cfg.network.max_payload_bytes}); not read")
@@ -578,10 +548,37 @@ class Agent:
         if self._muted:
             return
         for expr, payload, attachment in sent:
-            if expr == self._stage.outbox.done_key:
-                self._tick_done.put(payload)
-            else:
-                self._publishers[expr].put(payload, attachment=attachment)
+            self._send(expr, payload, attachment or None)
+
+    def _send(self, expr: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Put a message on Zenoh, and queue it for the agents of this process that take it
+        (tendril.compose), as their Zenoh subscribers, which hear only other processes,
+        would have."""
+        if expr == self._stage.outbox.done_key:
+            self._tick_done.put(payload)
+            routes = [(peer, (TICK_DONE,)) for peer in self._peers
+                      if self.name in peer._done_subscribers]
+        else:
+            self._publishers[expr].put(payload, attachment=attachment)
+            routes = self._local_routes.get(expr)
+            if routes is None:
+                routes = self._local_routes[expr] = self._routes(self._full_keys[expr])
+        if routes:
+            full_key = self._full_keys[expr]
+            size = len(payload)
+            heard = size if size > self.cfg.network.max_payload_bytes else payload
+            for peer, slots in routes:
+                for index in slots:
+                    peer._inbox.put((peer, index, full_key, heard, attachment))
+
+    def _routes(self, full_key: str) -> list[tuple[Agent, tuple[int, ...]]]:
+        """The agents of this process that subscribe to `full_key`, with the inputs it
+        matches."""
+        sent = zenoh.KeyExpr(full_key)
+        routes = [(peer, tuple(i for i, spec in enumerate(peer._inputs)
+                               if zenoh.KeyExpr(spec.key.on(peer.arm)).intersects(sent)))
+                  for peer in self._peers]
+        return [(peer, slots) for peer, slots in routes if slots]
 
     def _warn_if_waiting(self, now: float) -> None:
         if (waiting := self._stage.waiting(now, self.members())) is not None:
@@ -646,11 +643,125 @@ class _NetworkLog(logging.Handler):
         agent._outputs[self.key.expr] = self.key
 
     def emit(self, record: logging.LogRecord) -> None:
-        publisher = self.agent._publishers.get(self.key.expr)
-        if publisher is None or self.agent.session is None or self.agent.session.is_closed():
+        if self.key.expr not in self.agent._publishers or self.agent.session is None \
+                or self.agent.session.is_closed():
             return
         msg = Log(t=record.created, level=record.levelname, msg=record.getMessage())
-        publisher.put(encode(msg))
+        self.agent._send(self.key.expr, encode(msg))
+
+
+def serve(agents: Sequence[Agent]) -> int:
+    """Run `agents` in this process until one stops, on one Zenoh session, their handlers
+    in turn on this thread: one agent (`Agent.run`), or several (tendril.compose), which
+    hand each other their messages at once and put them on Zenoh for every other process.
+    The exit code is the worst of theirs; with one failed, the others do not leave the
+    lockstep (the launcher restarts them together, resumed)."""
+    first = agents[0]
+    for agent in agents:
+        agent._setup_logging()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: [a.stop() for a in agents])
+    signal.signal(signal.SIGHUP, lambda *_: [a._orphan() for a in agents])
+    try:
+        session = bus.open_session(first.endpoint, first.args.mode or first.cfg.network.mode,
+                                   first.cfg.security, first.name)
+    except bus.BusError as e:
+        first.log.error("%s", e)
+        return 1
+    for agent in agents:
+        agent.session, agent._inbox = session, first._inbox
+        agent._peers = tuple(a for a in agents if a is not agent)
+    try:
+        if _each(agents, Agent._declare):
+            # the liveliness history (who publishes what) in before the first tick: a stage
+            # that ran a tick without knowing of a member would not have waited for it (nor
+            # could it tell a namesake); done once no token came for a while
+            bus.await_history(lambda: [a._membership.changes for a in agents],
+                              lambda: any(a._stopping for a in agents))
+            if _each(agents, Agent._start):
+                _await_peers(agents)
+                _loop(agents)
+        if any(a._exit_code for a in agents):
+            for agent in agents:
+                agent._orphaned |= not agent._exit_code
+        _each(agents, Agent._finish, all_of_them=True)
+        return max(a._exit_code for a in agents)
+    finally:
+        for agent in agents:
+            if agent._journal is not None:
+                agent._journal.close()
+        session.close()
+
+
+def _each(agents: Sequence[Agent], step: Callable[[Agent], None], *,
+          all_of_them: bool = False) -> bool:
+    """`step` of every agent in turn, until one fails (`all_of_them`: every agent's all the
+    same); whether none failed. A failure is logged, and sets the agent's exit code."""
+    for agent in agents:
+        if not _guarded(agent, step, agent) and not all_of_them:
+            return False
+    return not any(a._exit_code for a in agents)
+
+
+def _guarded(agent: Agent, fn: Callable, *args: Any) -> bool:
+    """`fn(*args)`; False, with the agent stopped with its exit code, if it raised."""
+    try:
+        fn(*args)
+        return True
+    except (DiskError, JournalError, NameTaken) as e:
+        agent.log.error("%s", e)
+        agent._exit_code = EXIT_FATAL
+    except Exception:
+        agent.log.critical("stopped by an error:\n%s", traceback.format_exc())
+        agent._exit_code = 1
+    agent.stop()
+    return False
+
+
+def _await_peers(agents: Sequence[Agent]) -> None:
+    """Until every agent of the process has heard the others' tokens, which come on Zenoh's
+    threads: the first tick handled is then one whose every member is known."""
+    end = time.monotonic() + bus.HISTORY_WAIT_S
+    while any(b.name not in a._membership.agents for a in agents for b in a._peers):
+        if time.monotonic() > end or any(a._stopping for a in agents):
+            return
+        time.sleep(0.001)
+
+
+def _loop(agents: Sequence[Agent]) -> None:
+    """Handle what comes, and the timers, until an agent stops."""
+    inbox = agents[0]._inbox
+    start = time.monotonic()
+    timers = [(agent, timer) for agent in agents for timer in agent._timers]
+    due = [start + timer.period_s for _, timer in timers]
+    prefix_len = len(keys.prefix(agents[0].arm)) + 1
+    looked_at = -math.inf
+    while not any(a._stopping for a in agents):
+        wait = min(due, default=start + 3600) - time.monotonic()
+        try:
+            item = inbox.get(timeout=min(max(wait, 0.0), 0.1))
+        except queue.Empty:
+            item = None
+        # everything queued before the timers: a slow timer (a bus cycle) then acts on
+        # the newest message, not on one of a growing backlog
+        for _ in range(inbox.qsize() if item is not None else 0):
+            _guarded(item[0], item[0]._handle, *item[1:], prefix_len)
+            if (item := inbox.get_nowait()) is None:  # stop() was called
+                break
+        if item is not None:
+            _guarded(item[0], item[0]._handle, *item[1:], prefix_len)
+        now = time.monotonic()
+        if now >= looked_at + LOOK_EVERY_S:
+            looked_at = now
+            for agent in agents:
+                agent.members()  # subscribes to the TickDone of a member that just came
+                agent._warn_if_waiting(now)
+        for i, (agent, timer) in enumerate(timers):
+            if now >= due[i] and not agent._stopping:
+                due[i] = max(due[i] + timer.period_s, now)
+                agent.tick, agent._tick_t = -1, None  # a timer answers no tick
+                agent._call(timer.handler, timer.out)
+                agent._send_held(-1)
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:

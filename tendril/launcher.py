@@ -50,6 +50,8 @@ MODULES = {
     "rerun_bridge": "agents.rerun_bridge",
     **{name: f"agents.{name}" for name in BEHAVIOURS},
 }
+COMPOSED = "composed"
+"""The name of the process of the composed agents (--compose), and of its log file."""
 POLL_S = 0.05
 LIVE_QUIET_S = 1.0
 """Before the name check of a launcher that joins another's router, the live agents'
@@ -75,10 +77,15 @@ class Child:
     module: str
     argv: list[str]
     log_path: Path
+    agents: tuple[str, ...] = ()
+    """The agents it runs: its own name, or those composed into it (tendril.compose)."""
     env: dict[str, str] = field(default_factory=dict)
     """Variables added to the launcher's environment for this agent."""
     proc: subprocess.Popen | None = None
     pump: threading.Thread | None = None
+
+    def __post_init__(self) -> None:
+        self.agents = self.agents or (self.name,)
     starts: int = 0
     restarts: collections.deque = field(default_factory=collections.deque)
     restart_at: float | None = None
@@ -117,6 +124,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--without", metavar="NAMES", help="run every agent but these")
     p.add_argument("--add", metavar="MODULES", default="",
                    help="extra agent modules to run, e.g. mylab.wiggle (comma-separated)")
+    p.add_argument("--compose", metavar="NAMES", default="",
+                   help="run these agents in one process, handing each other their messages "
+                   "at once (tendril.compose; not with --secure); `all` is every agent but the "
+                   "Rerun bridge (comma-separated)")
     p.add_argument("--wait-for", metavar="NAMES", default="",
                    help="lockstep: start the simulator only once these agents, run elsewhere "
                    "(another launcher, another machine), are live too, so that they take "
@@ -187,6 +198,29 @@ def select(mode: str, only: str | None, without: str | None, add: str) -> dict[s
     return chosen
 
 
+def composition(given: str, agents: dict[str, str], last: str | None, secure: bool
+                ) -> dict[str, str]:
+    """name -> module of the agents to run in one process (--compose), the last to start
+    (the simulator) last."""
+    names = _split(given)
+    if not names:
+        return {}
+    if secure:
+        raise LaunchError("--compose: composed agents share one session, and so one identity, "
+                          "which the secure router's access control cannot tell apart; run "
+                          "without --compose in secure mode")
+    if names == ["all"]:
+        names = [n for n in agents if n != "rerun_bridge"]
+    if unknown := sorted(set(names) - set(agents)):
+        raise LaunchError(f"--compose: {', '.join(unknown)} not among the agents of this "
+                          f"launcher ({', '.join(agents)})")
+    if "twin" in names:
+        raise LaunchError("--compose: the digital twin starts before the others; compose it "
+                          "with none")
+    ordered = sorted(names, key=lambda n: (n == last, list(agents).index(n)))
+    return {n: agents[n] for n in ordered}
+
+
 def _settings(args: argparse.Namespace) -> dict[str, object]:
     """The config values the command line sets: --set KEY=VALUE and the shortcut flags."""
     settings: dict[str, object] = {}
@@ -254,15 +288,22 @@ class Launcher:
         if self.emulate:
             own["proximity"] = ["--bus-factory", "sim.i2c_link:connect"]
             env["proximity"] = {SOCKET_ENV: str(self.out / SOCKET)}
-        self.children = [
-            Child(name, module, [sys.executable, "-m", module, *common, *own.get(name, [])],
-                  self.out / "logs" / f"{name}.log", env.get(name, {}))
-            for name, module in agents.items()
-        ]
-        self.names = {c.name for c in self.children}
         lockstep_sim = args.mode == "sim" and self.cfg.sim.lockstep
         self.clock_agent = "sim" if lockstep_sim and "sim" in agents else None
         self.last_agent = "proximity" if "proximity" in agents else self.clock_agent
+        composed = composition(args.compose, agents, self.last_agent, self.secure)
+        self.children = [
+            Child(name, module, [sys.executable, "-m", module, *common, *own.get(name, [])],
+                  self.out / "logs" / f"{name}.log", env.get(name, {}))
+            for name, module in agents.items() if name not in composed
+        ]
+        if composed:
+            flags = [flag for name in composed for flag in own.get(name, [])]
+            self.children.append(Child(
+                COMPOSED, "tendril.compose",
+                [sys.executable, "-m", "tendril.compose", *composed.values(), *common, *flags],
+                self.out / "logs" / f"{COMPOSED}.log", agents=tuple(composed)))
+        self.names = {a for c in self.children for a in c.agents}
         """Started once every other agent is live: the lockstep's clock, or on the arm the
         proximity driver, whose first reading starts the exploration (an agent not yet live
         would miss its `phase`, a driver not yet live its first goals)."""
@@ -329,7 +370,7 @@ class Launcher:
             if self.emulate and "dynamixel" in self.names and not self.stopping.is_set():
                 self._calibrate_emulated()
             for child in self.children:
-                if child.name != self.last_agent and child not in first \
+                if self.last_agent not in child.agents and child not in first \
                         and not self.stopping.is_set():
                     self._start(child)
             return self._supervise()
@@ -398,7 +439,8 @@ class Launcher:
         child.pump = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
         child.pump.start()
         again = f" (restart {child.starts - 1})" if child.starts > 1 else ""
-        self.say(f"tendril: started {child.name}{again}, pid {child.proc.pid}")
+        holds = f" ({', '.join(child.agents)})" if child.agents != (child.name,) else ""
+        self.say(f"tendril: started {child.name}{holds}{again}, pid {child.proc.pid}")
 
     def _pump(self, child: Child, proc: subprocess.Popen) -> None:
         """Copy a child's output lines to its log file and, prefixed, to the console. A log
@@ -480,14 +522,14 @@ class Launcher:
                 raise self.disk_failure
             now = time.monotonic()
             for child in self.children:
-                child.was_live |= child.name in self.live
+                child.was_live |= set(child.agents) <= self.live
                 if child.proc is None:
                     self._start_last_when_all_live(child)
                 else:
                     self._check(child, now)
-            if not all_live_said and all(c.name in self.live for c in self.children):
+            if not all_live_said and self.names <= self.live:
                 all_live_said = True
-                self.say(f"tendril: all {len(self.children)} agents live")
+                self.say(f"tendril: all {len(self.names)} agents live")
             if self.args.episodes and len(self.results) >= self.args.episodes:
                 result = self.results[-1]
                 self._check_result(result)
@@ -505,14 +547,14 @@ class Launcher:
         """In lockstep the simulator starts last, once every other agent (and every one of
         --wait-for) is live, so that tick 0 finds the whole network listening; in a dry run
         on the arm the proximity driver, so that its first reading does."""
-        others = {c.name for c in self.children if c is not last} | self.wait_for
+        others = {a for c in self.children if c is not last for a in c.agents} | self.wait_for
         if others <= self.live:
             self._start(last)
             self.clock = (-1, time.monotonic())
 
     def _check_stall(self, now: float) -> None:
         """A lockstep that stopped ticking is an error naming what its stages wait for."""
-        clock = next((c for c in self.children if c.name == self.clock_agent), None)
+        clock = next((c for c in self.children if self.clock_agent in c.agents), None)
         tick, since = self.clock
         if clock is None or clock.proc is None or now - since < self.args.stall:
             return

@@ -36,7 +36,7 @@ import math
 import os
 import threading
 from collections import Counter
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from dataclasses import dataclass
 
 import msgspec
@@ -100,7 +100,13 @@ class Barrier:
         self.done = -1
         """The newest tick handled."""
         self.held: dict[int, dict[tuple[str, int], Arrival]] = {}
+        self.came: dict[int, Counter[tuple[str, str]]] = {}
+        """Per tick, how many messages came from each (agent, key)..."""
+        self.totals: dict[int, dict[tuple[str, str], int]] = {}
+        """...and how many their sources say there are."""
         self.said: dict[int, dict[str, TickDone]] = {}
+        self.counted: dict[int, dict[str, dict[str, int]]] = {}
+        """Per tick and agent, its TickDone's counts by key."""
         self.first_seen: dict[int, float] = {}
 
     def hold(self, arrival: Arrival, now: float) -> bool:
@@ -112,11 +118,14 @@ class Barrier:
         if ident in held:
             return False
         held[ident] = arrival
+        self.came.setdefault(tick, Counter())[arrival.source, arrival.key] += 1
+        self.totals.setdefault(tick, {})[arrival.source, arrival.key] = arrival.total
         return True
 
     def tick_done(self, agent: str, done: TickDone, now: float) -> None:
         """`agent` has sent everything of `done.tick`, as counted."""
         self.said.setdefault(done.tick, {})[agent] = done
+        self.counted.setdefault(done.tick, {})[agent] = {s.key: s.count for s in done.sent}
         self.first_seen.setdefault(done.tick, now)
 
     def next_ready(self, members: Members) -> tuple[int, float, list[Arrival]] | None:
@@ -127,36 +136,37 @@ class Barrier:
         if not coming:
             return None
         tick = min(coming)
-        if self.missing(tick, members):
+        if next(self._shortfalls(tick, members), None) is not None:
             return None
         arrivals = sorted(self.held.get(tick, {}).values(), key=lambda a: a.order)
         said = self.said.get(tick, {}).values()
         t = max([a.msg.t for a in arrivals] + [d.t for d in said])
         for old in [n for n in self.first_seen if n <= tick]:
-            self.held.pop(old, None)
-            self.said.pop(old, None)
+            for per_tick in (self.held, self.came, self.totals, self.said, self.counted):
+                per_tick.pop(old, None)
             del self.first_seen[old]
         self.done = tick
         return tick, t, arrivals
 
     def missing(self, tick: int, members: Members) -> list[str]:
         """What tick `tick` still waits for: one phrase per member and key."""
-        said = self.said.get(tick, {})
-        came: Counter[tuple[str, str]] = Counter()
-        totals: dict[tuple[str, str], int] = {}
-        for a in self.held.get(tick, {}).values():
-            came[a.source, a.key] += 1
-            totals[a.source, a.key] = a.total
-        waits = []
-        for agent in sorted(members):
-            counted = {s.key: s.count for s in said[agent].sent} if agent in said else None
-            for key in sorted(members[agent]):
-                total = counted.get(key, 0) if counted is not None else totals.get((agent, key))
-                if total is None:
-                    waits.append(f"{agent} on {key} (nothing yet)")
-                elif came[agent, key] < total:
-                    waits.append(f"{agent} on {key} ({came[agent, key]} of {total})")
-        return waits
+        return sorted(f"{agent} on {key} (nothing yet)" if total is None
+                      else f"{agent} on {key} ({came} of {total})"
+                      for agent, key, came, total in self._shortfalls(tick, members))
+
+    def _shortfalls(self, tick: int, members: Members
+                    ) -> Iterator[tuple[str, str, int, int | None]]:
+        """(member, key, messages come, messages to come or None if not known yet) of each
+        key of a member on which tick `tick` has not all its messages."""
+        counted = self.counted.get(tick, {})
+        came = self.came.get(tick, {})
+        totals = self.totals.get(tick, {})
+        for agent, agent_keys in members.items():
+            counts = counted.get(agent)
+            for key in agent_keys:
+                total = counts.get(key, 0) if counts is not None else totals.get((agent, key))
+                if total is None or came.get((agent, key), 0) < total:
+                    yield agent, key, came.get((agent, key), 0), total
 
     def waiting_since(self) -> tuple[int, float] | None:
         """(tick, when the first of it came) of the oldest tick still to come."""

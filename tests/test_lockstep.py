@@ -98,7 +98,7 @@ def episode(network, tmp_path, name: str, *args: str, env: dict | None = None,
     summary.pop("wall_s")
     if clean:
         logs = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
-        assert "sending it again" not in logs["sim"], logs["sim"]
+        assert "sending it again" not in "".join(logs.values()), logs
         for agent, text in logs.items():
             assert "dropped payload" not in text, (agent, text)
     return summary, goals.digest(summary["ticks"]), run.stdout
@@ -117,6 +117,23 @@ def test_the_same_seed_gives_byte_identical_goals_quiet_and_beside_a_cpu_hog(
     assert loaded == quiet
     assert loaded_goals == quiet_goals
     BASELINES[strategy] = (quiet, quiet_goals)
+
+
+def test_composed_agents_give_the_goals_of_separate_processes_byte_for_byte(network,
+                                                                         tmp_path):
+    """`--compose all`: the simulator and the six behaviours in one process, handing each
+    other their messages at once; the same episode as one process per agent, quiet and
+    beside a CPU hog. The goals are heard on Zenoh: composed agents still publish there."""
+    if "proportional" not in BASELINES:
+        BASELINES["proportional"] = episode(network, tmp_path, "separate", *SHORT)[:2]
+    separate, separate_goals = BASELINES["proportional"]
+    for hog in (False, True):
+        composed, composed_goals, out = episode(network, tmp_path, f"composed-{hog}", *SHORT,
+                                                "--compose", "all", hog=hog)
+        assert "started composed (circumnutation, bend, resist, knowledge, reach, arbiter, " \
+               "sim)" in out
+        assert composed == separate
+        assert composed_goals == separate_goals
 
 
 LOSSES = ",".join([

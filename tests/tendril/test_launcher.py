@@ -89,3 +89,34 @@ def test_hardware_without_its_devices_says_which_is_missing_and_what_to_check(tm
         assert "/dev/ttyNOPE" in out.stdout and "ls /dev/ttyUSB*" in out.stdout
     if sensors:
         assert "/dev/i2c-99" in out.stdout and "ls /dev/i2c-*" in out.stdout
+
+
+def test_composed_agents_run_in_one_process_and_are_restarted_together(tmp_path):
+    out = run("--sim", "--only", "", "--add", "tests.fixtures.talker,tests.fixtures.crasher",
+              "--compose", "talker,crasher", "--listen", free_endpoint(), "--max-restarts", "1",
+              "--out", str(tmp_path))
+    assert out.returncode == 1, out.stdout
+    assert "started composed (talker, crasher)" in out.stdout
+    assert "tendril: all 2 agents live" in out.stdout
+    assert "started composed (talker, crasher) (restart 1)" in out.stdout
+    assert "agent composed died 2 times within 60 s; giving up" in out.stdout
+    assert "talker: talker live" in (tmp_path / "logs" / "composed.log").read_text()
+
+
+def test_a_composition_the_launcher_cannot_run_is_refused_before_anything_starts(tmp_path):
+    out = run("--sim", "--compose", "sim,planner", "--out", str(tmp_path / "a"))
+    assert out.returncode == 1
+    assert "--compose: planner not among the agents of this launcher" in out.stderr
+    out = run("--sim", "--compose", "all", "--secure", "--out", str(tmp_path / "b"))
+    assert out.returncode == 1 and "run without --compose in secure mode" in out.stderr
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_the_compose_command_refuses_what_it_cannot_host():
+    for args, says in ((["agents.bend", "agents.bend"], "an agent listed twice"),
+                       (["tendril.keys"], "module tendril.keys defines 0 Agent classes"),
+                       (["agents.bend", "--name", "x"], "composed agents keep their own names"),
+                       (["agents.nosuch"], "cannot import agent module agents.nosuch")):
+        out = subprocess.run([sys.executable, "-m", "tendril.compose", *args], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and says in out.stderr, (args, out.stderr)
