@@ -21,7 +21,6 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from agents.bend import agonist_pulls
 from agents.resist import resisted_pulls
@@ -74,6 +73,8 @@ def touching_bend(points_mm: np.ndarray, cfg: Config) -> Touch | None:
     pulls = resisted_pulls(agonist_pulls(direction, amplitude, robot), c.strategy,
                            c.restore_mm, robot, cfg.motors.max_pull_mm)
     body = kinematics.forward(pulls, robot).backbone_mm
+    from scipy.spatial import cKDTree  # here: SciPy's import doubles the agent's start and memory
+
     nearest, _ = cKDTree(points_mm).query(body.reshape(-1, 3))
     clearance = (nearest.reshape(body.shape[:2])
                  - kinematics.body_radius_mm(robot)).min(axis=1)

@@ -1,0 +1,217 @@
+"""Every speed and memory figure of tendril, each beside its baseline in the same run.
+
+    python -m benchmarks [--runs N] [--hops N] [--skip-suite] [--markdown FILE]
+
+One table (docs/benchmarks.md holds the latest): the Agent base's hop against raw
+zenoh-python's, the realtime chain against a raw chain of the same processes, lockstep
+ticks per second against a raw ring of the lockstep's five processes and against the
+same agents composed in one process, with and without the Rerun bridge and with 1, 4 and 8
+extra user agents; the kinematics, one pull vector against a batch; the experiments'
+trials per minute; memory per agent; the time from the launcher's start to tick 0. Each
+row says its target and by how much it is missed. Absolute figures move with the
+machine's load, which the table's head reports; the ratios, measured side by side, hold.
+A report, not a test: it exits 0 whatever the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import lockstep, network
+from benchmarks.bench_experiments import protocol, trials_per_minute
+from tendril import bus, config, kinematics
+
+RSS_TARGET_MB = 80.0
+
+
+@dataclass(frozen=True)
+class Row:
+    figure: str
+    value: float
+    unit: str
+    baseline: str = ""
+    ratio: float | None = None
+    target: str = ""
+    gap: str = ""
+
+
+def at_most(value: float, limit: float, unit: str) -> str:
+    return "met" if value <= limit else f"missed by {value - limit:.3g} {unit} " \
+        f"(x{value / limit:.2f})"
+
+
+def at_least(value: float, limit: float, unit: str) -> str:
+    return "met" if value >= limit else f"missed by {limit - value:.3g} {unit} " \
+        f"(x{value / limit:.2f})"
+
+
+def hops(endpoint: str, count: int, say: Callable[[str], None]) -> tuple[list[Row], float]:
+    """The hop and chain rows, and the raw ring's ticks per second."""
+    rows = []
+    say(f"hop: one relay, {count} round trips each, Agent and raw alternately")
+    with network.chains(endpoint, 1) as (agent, raw):
+        a, r = network.side_by_side(agent, raw, count)
+    ratio = a.p50_us / r.p50_us
+    rows += [Row("hop round trip p50 (Agent relay)", a.p50_us, "us",
+                 f"raw zenoh-python {r.p50_us:.0f} us", ratio, "<= 1.2x raw",
+                 "met" if ratio <= 1.2 else f"missed by x{ratio / 1.2:.2f}"),
+             Row("hop round trip p99 (Agent relay)", a.p99_us, "us",
+                 f"raw zenoh-python {r.p99_us:.0f} us", a.p99_us / r.p99_us)]
+    say(f"chain: four relays, {count} round trips each")
+    with network.chains(endpoint, 4) as (agent, raw):
+        a, r = network.side_by_side(agent, raw, count)
+    rows += [Row("realtime chain, 4 Agent relays and back, p50", a.p50_us / 1000, "ms",
+                 f"raw chain {r.p50_us / 1000:.2f} ms", a.p50_us / r.p50_us, "<= 1 ms",
+                 at_most(a.p50_us / 1000, 1.0, "ms")),
+             Row("realtime chain, 4 Agent relays and back, p99", a.p99_us / 1000, "ms",
+                 f"raw chain {r.p99_us / 1000:.2f} ms", a.p99_us / r.p99_us, "<= 3 ms",
+                 at_most(a.p99_us / 1000, 3.0, "ms"))]
+    return rows, 1e6 / r.p50_us
+
+
+def episodes(endpoint: str, runs: int, ring_per_s: float, say: Callable[[str], None]
+             ) -> list[Row]:
+    """The lockstep rows: each configuration `runs` times, in turn, medians."""
+    configs = {
+        "separate, with bridge (default)": ((), 0),
+        "separate, without bridge": (("--without", "rerun_bridge"), 0),
+        "composed, with bridge": (("--compose", "all"), 0),
+        "composed, without bridge": (("--compose", "all", "--without", "rerun_bridge"), 0),
+        "separate, with bridge, +1 user agent": ((), 1),
+        "separate, with bridge, +4 user agents": ((), 4),
+        "separate, with bridge, +8 user agents": ((), 8),
+    }
+    seen: dict[str, list[lockstep.Episode]] = {name: [] for name in configs}
+    for run in range(runs):
+        for name, (flags, extra) in configs.items():
+            say(f"lockstep episode {run + 1}/{runs}: {name}")
+            seen[name].append(lockstep.episode(endpoint, *flags, extra_agents=extra))
+    rate = {name: statistics.median(e.ticks_per_s for e in got) for name, got in seen.items()}
+    composed = rate["composed, with bridge"]
+    rows = []
+    for name, per_s in rate.items():
+        baseline = (f"raw ring {ring_per_s:.0f}/s; composed {composed:.0f}/s"
+                    if name.startswith("separate") else f"raw ring {ring_per_s:.0f}/s")
+        rows.append(Row(f"lockstep ticks/s, {name}", per_s, "ticks/s", baseline,
+                        per_s / ring_per_s, ">= 1000 and >= 0.9 x ring",
+                        _lockstep_gap(per_s, ring_per_s)))
+    for name in ("separate, with bridge (default)", "composed, with bridge"):
+        tick0 = statistics.median(e.tick0_s for e in seen[name] if e.tick0_s is not None)
+        rows.append(Row(f"launch.py --sim to tick 0, {name}", tick0, "s", target="<= 1 s",
+                        gap=at_most(tick0, 1.0, "s")))
+    peak: dict[str, float] = {}
+    for got in (seen["separate, with bridge (default)"], seen["composed, with bridge"]):
+        for e in got:
+            for agent, mb in e.rss_mb.items():
+                peak[agent] = max(peak.get(agent, 0.0), mb)
+    separate_total = max(sum(e.rss_mb.values()) for e in seen["separate, with bridge (default)"])
+    composed_total = max(sum(e.rss_mb.values()) for e in seen["composed, with bridge"])
+    for agent, mb in sorted(peak.items()):
+        rows.append(Row(f"RSS {agent}", mb, "MB", target=f"<= {RSS_TARGET_MB:g} MB",
+                        gap=at_most(mb, RSS_TARGET_MB, "MB")))
+    rows.append(Row("RSS total, separate (every process, the launcher too)", separate_total,
+                    "MB", f"composed {composed_total:.0f} MB", separate_total / composed_total))
+    cpu = {name: statistics.median(sum(e.cpu_s.values()) / e.ticks for e in seen[name])
+           for name in ("separate, with bridge (default)", "composed, with bridge")}
+    rows.append(Row("CPU per tick, separate (every process, from tick 0)",
+                    cpu["separate, with bridge (default)"] * 1000, "ms",
+                    f"composed {cpu['composed, with bridge'] * 1000:.2f} ms",
+                    cpu["separate, with bridge (default)"] / cpu["composed, with bridge"]))
+    return rows
+
+
+def _lockstep_gap(per_s: float, ring_per_s: float) -> str:
+    gaps = [g for g in (at_least(per_s, 1000.0, "ticks/s"),
+                        at_least(per_s / ring_per_s, 0.9, "of the ring")) if g != "met"]
+    return "; ".join(gaps) or "met"
+
+
+def kinematics_rows(count: int = 2000) -> list[Row]:
+    """`kinematics.forward` of `count` pull vectors one by one against one batch."""
+    cfg = config.load(None)
+    pulls = np.random.default_rng(0).uniform(0.0, cfg.motors.max_pull_mm / 2, (count, 9))
+    started = time.perf_counter()
+    for pull in pulls:
+        kinematics.forward(pull, cfg.robot, cfg.sensors)
+    single_us = (time.perf_counter() - started) / count * 1e6
+    started = time.perf_counter()
+    kinematics.forward(pulls, cfg.robot, cfg.sensors)
+    batch_us = (time.perf_counter() - started) / count * 1e6
+    return [Row("kinematics.forward, one pull vector", single_us, "us/config",
+                f"batch of {count}: {batch_us:.1f} us/config", single_us / batch_us)]
+
+
+def suite_row(say: Callable[[str], None]) -> list[Row]:
+    say("experiments: 2 trials (off, proportional) of 1 rotation, one worker")
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "bench.toml"
+        path.write_text(protocol(1, 1))
+        per_minute = trials_per_minute(path, Path(folder) / "out", 1, 1)
+    return [Row("experiments, trials per minute (1 rotation, one worker)", per_minute,
+                "trials/min")]
+
+
+def machine() -> str:
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    return (f"{platform.node()}: {os.cpu_count()} cores, {platform.python_implementation()} "
+            f"{platform.python_version()}, {platform.system()} {platform.release()}; "
+            f"load average {load} (1, 5, 15 min)")
+
+
+def table(rows: list[Row]) -> str:
+    lines = ["| figure | value | baseline, same run | ratio | target | gap |",
+             "|---|---:|---|---:|---|---|"]
+    for r in rows:
+        ratio = "" if r.ratio is None else f"{r.ratio:.2f}"
+        lines.append(f"| {r.figure} | {r.value:.3g} {r.unit} | {r.baseline} | {ratio} | "
+                     f"{r.target} | {r.gap} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
+    p.add_argument("--runs", type=int, default=1,
+                   help="lockstep episodes per configuration, medians (default: %(default)s)")
+    p.add_argument("--hops", type=int, default=3000,
+                   help="round trips per hop and chain figure (default: %(default)s)")
+    p.add_argument("--skip-suite", action="store_true", help="leave out the experiments' row")
+    p.add_argument("--markdown", metavar="FILE", help="also write the table to FILE")
+    args = p.parse_args(argv)
+
+    def say(line: str) -> None:
+        print(f"benchmarks: {line}", file=sys.stderr, flush=True)
+
+    started = time.monotonic()
+    before = machine()
+    endpoint = bus.free_endpoint()
+    router = bus.open_router(endpoint)
+    try:
+        rows, ring_per_s = hops(endpoint, args.hops, say)
+        rows += episodes(endpoint, args.runs, ring_per_s, say)
+    finally:
+        router.close()
+    rows += kinematics_rows()
+    if not args.skip_suite:
+        rows += suite_row(say)
+    after = machine()
+    text = (f"Machine before: {before}\n\nMachine after: {after}\n\n"
+            f"Took {time.monotonic() - started:.0f} s.\n\n{table(rows)}\n")
+    print(text)
+    if args.markdown:
+        Path(args.markdown).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Where a lockstep tick's time goes: the simulator and the six behaviours composed in this
+process (tendril.compose) under cProfile, for one episode, the time per tick by part.
+
+    python -m benchmarks.profile_tick [--rotations N] [--top N]
+
+A launcher of no agents of its own (`--only ""`) gives the router and waits for the
+episode's result; this process runs the agents until it comes. The parts are by source
+file: the behaviours (agents/), the simulator (sim/), the kinematics, the lockstep and the
+Agent base, the codec, the journal, Zenoh's puts, waiting. cProfile's own cost falls on
+every Python call, so the shares are of a slowed tick: read them as proportions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import pstats
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import zenoh
+
+from tendril import bus, config, keys
+from tendril.agent import Agent, add_common_arguments, serve
+from tendril.compose import agent_class
+from tendril.launcher import BEHAVIOURS, MODULES
+from tendril.messages import EpisodeResult, decode
+
+ROOT = Path(__file__).resolve().parent.parent
+PARTS = (
+    ("behaviours (agents/)", ("/agents/",)),
+    ("kinematics", ("tendril/kinematics.py",)),
+    ("simulator (sim/)", ("/sim/",)),
+    ("lockstep and Agent base", ("tendril/lockstep.py", "tendril/agent.py")),
+    ("codec (msgspec)", ("tendril/messages.py", "msgspec", "Encoder", "Decoder")),
+    ("journal", ("tendril/journal.py", "tendril/frames.py", "msgpack", "FileIO")),
+    ("Zenoh puts", ("Publisher",)),
+    ("waiting (queue, sleep)", ("SimpleQueue", "time.sleep")),
+    ("start-up (Zenoh session)", ("zenoh.open",)),
+    ("logging", ("/logging/",)),
+)
+OTHER = "other"
+
+
+def part_of(where: str) -> str | None:
+    for name, marks in PARTS:
+        if any(m in where for m in marks):
+            return name
+    return None
+
+
+def parts_of(stats: pstats.Stats) -> dict[str, float]:
+    """Own time by part; a function of no part (numpy's, the standard library's) counts
+    toward its callers' parts, in proportion to the time each call of theirs took."""
+    parts: dict[str, float] = defaultdict(float)
+
+    def charge(func: tuple, seconds: float, depth: int = 0) -> None:
+        file, line, name = func
+        part = part_of(f"{file}:{line}({name})")
+        callers = stats.stats[func][4] if func in stats.stats else {}
+        if part is not None or not callers or depth > 8:
+            parts[part or OTHER] += seconds
+            return
+        total = sum(c[2] for c in callers.values()) or 1.0
+        for caller, (_, _, own_s, _) in callers.items():
+            charge(caller, seconds * own_s / total, depth + 1)
+
+    for func, (_, _, own_s, _, _) in stats.stats.items():
+        charge(func, own_s)
+    return parts
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.profile_tick",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--rotations", type=int, default=2, help="(default: %(default)s)")
+    p.add_argument("--top", type=int, default=15,
+                   help="also list the N functions of most own time (default: %(default)s)")
+    args = p.parse_args(argv)
+    endpoint = bus.free_endpoint()
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "run"
+        launcher = subprocess.Popen(
+            [sys.executable, "launch.py", "--sim", "--listen", endpoint, "--only", "",
+             "--out", str(out), "--quiet", "--timeout", "600", "--set",
+             f"controller.rotations={args.rotations}"], cwd=ROOT, stdout=subprocess.PIPE,
+            text=True)
+        while not (out / "config.toml").exists():
+            time.sleep(0.05)
+        cfg = config.load(out / "config.toml")
+        parser = argparse.ArgumentParser()
+        add_common_arguments(parser)
+        agent_args = parser.parse_args(["--connect", endpoint, "--run-dir", str(out),
+                                        "--config", str(out / "config.toml"),
+                                        "--log-level", "WARNING"])
+        agents = [agent_class(MODULES[n])(cfg, agent_args) for n in (*BEHAVIOURS, "sim")]
+        result = _stop_on_result(endpoint, agents)
+        profile = cProfile.Profile()
+        profile.enable()
+        serve(agents)
+        profile.disable()
+        launcher.communicate(timeout=60)
+    _KEPT[1].undeclare()
+    _KEPT[0].close()
+    if not result:
+        print("no episode result came", file=sys.stderr)
+        return 1
+    ticks = result[0].ticks
+    stats = pstats.Stats(profile)
+    parts = parts_of(stats)
+    total = sum(parts.values())
+    print(f"{ticks} ticks, {total:.2f} s under cProfile: {total / ticks * 1e6:.0f} us a tick")
+    print("| part | us per tick | share |\n|---|---:|---:|")
+    for name, own_s in sorted(parts.items(), key=lambda kv: -kv[1]):
+        print(f"| {name} | {own_s / ticks * 1e6:.0f} | {own_s / total:.0%} |")
+    print(f"\nThe {args.top} functions of most own time:")
+    stats.sort_stats("tottime").print_stats(args.top)
+    return 0
+
+
+def _stop_on_result(endpoint: str, agents: list[Agent]) -> list[EpisodeResult]:
+    """Stop `agents` when the episode's result is heard; the result in the list returned
+    (the session and its subscriber live as long as the process)."""
+    session = bus.open_session(endpoint, "client")
+    got: list[EpisodeResult] = []
+    _KEPT.append(session)
+
+    def heard(sample: zenoh.Sample) -> None:
+        got.append(decode(EpisodeResult, sample.payload.to_bytes()))
+        threading.Thread(target=lambda: [a.stop() for a in agents]).start()
+
+    _KEPT.append(session.declare_subscriber(keys.EPISODE_RESULT.on("arm0"), heard))
+    return got
+
+
+_KEPT: list = []
+"""The result's session and subscriber, closed at the end (an open session holds up the
+exit)."""
+
+
+if __name__ == "__main__":
+    sys.exit(main())
