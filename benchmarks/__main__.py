@@ -26,11 +26,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from benchmarks import lockstep, network
 from benchmarks.bench_experiments import protocol, trials_per_minute
 from tendril import bus, config, kinematics
+from tendril.messages import MOTORS, MotorState, as_dict, decode, encode
 
 RSS_TARGET_MB = 80.0
 
@@ -152,6 +154,30 @@ def kinematics_rows(count: int = 2000) -> list[Row]:
                 f"batch of {count}: {batch_us:.1f} us/config", single_us / batch_us)]
 
 
+def codec_rows(count: int = 20000) -> list[Row]:
+    """The codec (msgspec, checked both ways) against plain msgpack, unchecked, on one
+    motor/state."""
+    state = MotorState(t=1.0, tick=5, pull_mm=(1.5,) * MOTORS, current_ma=(10.0,) * MOTORS,
+                       temperature_c=(30.0,) * MOTORS, hw_error=(0,) * MOTORS, torque_on=True)
+    payload = encode(state)
+    plain = as_dict(state)
+
+    def per_call_us(fn: Callable[[], object]) -> float:
+        started = time.perf_counter()
+        for _ in range(count):
+            fn()
+        return (time.perf_counter() - started) / count * 1e6
+
+    decode_us = per_call_us(lambda: decode(MotorState, payload))
+    unpack_us = per_call_us(lambda: msgpack.unpackb(payload))
+    encode_us = per_call_us(lambda: encode(state))
+    pack_us = per_call_us(lambda: msgpack.packb(plain))
+    return [Row("decode a motor/state, checked", decode_us, "us",
+                f"msgpack.unpackb, unchecked: {unpack_us:.2f} us", decode_us / unpack_us),
+            Row("encode a motor/state, checked", encode_us, "us",
+                f"msgpack.packb of its map, unchecked: {pack_us:.2f} us", encode_us / pack_us)]
+
+
 def suite_row(say: Callable[[str], None]) -> list[Row]:
     say("experiments: 2 trials (off, proportional) of 1 rotation, one worker")
     with tempfile.TemporaryDirectory() as folder:
@@ -201,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += episodes(endpoint, args.runs, ring_per_s, say)
     finally:
         router.close()
-    rows += kinematics_rows()
+    rows += codec_rows() + kinematics_rows()
     if not args.skip_suite:
         rows += suite_row(say)
     after = machine()

@@ -77,10 +77,10 @@ class Child:
     module: str
     argv: list[str]
     log_path: Path
-    agents: tuple[str, ...] = ()
-    """The agents it runs: its own name, or those composed into it (tendril.compose)."""
     env: dict[str, str] = field(default_factory=dict)
     """Variables added to the launcher's environment for this agent."""
+    agents: tuple[str, ...] = ()
+    """The agents it runs: its own name, or those composed into it (tendril.compose)."""
     proc: subprocess.Popen | None = None
     pump: threading.Thread | None = None
 

@@ -25,6 +25,10 @@ pytestmark = [pytest.mark.timeout(900), pytest.mark.alone]  # rates on the wall 
 SHORT = ("--seed", "5", "--set", "controller.rotations=2", "--without", "rerun_bridge")
 """600 ticks of exploration, then the reaching: about 8 s of ticks."""
 RATE_TOLERANCE = 0.10
+EXPLORATION_TICKS = 600
+"""The rates are compared over the exploration (2 rotations of 100 steps of 3 ticks), whose
+ticks all cost alike; the reaching's cost otherwise, and lasts a phase or two, so that
+which of on or off it fell in weighed on their rates as much as the attack (seen: 0.88)."""
 
 PHASE_S = 0.5
 """The attack is on for this long, then off for as long, all through the episode: the
@@ -181,9 +185,11 @@ def on_and_off(attack: Attack, client, switched: list[tuple[float, bool]]) -> It
 
 
 def rates(clock: Ticks, switched: list[tuple[float, bool]]) -> tuple[float, float]:
-    """Ticks per wall second with the attack on, and with it off, while the episode ticked
-    (its first clock to its last)."""
-    first, last = clock.heard[0][0], clock.heard[-1][0]
+    """Ticks per wall second with the attack on, and with it off, while the episode explored
+    (its first clock to that of EXPLORATION_TICKS)."""
+    first = clock.heard[0][0]
+    last = min((t for t, tick in clock.heard if tick >= EXPLORATION_TICKS),
+               default=clock.heard[-1][0])
     ticks, seconds = {True: 0, False: 0}, {True: 0.0, False: 0.0}
     for (start, on), (end, _) in itertools.pairwise([*switched, (math.inf, False)]):
         start, end = max(start, first), min(end, last)
