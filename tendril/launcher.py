@@ -291,6 +291,9 @@ class Launcher:
         lockstep_sim = args.mode == "sim" and self.cfg.sim.lockstep
         self.clock_agent = "sim" if lockstep_sim and "sim" in agents else None
         self.last_agent = "proximity" if "proximity" in agents else self.clock_agent
+        """Started once every other agent is live: the lockstep's clock, or on the arm the
+        proximity driver, whose first reading starts the exploration (an agent not yet live
+        would miss its `phase`, a driver not yet live its first goals)."""
         composed = composition(args.compose, agents, self.last_agent, self.secure)
         self.children = [
             Child(name, module, [sys.executable, "-m", module, *common, *own.get(name, [])],
@@ -304,9 +307,6 @@ class Launcher:
                 [sys.executable, "-m", "tendril.compose", *composed.values(), *common, *flags],
                 self.out / "logs" / f"{COMPOSED}.log", agents=tuple(composed)))
         self.names = {a for c in self.children for a in c.agents}
-        """Started once every other agent is live: the lockstep's clock, or on the arm the
-        proximity driver, whose first reading starts the exploration (an agent not yet live
-        would miss its `phase`, a driver not yet live its first goals)."""
         self.results: list[EpisodeResult] = []
         self.live: set[str] = set()
         self.live_changes = 0
