@@ -49,7 +49,10 @@ servo's torque is off when they are compared): current units, ticks, degrees."""
 SETUP_ATTEMPTS = 5
 """Tries of each set-up exchange: a status lost on a noisy bus is not a missing servo."""
 RESYNC_S = 0.02
-"""After a failed exchange, the wait for a late status to arrive before it is dropped."""
+"""After a failed exchange, the wait for a late status to arrive before it is dropped; a
+set-up exchange doubles it at each try (20, 40, 80, 160 ms), so that its five tries span
+0.3 s: a bus held up that long (a servo still booting, the USB adapter's host busy) is
+not a missing servo."""
 HW_ERROR_NAMES = {xm430.INPUT_VOLTAGE_ERROR: "input voltage",
                   xm430.OVERHEATING_ERROR: "overheating",
                   xm430.MOTOR_ENCODER_ERROR: "motor encoder",
@@ -298,11 +301,11 @@ class ServoChain:
 
         self._retried(write)
 
-    def _resync(self) -> None:
-        """After a failed exchange: let a status still on its way arrive, and drop it, so
-        that it is not taken for the answer to the next one (the SDK matches a status by
-        its ID only)."""
-        time.sleep(RESYNC_S)
+    def _resync(self, tried: int = 0) -> None:
+        """After a failed exchange (the `tried`-th try of a set-up exchange): let a status
+        still on its way arrive, and drop it, so that it is not taken for the answer to the
+        next one (the SDK matches a status by its ID only)."""
+        time.sleep(RESYNC_S * 2**tried)
         self.port.clearPort()
 
     def _check(self, dxl_id: int, result: int, error: int, doing: str) -> None:
@@ -314,11 +317,11 @@ class ServoChain:
 
     def _retried(self, exchange: Callable[[], T]) -> T:
         """`exchange()`, tried again on a communication error; a DriverError on the last."""
-        for _ in range(SETUP_ATTEMPTS - 1):
+        for tried in range(SETUP_ATTEMPTS - 1):
             try:
                 return exchange()
             except CommError:
-                self._resync()
+                self._resync(tried)
         try:
             return exchange()
         except CommError as e:

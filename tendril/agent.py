@@ -7,9 +7,10 @@ rest: the session, the liveliness token `agents/<name>` and the `agents/<name>/i
 queryable, one liveliness token per key it publishes, the msgpack codec, the lockstep
 (`tendril.lockstep`), the journal that a restarted agent resumes from (`tendril.journal`),
 the command line, logging to stderr and to `log/<name>`, and a clean exit on every way
-out (exit code 2, EXIT_FATAL, when a restart cannot help).
+out (exit code 2, EXIT_FATAL, when a restart cannot help). Several agents may share a
+process, unchanged (`serve`, tendril.compose).
 
-Every handler runs on the agent's main thread, so a behaviour needs no locks. In
+Every handler runs on the process's main thread, so a behaviour needs no locks. In
 lockstep a stage handles one tick at a time, once it has all of it: that tick's
 messages go to the handlers in the order the handlers are written in the class, then
 the `@each_tick` rules run, and what they publish is stamped with the tick. In realtime
