@@ -335,6 +335,7 @@ def _twin(cls: type) -> type:
 
 
 def _strict(hint: Any) -> Any:
+    """The type `hint` with every message in it replaced by its twin."""
     if isinstance(hint, type) and issubclass(hint, msgspec.Struct):
         return _twin(hint)
     origin, args = get_origin(hint), get_args(hint)
