@@ -83,14 +83,14 @@ class Child:
     """The agents it runs: its own name, or those composed into it (tendril.compose)."""
     proc: subprocess.Popen | None = None
     pump: threading.Thread | None = None
-
-    def __post_init__(self) -> None:
-        self.agents = self.agents or (self.name,)
     starts: int = 0
     restarts: collections.deque = field(default_factory=collections.deque)
     restart_at: float | None = None
     was_live: bool = False
     tail: collections.deque = field(default_factory=lambda: collections.deque(maxlen=TAIL_LINES))
+
+    def __post_init__(self) -> None:
+        self.agents = self.agents or (self.name,)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
