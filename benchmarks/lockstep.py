@@ -28,7 +28,7 @@ from tendril import bus, keys
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = ("--set", "controller.rotations=2")
-"""2 rotations: 600 ticks of exploration, then the reaching (about 1,200 ticks in all)."""
+"""2 rotations: 600 ticks of exploration, then the reaching (796 ticks in all)."""
 RSS_EVERY_S = 0.1
 
 
@@ -103,7 +103,8 @@ class _FirstTick:
 
 
 class _Memory:
-    """The peak resident memory of a process and its descendants, sampled from /proc."""
+    """The peak resident memory and the CPU time of a process and its descendants, sampled
+    from /proc."""
 
     def __init__(self, root: int) -> None:
         self.root = root

@@ -25,13 +25,13 @@ from pathlib import Path
 
 import zenoh
 
+from benchmarks.lockstep import ROOT
 from tendril import bus, config, keys
 from tendril.agent import Agent, add_common_arguments, serve
 from tendril.compose import agent_class
 from tendril.launcher import BEHAVIOURS, MODULES
 from tendril.messages import EpisodeResult, decode
 
-ROOT = Path(__file__).resolve().parent.parent
 PARTS = (
     ("behaviours (agents/)", ("/agents/",)),
     ("kinematics", ("tendril/kinematics.py",)),
@@ -99,14 +99,14 @@ def main(argv: list[str] | None = None) -> int:
                                         "--config", str(out / "config.toml"),
                                         "--log-level", "WARNING"])
         agents = [agent_class(MODULES[n])(cfg, agent_args) for n in (*BEHAVIOURS, "sim")]
-        result = _stop_on_result(endpoint, agents)
+        watch = _ResultWatch(endpoint, agents)
         profile = cProfile.Profile()
         profile.enable()
         serve(agents)
         profile.disable()
         launcher.communicate(timeout=60)
-    _KEPT[1].undeclare()
-    _KEPT[0].close()
+    watch.close()
+    result = watch.got
     if not result:
         print("no episode result came", file=sys.stderr)
         return 1
@@ -123,24 +123,24 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _stop_on_result(endpoint: str, agents: list[Agent]) -> list[EpisodeResult]:
-    """Stop `agents` when the episode's result is heard; the result in the list returned
-    (the session and its subscriber live as long as the process)."""
-    session = bus.open_session(endpoint, "client")
-    got: list[EpisodeResult] = []
-    _KEPT.append(session)
+class _ResultWatch:
+    """Stops `agents` when the episode's result is heard, keeping it in `got`."""
 
-    def heard(sample: zenoh.Sample) -> None:
-        got.append(decode(EpisodeResult, sample.payload.to_bytes()))
-        threading.Thread(target=lambda: [a.stop() for a in agents]).start()
+    def __init__(self, endpoint: str, agents: list[Agent]) -> None:
+        self.agents = agents
+        self.got: list[EpisodeResult] = []
+        self.session = bus.open_session(endpoint, "client")
+        self.subscriber = self.session.declare_subscriber(keys.EPISODE_RESULT.on("arm0"),
+                                                          self._heard)
 
-    _KEPT.append(session.declare_subscriber(keys.EPISODE_RESULT.on("arm0"), heard))
-    return got
+    def _heard(self, sample: zenoh.Sample) -> None:
+        self.got.append(decode(EpisodeResult, sample.payload.to_bytes()))
+        threading.Thread(target=lambda: [a.stop() for a in self.agents]).start()
 
-
-_KEPT: list = []
-"""The result's session and subscriber, closed at the end (an open session holds up the
-exit)."""
+    def close(self) -> None:
+        """An open session holds up the process's exit."""
+        self.subscriber.undeclare()
+        self.session.close()
 
 
 if __name__ == "__main__":
