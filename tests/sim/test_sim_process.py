@@ -117,7 +117,8 @@ def test_disturbances_move_the_target_and_offset_a_tendon(spawn, client, bench):
     far = Target(center_mm=(0.0, 0.0, -900.0), radius_mm=50.0)
     offset = (0.0,) * 6 + (6.0, 0.0, 0.0)  # the tip tendon of route 0 lost 6 mm
     disturb.put(encode(SimDisturb(tendon_offset_mm=offset, targets=(far,))))
-    wait_for(lambda: listen[keys.SIM_TRUTH][-1].targets == (far,), 10, "the target moved")
+    wait_for(lambda: listen[keys.SIM_TRUTH] and listen[keys.SIM_TRUTH][-1].targets == (far,),
+             10, "the target moved")  # a step's truth comes after its reading
     wait_for(lambda: listen[keys.SENSOR_PROXIMITY][-1].range_mm == (None, None, None), 5,
              "the sensors to see nothing: the target is out of their range")
     truth = listen[keys.SIM_TRUTH][-1]
