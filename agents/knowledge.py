@@ -31,7 +31,8 @@ separates selector parameters with `;`):
 
 - `knowledge/best?phase=P;until=N` (both optional): the record of least `sensed_mm`, the
   earliest of equals, among the records of phase P and of tick <= N. Until the newest
-  record has reached tick N the reply waits for it, up to UNTIL_WAIT_S, so that a caller
+  record has reached tick N the query waits for it (at most WAITING_MAX at once, each up
+  to UNTIL_WAIT_S, none on a thread of its own), so that a caller
   asking as exploration ends gets every record up to that tick; after that it replies an
   error starting "not recorded yet", never a best of fewer records. With no sensed
   record it replies an error starting "no target sensed yet"; a bad parameter is an
@@ -59,16 +60,16 @@ import itertools
 import logging
 import math
 import os
-import threading
+import time
 from collections import defaultdict, deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
 import zenoh
 
 from tendril import keys
-from tendril.agent import Agent, on
+from tendril.agent import Agent, answers, every, on
 from tendril.files import disk_error, fsync_file
 from tendril.frames import read_frames
 from tendril.messages import (
@@ -90,6 +91,11 @@ from tendril.messages import (
 UNTIL_WAIT_S = 10.0
 """How long `knowledge/best?until=N` waits for tick N to be recorded: long enough for a
 loaded machine, since an answer from fewer records would change the episode."""
+WAITING_MAX = 64
+"""Queries of `knowledge/best` that may wait for their tick at once; one more is answered
+at once with an error starting "busy"."""
+EXPIRE_EVERY_S = 0.25
+"""How often the waiting queries are looked at for their time-out."""
 HISTORY_PAGE = 5000
 """The most records one `knowledge/history` reply holds."""
 HEARD = 64
@@ -204,23 +210,18 @@ class Knowledge(Agent):
             self.path.rename(aside)
             self.log.info("a knowledge base of another episode was there: moved to %s", aside)
         self.records = load(self.path, self.log)
-        """Appended on the main thread; read by the queryables' threads under `changed`."""
         self.stored_before = len(self.records)
         """Records the predecessor stored: the first readings its journal replays."""
         self.realtime_stored = 0
         self.unpaired_stored = 0
         self.unpaired: deque[Proximity] = deque()
         """Realtime readings waiting for the motors' state of their time, oldest first."""
-        self.changed = threading.Condition()
+        self.waiting: list[tuple[zenoh.Query, str | None, int, float]] = []
+        """(query, phase, until, deadline) of the `knowledge/best` queries waiting for tick
+        `until` to be recorded, oldest first."""
         self.file = self.path.open("ab")
         if self.records:
             self.log.info("%d records loaded from %s", len(self.records), self.path)
-        self.queryables = [
-            self.session.declare_queryable(keys.KNOWLEDGE_BEST.on(self.arm),
-                                           self._serve(self.answer_best)),
-            self.session.declare_queryable(keys.KNOWLEDGE_HISTORY.on(self.arm),
-                                           self._serve(self.answer_history)),
-        ]
 
     def teardown(self) -> None:
         self.pair(force=True)
@@ -313,9 +314,8 @@ class Knowledge(Agent):
                     self.publish(keys.KNOWLEDGE_RECORD, record)
 
     def store(self, record: KnowledgeRecord) -> None:
-        with self.changed:
-            self.records.append(record)
-            self.changed.notify_all()
+        self.records.append(record)
+        self.answer_waiting()
         try:
             self.file.write(encode(record))
             self.file.flush()
@@ -353,49 +353,64 @@ class Knowledge(Agent):
             sensed_mm=reading.sensed_mm,
         )
 
-    # the queryables, each query answered on a thread of its own
+    # the queryables: answered as they come, or once their tick is recorded
 
-    def _serve(self, answer: Callable[[zenoh.Query], None]) -> Callable[[zenoh.Query], None]:
-        def run(query: zenoh.Query) -> None:
-            try:
-                answer(query)
-            except ValueError as e:
-                query.reply_err(str(e))
-            except Exception as e:  # e.g. the session closed while waiting
-                self.log.warning("query %s not answered: %s", query.selector, e)
-            finally:
-                query.drop()
-
-        return lambda query: threading.Thread(target=run, args=(query,), daemon=True).start()
-
+    @answers(keys.KNOWLEDGE_BEST)
     def answer_best(self, query: zenoh.Query) -> None:
         phase = query.parameters.get("phase")
         until = _int_parameter(query, "until")
-        with self.changed:
-            if until is not None and not self.changed.wait_for(
-                    lambda: self.records and self.records[-1].tick >= until, UNTIL_WAIT_S):
-                newest = self.records[-1].tick if self.records else None
-                raise ValueError(f"{NOT_RECORDED}: tick {until} (newest {newest}) after "
-                                 f"{UNTIL_WAIT_S:.0f} s")
-            found = best(self.records, phase, until)
+        if until is None or self.recorded(until):
+            self.reply_best(query, phase, until)
+        elif len(self.waiting) >= WAITING_MAX:
+            raise ValueError(f"busy: {WAITING_MAX} queries wait for their tick already")
+        else:
+            self.waiting.append((query, phase, until, time.monotonic() + UNTIL_WAIT_S))
+
+    def recorded(self, tick: int) -> bool:
+        return bool(self.records) and self.records[-1].tick >= tick
+
+    def reply_best(self, query: zenoh.Query, phase: str | None, until: int | None) -> None:
+        found = best(self.records, phase, until)
         if found is None:
             asked = "".join(f", {n}={v}" for n, v in (("phase", phase), ("until", until))
                             if v is not None)
             query.reply_err(f"{NO_TARGET} ({len(self.records)} records{asked})")
-            return
-        query.reply(keys.KNOWLEDGE_BEST.on(self.arm), encode(found))
+        else:
+            query.reply(keys.KNOWLEDGE_BEST.on(self.arm), encode(found))
+        query.drop()
 
+    def answer_waiting(self) -> None:
+        """Reply to the waiting queries whose tick is now recorded."""
+        if self.waiting:
+            ready = [w for w in self.waiting if self.recorded(w[2])]
+            self.waiting = [w for w in self.waiting if not self.recorded(w[2])]
+            for query, phase, until, _ in ready:
+                self.reply_best(query, phase, until)
+
+    @every(EXPIRE_EVERY_S)
+    def expire(self) -> None:
+        """A query whose tick is not recorded within UNTIL_WAIT_S: an error, never a best of
+        fewer records."""
+        now = time.monotonic()
+        for query, _, until, _ in [w for w in self.waiting if w[3] <= now]:
+            newest = self.records[-1].tick if self.records else None
+            query.reply_err(f"{NOT_RECORDED}: tick {until} (newest {newest}) after "
+                            f"{UNTIL_WAIT_S:.0f} s")
+            query.drop()
+        self.waiting = [w for w in self.waiting if w[3] > now]
+
+    @answers(keys.KNOWLEDGE_HISTORY)
     def answer_history(self, query: zenoh.Query) -> None:
         start, end = _int_parameter(query, "from"), _int_parameter(query, "to")
         skip = _int_parameter(query, "skip") or 0
         if skip < 0:
             raise ValueError(f"skip={skip}: must be 0 or more")
-        with self.changed:
-            chosen = window(self.records, start, end, skip)
-            newest = self.records[-1] if self.records else None
+        newest = self.records[-1] if self.records else None
         history = KnowledgeHistory(t=newest.t if newest else 0.0,
-                                   tick=newest.tick if newest else -1, records=tuple(chosen))
+                                   tick=newest.tick if newest else -1,
+                                   records=tuple(window(self.records, start, end, skip)))
         query.reply(keys.KNOWLEDGE_HISTORY.on(self.arm), encode(history))
+        query.drop()
 
 
 def _int_parameter(query: zenoh.Query, name: str) -> int | None:

@@ -37,7 +37,7 @@ from agents.bend import bend_of
 from agents.knowledge import HISTORY_PAGE, NO_TARGET, UNTIL_WAIT_S
 from agents.surface import sensed_points, touching_bend
 from tendril import keys
-from tendril.agent import Agent, on
+from tendril.agent import Agent, Ask, on
 from tendril.messages import (
     AgentInfo,
     BadPayload,
@@ -64,7 +64,10 @@ ARRIVE_TICKS = 200
 """Ticks the sensed surface's goal is held before the episode is judged: one across the
 workspace from where exploration ended takes the servos up to 2 s (100 ticks) after the
 approach."""
-Plan = Generator[BendCmd, Proximity, None]
+Plan = Generator[BendCmd | Ask, Proximity | list[zenoh.Reply], None]
+"""The reaching: one command per reading, or an ask of the knowledge agent, whose replies
+it is sent back."""
+Asking = Generator[Ask, list[zenoh.Reply], "T"]
 T = TypeVar("T")
 
 
@@ -109,25 +112,30 @@ class Reach(Agent):
             next(self.plan)
 
     @on(keys.SENSOR_PROXIMITY)
-    def step(self, reading: Proximity) -> None:
+    def step(self, reading: Proximity) -> Generator[Ask, list[zenoh.Reply], None]:
+        """The plan's command for this reading; its asks of the knowledge agent go to the
+        network meanwhile (the tick waits for their answers, nothing else does)."""
         if self.started_wall is None:
             self.started_wall = time.monotonic()
         if self.plan is None or 0 <= reading.tick <= self.explored_until:
             return  # in lockstep, the tick that ended exploration is circumnutation's
         try:
-            cmd = self.plan.send(reading)
+            wanted = self.plan.send(reading)
+            while isinstance(wanted, Ask):
+                wanted = self.plan.send((yield wanted))
         except StopIteration:
             self.plan, self.finished = None, True
             return
-        self.publish(keys.BEND_CMD, cmd)
+        self.publish(keys.BEND_CMD, wanted)
 
     def reaching(self, explored_until: int) -> Plan:
-        """One command per tick; each `yield` returns the next sensor reading."""
+        """One command per tick; each `yield` of a command returns the next sensor
+        reading, each of an ask its replies."""
         c = self.cfg.controller
         reading = yield  # primed by begin()
         try:
-            best = self.best_known(explored_until)
-            goal = None if best is None else self.goal(best, explored_until)
+            best = yield from self.best_known(explored_until)
+            goal = None if best is None else (yield from self.goal(best, explored_until))
         except KnowledgeUnavailable as e:
             self.log.error("%s; the episode failed", e)
             self.report(None, reading, failure=str(e))
@@ -151,7 +159,7 @@ class Reach(Agent):
                 reading = yield goal
         self.report(best, reading)
 
-    def goal(self, best: KnowledgeRecord, explored_until: int) -> BendCmd | None:
+    def goal(self, best: KnowledgeRecord, explored_until: int) -> Asking[BendCmd | None]:
         """The bend to reach (`controller.reach_goal`): the one the arm was in when it
         sensed best, or the least that touches the sensed surface (agents/surface.py)."""
         if self.cfg.controller.reach_goal == "best_record":
@@ -159,8 +167,8 @@ class Reach(Agent):
             self.log.info("best known: %.1f mm at direction %.1f deg, amplitude %.2f mm",
                           best.sensed_mm, math.degrees(direction), amplitude)
         else:
-            explored = [r for r in self.explored_records(explored_until)
-                        if r.phase == "explore"]
+            records = yield from self.explored_records(explored_until)
+            explored = [r for r in records if r.phase == "explore"]
             points = sensed_points(explored, self.cfg.robot, self.cfg.sensors)
             touch = touching_bend(points, self.cfg)
             if touch is None:
@@ -195,14 +203,14 @@ class Reach(Agent):
                 amplitude, closest = grown, sensed
         return BendCmd(direction_rad=goal.direction_rad, amplitude_mm=amplitude, source=SOURCE)
 
-    def best_known(self, until_tick: int) -> KnowledgeRecord | None:
+    def best_known(self, until_tick: int) -> Asking[KnowledgeRecord | None]:
         """The explored configuration with the least sensed distance (knowledge/best),
         as the knowledge agent's session answers it; None when it sensed nothing.
         KnowledgeUnavailable when it gave no answer, KNOWLEDGE_ATTEMPTS times."""
         selector = f"{keys.KNOWLEDGE_BEST.on(self.arm)}?phase=explore;until={until_tick}"
-        return self.ask_knowledge(selector, best_of_reply)
+        return (yield from self.ask_knowledge(selector, best_of_reply))
 
-    def explored_records(self, until_tick: int) -> list[KnowledgeRecord]:
+    def explored_records(self, until_tick: int) -> Asking[list[KnowledgeRecord]]:
         """Every record up to `until_tick` (knowledge/history, page by page), as the
         knowledge agent's session answers it; asked after `best_known`, whose answer waits
         until that tick is recorded."""
@@ -210,47 +218,36 @@ class Reach(Agent):
         while True:
             selector = (f"{keys.KNOWLEDGE_HISTORY.on(self.arm)}?to={until_tick};"
                         f"skip={len(records)}")
-            page = self.ask_knowledge(selector, history_of_reply)
+            page = yield from self.ask_knowledge(selector, history_of_reply)
             records += page
             if len(page) < HISTORY_PAGE:
                 return records
 
-    def ask_knowledge(self, selector: str, parse: Callable[[zenoh.Reply], T]) -> T:
+    def ask_knowledge(self, selector: str, parse: Callable[[zenoh.Reply], T]) -> Asking[T]:
         """The knowledge agent's answer to `selector`, as `parse` takes it, asked up to
-        KNOWLEDGE_ATTEMPTS times; KnowledgeUnavailable when it gave none to take."""
+        KNOWLEDGE_ATTEMPTS times, RETRY_S apart; KnowledgeUnavailable when it gave none to
+        take."""
         why = ""
         for attempt in range(1, KNOWLEDGE_ATTEMPTS + 1):
+            after_s = RETRY_S if attempt > 1 else 0.0
             try:
-                return self.ask_once(selector, parse)
+                knowledge = yield from self.knowledge_zid(after_s)
+                timeout_s = UNTIL_WAIT_S + 5.0
+                replies = yield Ask(selector, timeout_s)
+                return taken(replies, knowledge, parse, timeout_s)
             except NoAnswer as e:
                 why = str(e)
                 self.log.warning("%s, ask %d of %d: %s", selector.split("?")[0], attempt,
                                  KNOWLEDGE_ATTEMPTS, why)
-                time.sleep(RETRY_S)
         raise KnowledgeUnavailable(f"knowledge unavailable: {why}")
 
-    def ask_once(self, selector: str, parse: Callable[[zenoh.Reply], T]) -> T:
-        """One ask of the knowledge agent; NoAnswer says why there is none to take."""
-        knowledge = self.knowledge_zid()
-        timeout_s = UNTIL_WAIT_S + 5.0
-        foreign = 0
-        for reply in self.session.get(selector, timeout=timeout_s):
-            if replier(reply) != knowledge:
-                foreign += 1
-                continue
-            return parse(reply)
-        if foreign:
-            raise NoAnswer(f"{foreign} answers, none from the knowledge agent's session "
-                           f"{knowledge}; left out")
-        raise NoAnswer(f"no answer within {timeout_s:.0f} s")
-
-    def knowledge_zid(self) -> str:
+    def knowledge_zid(self, after_s: float) -> Asking[str]:
         """The Zenoh id of the knowledge agent's session: the `zid` of its info, from an
-        answer sent by that very session; NoAnswer when no one or more than one session
-        answers so."""
+        answer sent by that very session, asked `after_s` from now; NoAnswer when no one or
+        more than one session answers so."""
         claims = set()
-        for reply in self.session.get(keys.agent_info(KNOWLEDGE).on(self.arm),
-                                      timeout=INFO_TIMEOUT_S):
+        replies = yield Ask(keys.agent_info(KNOWLEDGE).on(self.arm), INFO_TIMEOUT_S, after_s)
+        for reply in replies:
             try:
                 info = decode(AgentInfo, reply.ok.payload.to_bytes()) if reply.ok else None
             except BadPayload:
@@ -292,6 +289,22 @@ class Reach(Agent):
 
 class NoAnswer(Exception):
     """One ask of the knowledge agent brought no answer to take."""
+
+
+def taken(replies: list[zenoh.Reply], knowledge: str, parse: Callable[[zenoh.Reply], T],
+          timeout_s: float) -> T:
+    """The knowledge agent's reply among `replies`, as `parse` takes it; NoAnswer says why
+    there is none to take."""
+    foreign = 0
+    for reply in replies:
+        if replier(reply) != knowledge:
+            foreign += 1
+            continue
+        return parse(reply)
+    if foreign:
+        raise NoAnswer(f"{foreign} answers, none from the knowledge agent's session "
+                       f"{knowledge}; left out")
+    raise NoAnswer(f"no answer within {timeout_s:.0f} s")
 
 
 class KnowledgeUnavailable(RuntimeError):

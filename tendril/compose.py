@@ -22,7 +22,8 @@ import sys
 from collections.abc import Sequence
 
 from tendril import config
-from tendril.agent import Agent, add_common_arguments, agent_name, serve
+from tendril.agent import Agent, add_common_arguments, agent_name
+from tendril.runtime import serve
 
 
 class ComposeError(ValueError):

@@ -1,4 +1,4 @@
-"""The lockstep rule, written once (docs/protocol.md, Lockstep; DESIGN section 5).
+"""The lockstep rule, written once (docs/protocol.md, Lockstep).
 
 A stage handles tick n once, with every message of tick n that the agents it depends on
 sent, in an order fixed by the code: what it does cannot depend on the order messages
@@ -6,15 +6,15 @@ come in, on the link they take, or on how loaded the machine is.
 
 - Stamping: a message published while a stage handles tick n carries tick n. What a
   stage publishes for a tick leaves when the tick's handlers have returned, each message
-  with its source in its Zenoh attachment, `<agent>#<seq>#<total>`: its place among the
-  agent's messages of the tick, and how many of them are on its key (`Outbox`).
+  with its source in its Zenoh attachment, `<agent>#<seq>#<key>=<count>,...`: its place
+  among the agent's messages of the tick, and how many the agent sent of the tick on each
+  key (`Outbox`), so that any one of them tells a stage all it is to wait for.
 - Tick done: a stage that sent nothing on one of its keys for tick n says so, with a
   TickDone of tick n on `tick/<agent>` that counts what it sent on each key.
 - The barrier: tick n runs once every *member* (another live agent holding a publisher
-  token `agents/<agent>/pub/<key>` of one of the stage's inputs) has sent, on each such
-  key, all the messages it sent of tick n: as many as their `total` says, or as its
-  TickDone counts (`Barrier.missing`). There is no time-out: a member that is slow is
-  waited for; one that dies leaves (its tokens go).
+  token `agents/<agent>/pub/<key>` of one of the stage's inputs) has said what it sent of
+  tick n, and all of it on the stage's keys has come (`Barrier`). There is no time-out: a
+  member that is slow is waited for; one that dies leaves (its tokens go).
 - Leaving: a member that stops on purpose says so with a TickDone of tick LEAVING and is
   waited for no more; one whose tokens go without it (killed, crashed, its machine lost)
   is waited for until it is back, resumed from its journal (`Membership`).
@@ -24,20 +24,24 @@ come in, on the link they take, or on how loaded the machine is.
 - The window: a message of a tick more than `arbiter.lockstep_window` ticks after the
   newest the stage has handled is dropped and counted (before the stage's first tick, one
   from a non-member beyond the window): a tick that far would be held, and never run.
-- Healing: the simulator sends its tick again when its goal does not come; a stage that
-  hears again a tick it has done sends again what it sent for it, its TickDone included,
-  at most once per hold-off (`Outbox.again`). Copies are told apart by their source.
+- Healing: the simulator sends its tick again when its goal does not come, each copy's
+  source ending `#again`; a stage that hears such a copy of a tick it has done sends again
+  what it sent for it, its TickDone included, marked so too, at most once per hold-off
+  (`Outbox.again`). A member's first sending that comes after its tick ran (a TickDone
+  whose counts its messages had said) asks for nothing. Copies are told apart by source.
 """
 
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import os
 import threading
 from collections import Counter
 from collections.abc import Callable, Collection, Iterator, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import msgspec
 
@@ -46,41 +50,71 @@ from tendril.config import Arbiter
 from tendril.messages import Message, Sent, TickDone
 
 SOURCE_SEP = "#"
+AGAIN = b"#again"
+"""The end of the attachment of a copy sent again (Healing)."""
 DROP_ENV = "TENDRIL_DROP"
 """Fault injection, for the tests of healing: `AGENT:KEY@TICK,...` makes AGENT leave out
-the first sending of its message on KEY of tick TICK, as a lossy link would (KEY
-`tick/AGENT` is its TickDone). Copies sent again are not left out."""
+the first sending of its message on KEY of tick TICK (`tick/AGENT` is its TickDone), as a
+lossy link would. Copies sent again are not left out."""
 
 Members = Mapping[str, Collection[str]]
 """Member agent -> the relative keys it publishes that the stage waits for."""
-
+Counts = Mapping[str, int]
+"""Relative key -> how many messages an agent sent on it in a tick (a key not named: 0)."""
 
 LEAVING = -1
 """The tick of the TickDone an agent sends as it stops on purpose."""
+PARSED_KEPT = 4096
+"""Attachments parsed and kept: a stage's come again every tick (only the seq and the
+counts tell them apart), so that a few per member cover an episode."""
 
 
-def source_attachment(agent: str, seq: int, total: int) -> bytes:
-    """The attachment of an agent's `seq`-th message of a tick, one of `total` on its key."""
-    return f"{agent}{SOURCE_SEP}{seq}{SOURCE_SEP}{total}".encode()
+@dataclass(frozen=True)
+class Source:
+    """Where a lockstep message comes from: its agent, its place among the agent's messages
+    of the tick (`seq`), how many the agent sent of the tick on each key (`counts`), and
+    whether it is a copy sent again (Healing)."""
+
+    agent: str
+    seq: int
+    counts: Counts
+    again: bool = False
 
 
-def parse_source(attachment: bytes | None) -> tuple[str, int, int] | None:
-    """(agent, seq, total) of an attachment, None when it names no source."""
+def source_attachment(agent: str, seq: int, counts: Counts, again: bool = False) -> bytes:
+    """`<agent>#<seq>#<key>=<count>,...`: an agent's `seq`-th message of a tick, with the
+    count of every key it sent on in the tick, sorted; `#again` ends a copy sent again."""
+    sent = ",".join(f"{k}={n}" for k, n in sorted(counts.items()) if n)
+    text = f"{agent}{SOURCE_SEP}{seq}{SOURCE_SEP}{sent}".encode()
+    return text + AGAIN if again else text
+
+
+@functools.lru_cache(maxsize=PARSED_KEPT)
+def parse_source(attachment: bytes | None) -> Source | None:
+    """The Source an attachment names; None when it names none."""
     if not attachment:
         return None
-    parts = attachment.decode(errors="replace").rsplit(SOURCE_SEP, 2)
-    if len(parts) != 3 or not parts[0] or not (parts[1].isdigit() and parts[2].isdigit()):
+    again = attachment.endswith(AGAIN)
+    text = attachment[:-len(AGAIN)] if again else attachment
+    parts = text.decode(errors="replace").rsplit(SOURCE_SEP, 2)
+    if len(parts) != 3 or not parts[0] or not parts[1].isdigit():
         return None
-    return parts[0], int(parts[1]), int(parts[2])
+    counts: dict[str, int] = {}
+    for item in filter(None, parts[2].split(",")):
+        key, _, count = item.rpartition("=")
+        if not key or not count.isdigit():
+            return None
+        counts[key] = int(count)
+    return Source(parts[0], int(parts[1]), MappingProxyType(counts), again)
 
 
 def publisher(attachment: bytes | None) -> str | None:
     """The agent an attachment names: a lockstep message's source, or the name alone that
-    an agent's other messages carry (`Agent._send`); None without an attachment."""
+    an agent's other messages carry; None without an attachment."""
     if not attachment:
         return None
     source = parse_source(attachment)
-    return source[0] if source else attachment.decode(errors="replace")
+    return source.agent if source else attachment.decode(errors="replace")
 
 
 @dataclass(frozen=True)
@@ -93,7 +127,6 @@ class Arrival:
     msg: Message
     source: str = ""
     seq: int = 0
-    total: int = 0
     payload: bytes = b""
     """The message as received, for the journal."""
 
@@ -102,8 +135,13 @@ class Arrival:
         return self.slot, self.source, self.seq
 
 
+_PER_TICK = ("held", "came", "counts", "said", "first_seen")
+
+
 class Barrier:
-    """The ticks a stage has not handled yet, and when each may run."""
+    """The ticks a stage has not handled yet, and when each may run: once every member has
+    said how many messages it sent of the tick on each key (in the source of any of them,
+    or in its TickDone), and all of those on the keys waited for have come."""
 
     def __init__(self) -> None:
         self.done = -1
@@ -111,15 +149,15 @@ class Barrier:
         self.held: dict[int, dict[tuple[str, int], Arrival]] = {}
         self.came: dict[int, Counter[tuple[str, str]]] = {}
         """Per tick, how many messages came from each (agent, key)..."""
-        self.totals: dict[int, dict[tuple[str, str], int]] = {}
-        """...and how many their sources say there are."""
-        self.said: dict[int, dict[str, TickDone]] = {}
-        self.counted: dict[int, dict[str, dict[str, int]]] = {}
-        """Per tick and agent, its TickDone's counts by key."""
+        self.counts: dict[int, dict[str, Counts]] = {}
+        """...and how many each agent says it sent, by key."""
+        self.said: dict[int, dict[str, float]] = {}
+        """Per tick, the `t` of each agent's TickDone."""
         self.first_seen: dict[int, float] = {}
 
-    def hold(self, arrival: Arrival, now: float) -> bool:
-        """Keep a message of a tick still to come; False if it is a copy already held."""
+    def hold(self, arrival: Arrival, counts: Counts | None, now: float) -> bool:
+        """Keep a message of a tick still to come, with what its source says it sent of the
+        tick; False if it is a copy already held."""
         tick = arrival.msg.tick
         held = self.held.setdefault(tick, {})
         self.first_seen.setdefault(tick, now)
@@ -128,34 +166,41 @@ class Barrier:
             return False
         held[ident] = arrival
         self.came.setdefault(tick, Counter())[arrival.source, arrival.key] += 1
-        self.totals.setdefault(tick, {})[arrival.source, arrival.key] = arrival.total
+        if counts is not None:
+            self.counts.setdefault(tick, {})[arrival.source] = counts
         return True
 
     def tick_done(self, agent: str, done: TickDone, now: float) -> None:
         """`agent` has sent everything of `done.tick`, as counted."""
-        self.said.setdefault(done.tick, {})[agent] = done
-        self.counted.setdefault(done.tick, {})[agent] = {s.key: s.count for s in done.sent}
+        self.said.setdefault(done.tick, {})[agent] = done.t
+        self.counts.setdefault(done.tick, {})[agent] = {s.key: s.count for s in done.sent}
         self.first_seen.setdefault(done.tick, now)
 
     def next_ready(self, members: Members) -> tuple[int, float, list[Arrival]] | None:
-        """The oldest tick still to come, its time (the newest `t` heard of it) and its
-        messages in handling order, if every member has sent all of it; None while one
-        has not."""
-        coming = [n for n in self.first_seen if n > self.done]
-        if not coming:
+        """The oldest tick still to come, its time and its messages in handling order, if
+        every member has sent all of it; None while one has not. Its time is the newest `t`
+        of its messages and of the TickDones of the members that sent it none."""
+        if not self.first_seen:
             return None
-        tick = min(coming)
+        tick = min(self.first_seen)
+        if tick <= self.done:  # held before a replay moved past it
+            self.forget(self.done)
+            return self.next_ready(members)
         if next(self._shortfalls(tick, members), None) is not None:
             return None
         arrivals = sorted(self.held.get(tick, {}).values(), key=lambda a: a.order)
-        said = self.said.get(tick, {}).values()
-        t = max([a.msg.t for a in arrivals] + [d.t for d in said])
-        for old in [n for n in self.first_seen if n <= tick]:
-            for per_tick in (self.held, self.came, self.totals, self.said, self.counted):
-                per_tick.pop(old, None)
-            del self.first_seen[old]
+        sources = {a.source for a in arrivals}
+        said = [t for agent, t in self.said.get(tick, {}).items() if agent not in sources]
+        t = max([a.msg.t for a in arrivals] + said)
+        self.forget(tick)
         self.done = tick
         return tick, t, arrivals
+
+    def forget(self, upto: int) -> None:
+        """Let go of what is held of the ticks up to `upto`."""
+        for old in [n for n in self.first_seen if n <= upto]:
+            for name in _PER_TICK:
+                getattr(self, name).pop(old, None)
 
     def missing(self, tick: int, members: Members) -> list[str]:
         """What tick `tick` still waits for: one phrase per member and key."""
@@ -167,20 +212,21 @@ class Barrier:
                     ) -> Iterator[tuple[str, str, int, int | None]]:
         """(member, key, messages come, messages to come or None if not known yet) of each
         key of a member on which tick `tick` has not all its messages."""
-        counted = self.counted.get(tick, {})
+        counted = self.counts.get(tick, {})
         came = self.came.get(tick, {})
-        totals = self.totals.get(tick, {})
         for agent, agent_keys in members.items():
             counts = counted.get(agent)
             for key in agent_keys:
-                total = counts.get(key, 0) if counts is not None else totals.get((agent, key))
+                total = None if counts is None else counts.get(key, 0)
                 if total is None or came.get((agent, key), 0) < total:
                     yield agent, key, came.get((agent, key), 0), total
 
     def waiting_since(self) -> tuple[int, float] | None:
         """(tick, when the first of it came) of the oldest tick still to come."""
-        coming = [n for n in self.first_seen if n > self.done]
-        return (min(coming), self.first_seen[min(coming)]) if coming else None
+        if not self.first_seen:
+            return None
+        tick = min(self.first_seen)
+        return tick, self.first_seen[tick]
 
 
 Outgoing = tuple[str, bytes, bytes]
@@ -201,7 +247,8 @@ class Outbox:
         self.held: list[tuple[int, str, bytes]] = []
         self.tick = -1
         """The newest tick sent."""
-        self.sent: list[Outgoing] = []
+        self.copies: list[Outgoing] = []
+        """What was sent of the newest tick, as its copies to send again."""
         self.resent_at = -math.inf
 
     def add(self, tick: int, expr: str, payload: bytes) -> None:
@@ -217,29 +264,29 @@ class Outbox:
             raise ValueError(f"{self.agent}: messages of ticks {sorted(ticks)} in one tick")
         tick = max([tick, *ticks])
         counts = Counter(expr for _, expr, _ in self.held)
-        out = [(expr, payload, source_attachment(self.agent, seq, counts[expr]))
+        out = [(expr, payload, source_attachment(self.agent, seq, counts))
                for seq, (_, expr, payload) in enumerate(self.held)]
         self.held = []
         if any(counts[k] == 0 for k in self.outputs):
             done = TickDone(t=t, tick=tick, sent=tuple(Sent(key=k, count=c)
                                                        for k, c in sorted(counts.items())))
-            out.append((self.done_key, encode(done), b""))
+            out.append((self.done_key, encode(done), source_attachment(self.agent, 0, counts)))
         if tick != self.tick:
-            self.tick, self.sent, self.resent_at = tick, [], -math.inf
-        self.sent += out
+            self.tick, self.copies, self.resent_at = tick, [], -math.inf
+        self.copies += [(k, p, a + AGAIN) for k, p, a in out]
         return out
 
     def again(self, tick: int, now: float, *, force: bool = False) -> list[Outgoing]:
-        """The messages to send again because `tick` came again: all of that tick's, unless
-        it is not the newest or was sent again less than a hold-off ago (`force` skips the
+        """The copies to send because `tick` came again: all of that tick's, unless it is
+        not the newest or was sent again less than a hold-off ago (`force` skips the
         hold-off). A stage that answered every copy of every input would multiply copies
         round the loop, tick after tick, into a storm."""
-        if tick != self.tick or not self.sent:
+        if tick != self.tick or not self.copies:
             return []
         if not force and now - self.resent_at < self.holdoff_s:
             return []
         self.resent_at = now
-        return list(self.sent)
+        return list(self.copies)
 
 
 class Join:
@@ -367,7 +414,9 @@ class Route(enum.Enum):
 
     NOW = "handled at once: of no tick outside lockstep, or an immediate input"
     HOLD = "held for its tick"
-    AGAIN = "a member's copy of a tick handled: send that tick again"
+    AGAIN = "a member's copy of a tick handled, sent again: send that tick again"
+    SEEN = "a member's first sending of a tick handled without it (a TickDone whose " \
+           "counts the tick's messages had said): nothing to do"
     IN_TICK = "from outside the lockstep, in the tick just handled: handled at once"
     LATE = "came after its tick was handled"
     FAR = "more than arbiter.lockstep_window ticks after the newest tick handled"
@@ -400,8 +449,10 @@ class Stage:
             return msgspec.structs.replace(msg, t=now())
         return msg
 
-    def route(self, msg: Message, *, immediate: bool, member: bool) -> Route:
-        """What to do with `msg`, from a member or not, on an immediate input or not."""
+    def route(self, msg: Message, *, immediate: bool, member: bool, again: bool = False
+              ) -> Route:
+        """What to do with `msg`: from a member or not, on an immediate input or not, a
+        copy sent again or not."""
         if immediate or (msg.tick < 0 and not self.running):
             return Route.NOW
         if msg.tick < 0:
@@ -412,7 +463,7 @@ class Stage:
             self.running = True
             return Route.HOLD
         if member:
-            return Route.AGAIN
+            return Route.AGAIN if again else Route.SEEN
         return Route.IN_TICK if msg.tick == self.barrier.done else Route.LATE
 
     def far(self, tick: int, *, member: bool) -> bool:
@@ -422,11 +473,12 @@ class Stage:
         `window`."""
         return tick > self.barrier.done + self.window and (self.barrier.done >= 0 or not member)
 
-    def heard_done(self, agent: str, done: TickDone, now: float) -> Route:
-        """A member's TickDone: AGAIN if it is a copy of a tick handled (send it again),
-        FAR beyond the window (drop it), else HOLD."""
+    def heard_done(self, agent: str, done: TickDone, now: float, *, again: bool = False
+                   ) -> Route:
+        """A member's TickDone: of a tick handled, AGAIN if it is a copy sent again (send
+        that tick again), else SEEN; FAR beyond the window (drop it); else HOLD."""
         if done.tick <= self.barrier.done:
-            return Route.AGAIN
+            return Route.AGAIN if again else Route.SEEN
         if self.far(done.tick, member=True):
             return Route.FAR
         self.barrier.tick_done(agent, done, now)

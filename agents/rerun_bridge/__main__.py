@@ -122,8 +122,8 @@ class RerunBridge(Agent):
         self.agents_logged = self.agents
         prefix = keys.prefix(self.arm)
         self.queue = max(self.args.queue, 1)
-        self.sent: dict[tuple[str, bytes, bytes], None] = {}
-        """(key, source, payload) of the newest lockstep messages, oldest first."""
+        self.sent: dict[tuple[str, str, int, bytes], None] = {}
+        """(key, agent, seq, payload) of the newest lockstep messages, oldest first."""
         self.copies = 0
         self.inbox = self.session.declare_subscriber(
             f"{prefix}/**", zenoh.handlers.RingChannel(self.queue))
@@ -179,9 +179,9 @@ class RerunBridge(Agent):
         """Whether the message is a copy of a lockstep message already logged: same key, same
         source and same payload (its tick included), sent again to heal a loss; it would
         log the same value twice at one tick. Messages of no lockstep source are all logged."""
-        if attachment is None or parse_source(source := attachment.to_bytes()) is None:
+        if attachment is None or (source := parse_source(attachment.to_bytes())) is None:
             return False
-        sent = (key, source, payload)
+        sent = (key, source.agent, source.seq, payload)  # a copy's source ends in #again
         if sent in self.sent:
             self.copies += 1
             return True

@@ -271,9 +271,11 @@ def test_hz_counts_each_publisher_named_by_its_attachment(router, client):
                            "--window", "30", "--connect", router], cwd=ROOT, text=True,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     pull = encode(Pull(pull_mm=(0.0,) * 9))
+    bend = source_attachment("bend", 0, {"pull/bend": 1})
+    resist = source_attachment("resist", 0, {"pull/resist": 1})
     with publishing(client, hz,
-                    (keys.pull("bend").on("arm0"), pull, source_attachment("bend", 0, 1)),
-                    (keys.pull("resist").on("arm0"), pull, source_attachment("resist", 0, 1)),
+                    (keys.pull("bend").on("arm0"), pull, bend),
+                    (keys.pull("resist").on("arm0"), pull, resist),
                     (keys.pull("wiggle").on("arm0"), pull, b"")):
         out, err = hz.communicate(timeout=60)
     assert hz.returncode == 0 and err == "", err

@@ -11,6 +11,7 @@ from tendril.lockstep import (
     Join,
     Outbox,
     Route,
+    Source,
     Stage,
     parse_source,
     publisher,
@@ -29,12 +30,16 @@ def mode(tick: int) -> ResistMode:
     return ResistMode(t=0.02 * tick, tick=tick, mode="constant", restore_mm=2.0)
 
 
+BEND_7 = {"pull/bend": 1}
+REACH_7 = {"resist/mode": 1}
+
+
 def tick_7() -> list:
     """What bend and reach send of tick 7: bend its pull; reach a mode and no bend/cmd,
-    so it says what it sent."""
+    which its source says (its TickDone too)."""
     return [
-        ("msg", Arrival(0, "pull/bend", pull(7), "bend", 0, 1)),
-        ("msg", Arrival(1, "resist/mode", mode(7), "reach", 0, 1)),
+        ("msg", Arrival(0, "pull/bend", pull(7), "bend", 0), BEND_7),
+        ("msg", Arrival(1, "resist/mode", mode(7), "reach", 0), REACH_7),
         ("done", "reach", TickDone(t=0.14, tick=7, sent=(Sent(key="resist/mode", count=1),))),
     ]
 
@@ -43,7 +48,7 @@ def feed(barrier: Barrier, events) -> list:
     ran = []
     for event in events:
         if event[0] == "msg":
-            barrier.hold(event[1], 0.0)
+            barrier.hold(event[1], event[2], 0.0)
         else:
             barrier.tick_done(event[1], event[2], 0.0)
         while (ready := barrier.next_ready(MEMBERS)) is not None:
@@ -64,18 +69,25 @@ def test_a_tick_runs_once_whole_in_one_order_whatever_order_its_messages_come_in
 def test_a_tick_waits_for_every_member_and_says_what_it_misses():
     barrier = Barrier()
     events = tick_7()
-    assert feed(barrier, events[:2]) == []
-    assert barrier.missing(7, MEMBERS) == ["reach on bend/cmd (nothing yet)"]
+    assert feed(barrier, events[:1]) == []
+    assert barrier.missing(7, MEMBERS) == ["reach on bend/cmd (nothing yet)",
+                                           "reach on resist/mode (nothing yet)"]
     barrier2 = Barrier()
     assert feed(barrier2, [events[0], events[2]]) == []
     assert barrier2.missing(7, MEMBERS) == ["reach on resist/mode (0 of 1)"]
     assert feed(barrier2, [events[1]])[0][0] == 7
 
 
+def test_one_message_of_a_member_says_all_it_sent_so_that_no_tick_done_is_waited_for():
+    events = tick_7()
+    (ran,) = feed(Barrier(), events[:2])  # reach's TickDone not needed: its mode said it
+    assert ran[0] == 7 and [a.key for a in ran[2]] == ["pull/bend", "resist/mode"]
+
+
 def test_copies_are_held_once_and_a_member_that_sends_all_needs_no_tick_done():
     barrier = Barrier()
-    first = Arrival(0, "pull/bend", pull(3), "bend", 0, 1)
-    assert barrier.hold(first, 0.0) and not barrier.hold(first, 0.0)
+    first = Arrival(0, "pull/bend", pull(3), "bend", 0)
+    assert barrier.hold(first, BEND_7, 0.0) and not barrier.hold(first, BEND_7, 0.0)
     members = {"bend": {"pull/bend"}}
     tick, _, arrivals = barrier.next_ready(members)
     assert tick == 3 and arrivals == [first]
@@ -85,16 +97,17 @@ def test_copies_are_held_once_and_a_member_that_sends_all_needs_no_tick_done():
 def test_ticks_run_in_order_and_a_later_one_waits_for_the_earlier():
     barrier = Barrier()
     members = {"bend": {"pull/bend"}}
-    barrier.hold(Arrival(0, "pull/bend", pull(5), "bend", 0, 1), 0.0)
-    barrier.hold(Arrival(0, "pull/bend", pull(4), "bend", 0, 2), 0.0)  # one of two of tick 4
+    two = {"pull/bend": 2}
+    barrier.hold(Arrival(0, "pull/bend", pull(5), "bend", 0), BEND_7, 0.0)
+    barrier.hold(Arrival(0, "pull/bend", pull(4), "bend", 0), two, 0.0)  # one of two of tick 4
     assert barrier.next_ready(members) is None
-    barrier.hold(Arrival(0, "pull/bend", pull(4, 2.0), "bend", 1, 2), 0.0)
+    barrier.hold(Arrival(0, "pull/bend", pull(4, 2.0), "bend", 1), two, 0.0)
     assert [barrier.next_ready(members)[0] for _ in range(2)] == [4, 5]
 
 
 def test_without_members_a_tick_runs_with_what_came():
     barrier = Barrier()
-    barrier.hold(Arrival(0, "motor/goal", pull(0)), 0.0)
+    barrier.hold(Arrival(0, "motor/goal", pull(0)), None, 0.0)
     assert barrier.next_ready({})[0] == 0
 
 
@@ -104,15 +117,19 @@ def test_the_outbox_stamps_sources_counts_what_it_sent_and_sends_it_again_once_a
     box.add(9, "bend/cmd", cmd)
     box.add(9, "resist/mode", encode(mode(9)))
     sent = box.close(9, 0.18, encode)
+    counts = {"bend/cmd": 1, "resist/mode": 1}
     assert [(k, parse_source(a)) for k, _, a in sent] == [
-        ("bend/cmd", ("reach", 0, 1)), ("resist/mode", ("reach", 1, 1)), ("tick/reach", None)]
+        ("bend/cmd", Source("reach", 0, counts)), ("resist/mode", Source("reach", 1, counts)),
+        ("tick/reach", Source("reach", 0, counts))]
     done = decode(TickDone, sent[-1][1])
     assert done.tick == 9 and done.sent == (Sent(key="bend/cmd", count=1),
                                             Sent(key="resist/mode", count=1))
-    assert box.again(9, 10.0) == sent
+    copies = [(k, p, a + b"#again") for k, p, a in sent]
+    assert all(parse_source(a).again for _, _, a in copies)
+    assert box.again(9, 10.0) == copies
     assert box.again(9, 10.5) == []  # within the hold-off
     assert box.again(8, 20.0) == []  # not the newest tick
-    assert box.again(9, 10.5, force=True) == sent
+    assert box.again(9, 10.5, force=True) == copies
 
 
 def test_a_stage_that_sends_every_key_sends_no_tick_done_and_one_that_sends_none_does():
@@ -131,13 +148,18 @@ def test_the_simulator_closes_its_next_tick():
 
 
 def test_sources_that_are_not_ours_name_nothing():
-    assert parse_source(source_attachment("my#agent", 4, 2)) == ("my#agent", 4, 2)
-    for junk in (None, b"", b"bend", b"bend#x#1", b"#1#1", b"\xff\xfe"):
+    counts = {"pull/bend": 2, "phase": 1}
+    assert parse_source(source_attachment("my#agent", 4, counts)) == \
+        Source("my#agent", 4, counts)
+    assert parse_source(source_attachment("a", 0, counts, again=True)).again
+    assert parse_source(source_attachment("a", 0, {})) == Source("a", 0, {})
+    for junk in (None, b"", b"bend", b"bend#x#1", b"#1#a=1", b"b#1#a=x", b"b#1#=1",
+                 b"\xff\xfe"):
         assert parse_source(junk) is None
 
 
 def test_the_publisher_is_the_source_or_the_name_alone():
-    assert publisher(source_attachment("my#agent", 4, 2)) == "my#agent"
+    assert publisher(source_attachment("my#agent", 4, {"pull/bend": 2})) == "my#agent"
     assert publisher(b"bend") == "bend"
     assert publisher(None) is None and publisher(b"") is None
 
@@ -170,9 +192,10 @@ def test_a_stage_routes_each_message_by_its_tick_and_its_sender():
     assert stage.running
     assert stage.route(realtime, immediate=False, member=True) is Route.NO_TICK
     assert stage.route(realtime, immediate=True, member=False) is Route.NOW
-    stage.barrier.hold(Arrival(1, "resist/mode", mode(4), "reach", 0, 1), 0.0)
+    stage.barrier.hold(Arrival(1, "resist/mode", mode(4), "reach", 0), REACH_7, 0.0)
     stage.barrier.next_ready({"reach": {"resist/mode"}})
-    assert stage.route(mode(4), immediate=False, member=True) is Route.AGAIN
+    assert stage.route(mode(4), immediate=False, member=True, again=True) is Route.AGAIN
+    assert stage.route(mode(4), immediate=False, member=True) is Route.SEEN
     assert stage.route(mode(4), immediate=False, member=False) is Route.IN_TICK
     assert stage.route(mode(3), immediate=False, member=False) is Route.LATE
 
@@ -183,14 +206,16 @@ def test_a_tick_beyond_the_window_is_far_and_a_member_joins_late_at_any_tick():
     assert not stage.running  # a far tick does not start the lockstep
     assert stage.route(mode(5000), immediate=False, member=True) is Route.HOLD  # joins late
     assert stage.route(mode(999), immediate=False, member=False) is Route.HOLD
-    stage.barrier.hold(Arrival(1, "resist/mode", mode(4), "reach", 0, 1), 0.0)
+    stage.barrier.hold(Arrival(1, "resist/mode", mode(4), "reach", 0), REACH_7, 0.0)
     stage.barrier.next_ready({"reach": {"resist/mode"}})
     assert stage.route(mode(1004), immediate=False, member=False) is Route.HOLD
     assert stage.route(mode(1005), immediate=False, member=True) is Route.FAR
     far = TickDone(t=0.0, tick=2**62, sent=())
     assert stage.heard_done("reach", far, 0.0) is Route.FAR
     assert 2**62 not in stage.barrier.said
-    assert stage.heard_done("reach", TickDone(t=0.0, tick=4, sent=()), 0.0) is Route.AGAIN
+    late = TickDone(t=0.0, tick=4, sent=())
+    assert stage.heard_done("reach", late, 0.0) is Route.SEEN  # its mode had said it
+    assert stage.heard_done("reach", late, 0.0, again=True) is Route.AGAIN
     assert stage.heard_done("reach", TickDone(t=0.0, tick=5, sent=()), 0.0) is Route.HOLD
 
 

@@ -1,0 +1,184 @@
+"""An agent's declarations on the process's Zenoh session, and its puts and gets.
+
+Per agent: a publisher and a publisher token (`agents/<agent>/pub/<key>`) for every key it
+publishes, its TickDone publisher, a subscriber per input, the liveliness of the agents
+and of every input's publishers (the lockstep's members), its `agents/<agent>/info`
+queryable, the queryables it answers, and a TickDone subscriber per member it follows.
+Every callback runs on Zenoh's own thread (docs/protocol.md, Transport: samples come in
+the order each link delivered them) and hands the sample to the agent's dispatch through
+the runtime, which holds the process's lock; a payload above `network.max_payload_bytes`
+goes on as its size only, neither copied nor unpacked.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import zenoh
+
+from tendril import keys
+from tendril.dispatch import TICK_DONE
+from tendril.messages import encode
+
+if TYPE_CHECKING:
+    from tendril.agent import Agent, Ask
+    from tendril.runtime import Runtime
+
+
+class Wire:
+    """One agent's publishers, subscribers, tokens and queryables (module docstring)."""
+
+    def __init__(self, agent: Agent, session: zenoh.Session, runtime: Runtime) -> None:
+        self.agent = agent
+        self.session = session
+        self.runtime = runtime
+        self.prefix = keys.prefix(agent.arm)
+        self.done_key = agent.dispatch.stage.outbox.done_key
+        self.full_keys: dict[str, str] = {}
+        """The full key of each output (and of the TickDone's)."""
+        self.name = agent.name.encode()
+        """The attachment of a message of no lockstep source: the agent's name alone."""
+        self.followed: dict[str, zenoh.Subscriber] = {}
+        """The TickDone subscriber of each member followed."""
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list = []
+
+    def declare(self) -> None:
+        """Everything but the agent token, which says the agent is live (`live`)."""
+        s, agent, arm = self.session, self.agent, self.agent.arm
+        # BLOCK, not zenoh's default DROP: a phase change or a tick lost to a full queue
+        # on a loaded machine stalls the controller; the rates are small.
+        block = zenoh.CongestionControl.BLOCK
+        for expr, key in agent.declared.outputs.items():
+            self._publishers[expr] = s.declare_publisher(key.on(arm), congestion_control=block)
+            self.full_keys[expr] = key.on(arm)
+            token = f"{self.prefix}/{keys.publisher_token(agent.name, key)}"
+            self._declared.append(s.liveliness().declare_token(token))
+        self._publishers[self.done_key] = s.declare_publisher(
+            keys.tick_done(agent.name).on(arm), congestion_control=block)
+        self.full_keys[self.done_key] = keys.tick_done(agent.name).on(arm)
+        membership = agent.dispatch.membership
+        self._declared.append(s.liveliness().declare_subscriber(
+            f"{self.prefix}/{keys.AGENTS_ANY}", _direct(self._agent_token(membership)),
+            history=True))
+        for spec in agent.declared.inputs:
+            self._declared.append(s.declare_subscriber(
+                spec.key.on(arm), self._input(spec.slot, spec.key),
+                allowed_origin=zenoh.Locality.REMOTE))
+            watch = f"{self.prefix}/agents/*/pub/{spec.key.expr}"
+            self._declared.append(s.liveliness().declare_subscriber(
+                watch, _direct(self._publisher_token(membership, spec.key)), history=True))
+        self._declared.append(s.declare_queryable(keys.agent_info(agent.name).on(arm),
+                                                  self._answer_info))
+        for answer in agent.declared.answers:
+            self._declared.append(s.declare_queryable(answer.key.on(arm),
+                                                      self._answering(answer.handler)))
+
+    def live(self) -> None:
+        """Say the agent is live: its token `agents/<agent>`."""
+        self._declared.append(self.session.liveliness().declare_token(
+            f"{self.prefix}/{keys.agent(self.agent.name)}"))
+
+    def follow(self, member: str) -> None:
+        """Hear the TickDones of `member` (once per member)."""
+        if member not in self.followed:
+            self.followed[member] = self.session.declare_subscriber(
+                keys.tick_done(member).on(self.agent.arm),
+                self._input(TICK_DONE, keys.tick_done(member)),
+                allowed_origin=zenoh.Locality.REMOTE)
+
+    def send(self, expr: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Put a message on Zenoh, and hand it to the agents of this process that take it
+        (tendril.compose), as their Zenoh subscribers, which hear only other processes,
+        would have. A message of no lockstep source carries the agent's name alone, for
+        the tools that tell publishers apart (`tendril hz`)."""
+        attachment = attachment or self.name
+        self._publishers[expr].put(payload, attachment=attachment)
+        if self.runtime.composed:
+            self.runtime.route(self.agent, expr, self.full_keys[expr], payload, attachment)
+
+    def ask(self, ask: Ask, then: Callable[[list[zenoh.Reply]], None]) -> None:
+        """The Zenoh get of `ask`; `then(replies)` under the process's lock once the last
+        reply has come or its time-out has passed."""
+        replies: list[zenoh.Reply] = []
+
+        def get() -> None:
+            self.session.get(ask.selector, zenoh.handlers.Callback(
+                replies.append, drop=lambda: self.runtime.run(self.agent, then, replies),
+                indirect=False), timeout=ask.timeout_s)
+
+        if ask.after_s > 0:
+            threading.Timer(ask.after_s, get).start()
+        else:
+            get()
+
+    def ask_now(self, ask: Ask) -> list[zenoh.Reply]:
+        """The replies of the Zenoh get of `ask`, waited for on this thread."""
+        time.sleep(ask.after_s)
+        return list(self.session.get(ask.selector, timeout=ask.timeout_s))
+
+    def _input(self, slot: int, key: keys.Key) -> zenoh.handlers.Callback:
+        """The callback of an input's subscriber: the sample to the agent's dispatch."""
+        run, agent, receive = self.runtime.run, self.agent, self.agent.dispatch.receive
+        limit = agent.cfg.network.max_payload_bytes
+        relative = None if "*" in key.expr else key.expr
+        prefix_len = len(self.prefix) + 1
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            heard = relative or str(sample.key_expr)[prefix_len:]
+            if (size := len(sample.payload)) > limit:
+                run(agent, receive, slot, heard, size, None)
+                return
+            attachment = sample.attachment
+            run(agent, receive, slot, heard, sample.payload.to_bytes(),
+                attachment.to_bytes() if attachment is not None else None)
+
+        return _direct(on_sample)
+
+    def _agent_token(self, membership) -> Callable[[zenoh.Sample], None]:
+        def update(sample: zenoh.Sample) -> None:
+            membership.agent_token(str(sample.key_expr).rsplit("/", 1)[1],
+                                   sample.kind == zenoh.SampleKind.PUT)
+            self.runtime.run(self.agent, self.agent.dispatch.members)
+
+        return update
+
+    def _publisher_token(self, membership, key: keys.Key) -> Callable[[zenoh.Sample], None]:
+        def update(sample: zenoh.Sample) -> None:
+            agent, published = str(sample.key_expr).split("/agents/", 1)[1].split("/pub/", 1)
+            membership.publisher_token(key.expr, agent, published,
+                                       sample.kind == zenoh.SampleKind.PUT)
+            self.runtime.run(self.agent, self.agent.dispatch.members)
+
+        return update
+
+    def _answer_info(self, query: zenoh.Query) -> None:
+        query.reply(keys.agent_info(self.agent.name).on(self.agent.arm),
+                    encode(self.agent.info()))
+
+    def _answering(self, handler: str) -> Callable[[zenoh.Query], None]:
+        """A queryable's callback: the agent's handler under the process's lock; a query
+        the handler fails on is answered with the error."""
+        def answer(query: zenoh.Query) -> None:
+            def handle() -> None:
+                try:
+                    getattr(self.agent, handler)(query)
+                except Exception as e:
+                    query.reply_err(str(e))
+                    query.drop()
+                    if not isinstance(e, ValueError):
+                        self.agent.log.warning("query %s not answered: %s", query.selector, e)
+
+            self.runtime.run(self.agent, handle)
+
+        return answer
+
+
+def _direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """Run `fn` on zenoh's receiving thread: samples reach the dispatch in the order each
+    link delivered them (zenoh's default runs every subscriber on a thread of its own,
+    which reorders messages of different keys, even from one sender)."""
+    return zenoh.handlers.Callback(fn, indirect=False)
