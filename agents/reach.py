@@ -93,6 +93,12 @@ class Reach(Agent):
     explored: BendCmd = BendCmd(direction_rad=0.0, amplitude_mm=0.0, source=SOURCE)
     truth: SimTruth | None = None
     started_wall: float | None = None
+    asking = False
+    """The plan waits for the knowledge agent's answer."""
+    planned_t = 0.0
+    """Wall time the plan last went on after an answer: on the wall clock, a reading taken
+    before it (queued while the plan was asked and made) is one the plan has not seen the
+    arm move for."""
 
     @on(keys.BEND_CMD)
     def remember(self, cmd: BendCmd) -> None:
@@ -117,12 +123,18 @@ class Reach(Agent):
         network meanwhile (the tick waits for their answers, nothing else does)."""
         if self.started_wall is None:
             self.started_wall = time.monotonic()
-        if self.plan is None or 0 <= reading.tick <= self.explored_until:
-            return  # in lockstep, the tick that ended exploration is circumnutation's
+        if self.plan is None or 0 <= reading.tick <= self.explored_until or self.asking \
+                or (reading.tick < 0 and reading.t < self.planned_t):
+            return  # in lockstep, the tick that ended exploration is circumnutation's; on
+            # the wall clock, the readings taken while the plan was made go by
         try:
             wanted = self.plan.send(reading)
             while isinstance(wanted, Ask):
-                wanted = self.plan.send((yield wanted))
+                self.asking = True
+                replies = yield wanted
+                self.asking = False
+                wanted = self.plan.send(replies)
+                self.planned_t = time.time()
         except StopIteration:
             self.plan, self.finished = None, True
             return

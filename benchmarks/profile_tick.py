@@ -27,16 +27,18 @@ import zenoh
 
 from benchmarks.lockstep import ROOT
 from tendril import bus, config, keys
-from tendril.agent import Agent, add_common_arguments, serve
+from tendril.agent import Agent, add_common_arguments
 from tendril.compose import agent_class
 from tendril.launch_options import BEHAVIOURS, MODULES
 from tendril.messages import EpisodeResult, decode
+from tendril.runtime import serve
 
 PARTS = (
     ("behaviours (agents/)", ("/agents/",)),
     ("kinematics", ("tendril/kinematics/",)),
     ("simulator (sim/)", ("/sim/",)),
-    ("lockstep and Agent base", ("tendril/lockstep.py", "tendril/agent.py")),
+    ("lockstep and Agent base", ("tendril/lockstep.py", "tendril/agent.py", "tendril/dispatch.py",
+                                 "tendril/runtime.py", "tendril/wire.py")),
     ("codec (msgspec)", ("tendril/messages.py", "msgspec", "Encoder", "Decoder")),
     ("journal", ("tendril/journal.py", "tendril/frames.py", "msgpack", "FileIO")),
     ("Zenoh puts", ("Publisher",)),

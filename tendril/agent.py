@@ -289,6 +289,8 @@ class Agent:
     def stop(self) -> None:
         """Leave the main loop after the current handler."""
         self.stopping = True
+        if self.dispatch.wire is not None:
+            self.dispatch.wire.runtime.stopped = True
 
     def fail(self, why: str) -> None:
         """Stop with exit code 1 (the launcher restarts the agent), logging `why`, which

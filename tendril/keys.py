@@ -49,12 +49,14 @@ EPISODE_RESULT = Key("episode/result", m.EpisodeResult)
 LOG_ANY = Key("log/*", m.Log)
 TICK_DONE_ANY = Key("tick/*", m.TickDone)
 AGENT_INFO_ANY = Key("agents/*/info", m.AgentInfo, queryable=True)
+AGENT_EPISODE_ANY = Key("agents/*/episode", m.AgentInfo, queryable=True)
 
 AGENTS_ANY = "agents/*"
 """Liveliness tokens of the live agents, one per agent."""
 
 ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, SIM_DISTURB, BEND_CMD,
-       PULL_ANY, RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, TICK_DONE_ANY, AGENT_INFO_ANY)
+       PULL_ANY, RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, TICK_DONE_ANY, AGENT_INFO_ANY,
+       AGENT_EPISODE_ANY)
 
 
 KNOWLEDGE_RECORD = Key("knowledge/record", m.KnowledgeRecord)
@@ -110,6 +112,12 @@ def agent(name: str) -> str:
 
 def agent_info(name: str) -> Key:
     return Key(f"agents/{name}/info", m.AgentInfo)
+
+
+def agent_episode(name: str) -> Key:
+    """The queryable an agent begins a new episode on (EpisodeBegin, its query's payload),
+    answered with its AgentInfo once it is live in it."""
+    return Key(f"agents/{name}/episode", m.AgentInfo, queryable=True)
 
 
 def publisher_token(agent_name: str, key: Key) -> str:

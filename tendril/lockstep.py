@@ -39,7 +39,7 @@ import math
 import os
 import threading
 from collections import Counter
-from collections.abc import Callable, Collection, Iterator, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -135,7 +135,21 @@ class Arrival:
         return self.slot, self.source, self.seq
 
 
-_PER_TICK = ("held", "came", "counts", "said", "first_seen")
+class _Tick:
+    """What a stage holds of one tick still to come."""
+
+    __slots__ = ("came", "counts", "held", "said", "since")
+
+    def __init__(self, since: float) -> None:
+        self.held: dict[tuple[str, int], Arrival] = {}
+        self.came: dict[tuple[str, str], int] = {}
+        """How many messages came from each (agent, key)..."""
+        self.counts: dict[str, Counts] = {}
+        """...and how many each agent says it sent, by key."""
+        self.said: dict[str, float] = {}
+        """The `t` of each agent's TickDone."""
+        self.since = since
+        """When the first of it came."""
 
 
 class Barrier:
@@ -146,87 +160,86 @@ class Barrier:
     def __init__(self) -> None:
         self.done = -1
         """The newest tick handled."""
-        self.held: dict[int, dict[tuple[str, int], Arrival]] = {}
-        self.came: dict[int, Counter[tuple[str, str]]] = {}
-        """Per tick, how many messages came from each (agent, key)..."""
-        self.counts: dict[int, dict[str, Counts]] = {}
-        """...and how many each agent says it sent, by key."""
-        self.said: dict[int, dict[str, float]] = {}
-        """Per tick, the `t` of each agent's TickDone."""
-        self.first_seen: dict[int, float] = {}
+        self.ticks: dict[int, _Tick] = {}
+
+    def _tick(self, tick: int, now: float) -> _Tick:
+        held = self.ticks.get(tick)
+        if held is None:
+            held = self.ticks[tick] = _Tick(now)
+        return held
 
     def hold(self, arrival: Arrival, counts: Counts | None, now: float) -> bool:
         """Keep a message of a tick still to come, with what its source says it sent of the
         tick; False if it is a copy already held."""
-        tick = arrival.msg.tick
-        held = self.held.setdefault(tick, {})
-        self.first_seen.setdefault(tick, now)
-        ident = (arrival.source, arrival.seq) if arrival.source else ("", len(held))
-        if ident in held:
+        held = self._tick(arrival.msg.tick, now)
+        ident = (arrival.source, arrival.seq) if arrival.source else ("", len(held.held))
+        if ident in held.held:
             return False
-        held[ident] = arrival
-        self.came.setdefault(tick, Counter())[arrival.source, arrival.key] += 1
+        held.held[ident] = arrival
+        came = (arrival.source, arrival.key)
+        held.came[came] = held.came.get(came, 0) + 1
         if counts is not None:
-            self.counts.setdefault(tick, {})[arrival.source] = counts
+            held.counts[arrival.source] = counts
         return True
 
     def tick_done(self, agent: str, done: TickDone, now: float) -> None:
         """`agent` has sent everything of `done.tick`, as counted."""
-        self.said.setdefault(done.tick, {})[agent] = done.t
-        self.counts.setdefault(done.tick, {})[agent] = {s.key: s.count for s in done.sent}
-        self.first_seen.setdefault(done.tick, now)
+        held = self._tick(done.tick, now)
+        held.said[agent] = done.t
+        held.counts[agent] = {s.key: s.count for s in done.sent}
 
     def next_ready(self, members: Members) -> tuple[int, float, list[Arrival]] | None:
         """The oldest tick still to come, its time and its messages in handling order, if
         every member has sent all of it; None while one has not. Its time is the newest `t`
         of its messages and of the TickDones of the members that sent it none."""
-        if not self.first_seen:
+        if not self.ticks:
             return None
-        tick = min(self.first_seen)
+        tick = min(self.ticks)
         if tick <= self.done:  # held before a replay moved past it
             self.forget(self.done)
             return self.next_ready(members)
-        if next(self._shortfalls(tick, members), None) is not None:
-            return None
-        arrivals = sorted(self.held.get(tick, {}).values(), key=lambda a: a.order)
+        held = self.ticks[tick]
+        counted, came = held.counts, held.came
+        for agent, agent_keys in members.items():
+            counts = counted.get(agent)
+            if counts is None:
+                return None
+            for key in agent_keys:
+                if came.get((agent, key), 0) < counts.get(key, 0):
+                    return None
+        arrivals = sorted(held.held.values(), key=Arrival.order.fget)
         sources = {a.source for a in arrivals}
-        said = [t for agent, t in self.said.get(tick, {}).items() if agent not in sources]
-        t = max([a.msg.t for a in arrivals] + said)
-        self.forget(tick)
+        t = max([a.msg.t for a in arrivals] +
+                [t for agent, t in held.said.items() if agent not in sources])
+        del self.ticks[tick]
         self.done = tick
         return tick, t, arrivals
 
     def forget(self, upto: int) -> None:
         """Let go of what is held of the ticks up to `upto`."""
-        for old in [n for n in self.first_seen if n <= upto]:
-            for name in _PER_TICK:
-                getattr(self, name).pop(old, None)
+        for old in [n for n in self.ticks if n <= upto]:
+            del self.ticks[old]
 
     def missing(self, tick: int, members: Members) -> list[str]:
         """What tick `tick` still waits for: one phrase per member and key."""
-        return sorted(f"{agent} on {key} (nothing yet)" if total is None
-                      else f"{agent} on {key} ({came} of {total})"
-                      for agent, key, came, total in self._shortfalls(tick, members))
-
-    def _shortfalls(self, tick: int, members: Members
-                    ) -> Iterator[tuple[str, str, int, int | None]]:
-        """(member, key, messages come, messages to come or None if not known yet) of each
-        key of a member on which tick `tick` has not all its messages."""
-        counted = self.counts.get(tick, {})
-        came = self.came.get(tick, {})
+        held = self.ticks.get(tick) or _Tick(0.0)
+        out = []
         for agent, agent_keys in members.items():
-            counts = counted.get(agent)
+            counts = held.counts.get(agent)
             for key in agent_keys:
-                total = None if counts is None else counts.get(key, 0)
-                if total is None or came.get((agent, key), 0) < total:
-                    yield agent, key, came.get((agent, key), 0), total
+                came = held.came.get((agent, key), 0)
+                if counts is None:
+                    out.append(f"{agent} on {key} (nothing yet)")
+                elif came < counts.get(key, 0):
+                    out.append(f"{agent} on {key} ({came} of {counts.get(key, 0)})")
+        return sorted(out)
 
     def waiting_since(self) -> tuple[int, float] | None:
         """(tick, when the first of it came) of the oldest tick still to come."""
-        if not self.first_seen:
+        if not self.ticks:
             return None
-        tick = min(self.first_seen)
-        return tick, self.first_seen[tick]
+        tick = min(self.ticks)
+        return tick, self.ticks[tick].since
 
 
 Outgoing = tuple[str, bytes, bytes]

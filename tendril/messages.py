@@ -51,7 +51,25 @@ class BadPayload(ValueError):
     """A payload that is not a valid message; the text says why."""
 
 
-class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+class Value(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A frozen struct of the wire, equal to another of its class (or of its strict twin,
+    `strict`, which a decoded one is) with the same fields."""
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Value):
+            return NotImplemented
+        return _plain_class(type(self)) is _plain_class(type(other)) and \
+            msgspec.structs.astuple(self) == msgspec.structs.astuple(other)
+
+    def __ne__(self, other: object) -> bool:
+        equal = self.__eq__(other)
+        return equal if equal is NotImplemented else not equal
+
+    def __hash__(self) -> int:
+        return hash((_plain_class(type(self)), msgspec.structs.astuple(self)))
+
+
+class Message(Value, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Fields every payload carries: `t`, seconds on the sender's clock (simulated time
     under the simulator), and `tick`, the lockstep tick or -1 outside lockstep."""
 
@@ -92,7 +110,7 @@ class Proximity(Message, kw_only=True):
         return min(valid, default=None)
 
 
-class Target(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+class Target(Value, frozen=True, forbid_unknown_fields=True):
     center_mm: Point
     radius_mm: Finite
 
@@ -193,6 +211,17 @@ class AgentInfo(Message, kw_only=True):
     """The config keys (`controller.restore_mm`) it takes while it runs (`param/set`)."""
 
 
+class EpisodeBegin(Message, kw_only=True):
+    """The query of `agents/<name>/episode`: the agent leaves the episode it is in and
+    begins episode `episode` afresh, with `config` (the effective config, TOML) and its
+    files in `run_dir`, in the same process and session. It replies with its AgentInfo once
+    it is live in the new episode."""
+
+    episode: int
+    config: str
+    run_dir: str
+
+
 class ParamSet(Message, kw_only=True):
     """Change a config value while the agents run (`tendril set KEY VALUE`)."""
 
@@ -244,7 +273,7 @@ class KnowledgeRecord(Message, kw_only=True):
     """The least valid range of the three; None when no sensor sees a target."""
 
 
-class Sent(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+class Sent(Value, frozen=True, forbid_unknown_fields=True):
     key: str
     count: int
 
@@ -319,9 +348,15 @@ def encode(msg: Message) -> bytes:
 
 
 def decode(cls: type[M], payload: bytes) -> M:
-    """The `cls` message in `payload`, or `BadPayload` saying what is wrong with it."""
-    _check(cls, payload)
-    return _decoder(cls).decode(payload)
+    """The `cls` message in `payload`, or `BadPayload` saying what is wrong with it. It is
+    decoded once, into `strict(cls)`, a subclass of `cls` whose every field is required
+    (msgspec would fill a missing field that has a default)."""
+    try:
+        return _decoder(cls).decode(payload)
+    except msgspec.ValidationError as e:
+        raise BadPayload(f"{cls.__name__}: {_reason(str(e))}") from None
+    except msgspec.DecodeError as e:
+        raise BadPayload(f"not msgpack: {e}") from None
 
 
 def as_dict(msg: Message) -> dict[str, Any]:
@@ -341,37 +376,37 @@ _ENCODER = msgspec.msgpack.Encoder(enc_hook=_plain)
 
 @cache
 def _decoder(cls: type) -> msgspec.msgpack.Decoder:
-    return msgspec.msgpack.Decoder(cls)
+    return msgspec.msgpack.Decoder(strict(cls))
 
 
 def _check(cls: type, payload: bytes) -> None:
-    """BadPayload unless `payload` is exactly a `cls`: checked against its twin whose every
-    field is required, because msgspec fills a missing field that has a default."""
-    try:
-        _required(cls).decode(payload)
-    except msgspec.ValidationError as e:
-        raise BadPayload(f"{cls.__name__}: {_reason(str(e))}") from None
-    except msgspec.DecodeError as e:
-        raise BadPayload(f"not msgpack: {e}") from None
+    """BadPayload unless `payload` is exactly a `cls` (`decode`)."""
+    decode(cls, payload)
 
 
 @cache
-def _required(cls: type) -> msgspec.msgpack.Decoder:
-    return msgspec.msgpack.Decoder(_twin(cls))
-
-
-@cache
-def _twin(cls: type) -> type:
-    """`cls` with every field required, nested messages' too."""
+def strict(cls: type) -> type:
+    """`cls` with every field required, nested messages' too: a subclass of `cls`, with its
+    name, methods and wire, that a decoded message is an instance of (and equal to one of
+    `cls` with the same fields)."""
+    if _plain_class(cls) is not cls:
+        return cls
     hints = typing.get_type_hints(cls, include_extras=True)
-    return msgspec.defstruct(cls.__name__, [(n, _strict(hints[n])) for n in cls.__struct_fields__],
-                             forbid_unknown_fields=True)
+    twin = msgspec.defstruct(cls.__name__, [(n, _strict(hints[n])) for n in cls.__struct_fields__],
+                             bases=(cls,), module=cls.__module__)
+    twin._plain = cls
+    return twin
+
+
+def _plain_class(cls: type) -> type:
+    """The message class of `cls`, a strict twin's or its own."""
+    return cls.__dict__.get("_plain", cls)
 
 
 def _strict(hint: Any) -> Any:
-    """The type `hint` with every message in it replaced by its twin."""
+    """The type `hint` with every message in it replaced by its strict twin."""
     if isinstance(hint, type) and issubclass(hint, msgspec.Struct):
-        return _twin(hint)
+        return strict(hint)
     origin, args = get_origin(hint), get_args(hint)
     if origin is Annotated:
         return Annotated[(_strict(args[0]), *hint.__metadata__)]

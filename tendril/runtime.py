@@ -1,20 +1,26 @@
 """The process: one Zenoh session for its agents (one, or several composed), one lock
 their handlers run under, their timers, signals, logging and lifecycle.
 
-Data is handled where it arrives: each Zenoh callback takes the lock and runs the agent's
-dispatch (tendril.dispatch) on Zenoh's own thread, and what an agent sends to another of
+Data is handled where it arrives: each Zenoh callback runs the agent's dispatch
+(tendril.dispatch) on Zenoh's own thread, under the lock; what an agent sends to another of
 the same process is handed over under the same lock once the handler that sent it has
-returned (`Runtime.run`), never by one agent reaching into another. The main thread runs
-the timers (`@every`), and every LOOK_EVERY_S looks for new members and for ticks waited
-on too long. The lifecycle: open the session; declare everything but the agent tokens;
-take in the liveliness history; set each agent up, open its journal (replaying it with
---resume), say it is live; serve until one stops; say each leaves (unless it failed or is
-to be resumed), tear it down, close the session. The exit code is the worst of the
-agents'; a failure is logged, and EXIT_FATAL when a restart cannot help.
+returned, never by one agent reaching into another. A thread that finds the lock taken
+leaves its work to the thread holding it, which does all that waits in the order it came
+(`Runtime.pump`), and the timers (`@every`) as they fall due: no thread waits for another,
+and a lockstep whose every stage is in this process (which never leaves the lock) still
+runs its timers and hears an estop. The main thread sleeps until a timer is due, and every
+LOOK_EVERY_S looks for new members and for ticks waited on too long.
+
+The lifecycle: open the session; declare everything but the agent tokens; take in the
+liveliness history; set each agent up, open its journal (replaying it with --resume), say
+it is live; serve until one stops; say each leaves (unless it failed or is to be resumed),
+tear it down, close the session. The exit code is the worst of the agents'; a failure is
+logged, and EXIT_FATAL when a restart cannot help.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 import os
@@ -28,12 +34,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from tendril import bus, keys
-from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, Agent, Fatal, NameTaken, holder
+import zenoh
+
+from tendril import bus, config, keys
+from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, Agent, Fatal, NameTaken, Timer, holder
 from tendril.dispatch import TICK_DONE
 from tendril.files import DiskError
 from tendril.journal import JournalError
-from tendril.messages import Log, encode
+from tendril.messages import BadPayload, EpisodeBegin, Log, decode, encode
 from tendril.wire import Wire
 
 LOOK_EVERY_S = 0.02
@@ -48,45 +56,67 @@ Local = tuple[Agent, int, str, "bytes | int", bytes]
 
 
 class Runtime:
-    """The agents of one process, their lock, and what they hand each other."""
+    """The agents of one process, their lock, and the work waiting for it: samples that
+    came, what the agents hand each other, and the timers. Whichever thread holds the lock
+    does the work of the others, in the order it came (`pump`): no thread waits for
+    another."""
 
-    def __init__(self, agents: Sequence[Agent]) -> None:
-        self.agents = agents
-        self.composed = len(agents) > 1
-        self.lock = threading.RLock()
-        self._busy = False
-        """A dispatch runs (on the thread holding the lock): what it sends to the others
-        of the process waits in `_local` until it returns."""
-        self._local: deque[Local] = deque()
+    def __init__(self, agents: Sequence[Agent], composed: bool = False) -> None:
+        self.agents = list(agents)
+        self.composed = composed or len(agents) > 1
+        self.session: zenoh.Session | None = None
+        self.lock = threading.Lock()
+        self._work: deque[tuple[Agent, Callable, tuple]] = deque()
+        """(agent, fn, args) to run under the lock, oldest first."""
         self._started = False
-        self._early: list[tuple[Agent, Callable, tuple]] = []
-        """What came before every agent was set up, in order."""
+        self.stopped = False
+        """Set as soon as one of the agents stops (`Agent.stop`)."""
         self._routes: dict[tuple[str, str], list[tuple[Agent, tuple[int, ...]]]] = {}
-
-    def stopping(self) -> bool:
-        return any(a.stopping for a in self.agents)
+        self._timers: list[tuple[Agent, Timer]] = []
+        self._due: list[float] = []
+        self._looked_at = -math.inf
+        self._episodes: deque[tuple[str, zenoh.Query]] = deque()
+        """The `agents/<name>/episode` queries come, for the main thread (`_renew`)."""
 
     def run(self, agent: Agent, fn: Callable, *args: Any) -> None:
-        """`fn(*args)` for `agent` under the lock, from any thread, then what it handed to
-        the others of the process; a failure stops `agent` (`guarded`). Before the agents
-        are set up it is kept for then; once they stop, let go."""
-        with self.lock:
-            if not self._started:
-                self._early.append((agent, fn, args))
-                return
-            if self._busy:  # within a dispatch of this thread, which guards it
-                fn(*args)
-                return
-            if self.stopping():
-                return
-            self._busy = True
+        """`fn(*args)` for `agent` under the lock, from any thread: now, or by the thread
+        that holds the lock, after what came before it; a failure stops `agent`
+        (`guarded`). Before every agent is set up it is kept for then."""
+        self._work.append((agent, fn, args))
+        self.pump()
+
+    def pump(self) -> None:
+        """Do the work waiting, unless another thread holds the lock (it does it then)."""
+        while self._started and self.lock.acquire(blocking=False):
             try:
-                guarded(agent, fn, *args)
-                while self._local and not self.stopping():
-                    peer, slot, key, payload, attachment = self._local.popleft()
-                    guarded(peer, peer.dispatch.receive, slot, key, payload, attachment)
+                self._drain()
             finally:
-                self._busy = False
+                self.lock.release()
+            if not self._work or self.stopped:
+                return
+
+    def _drain(self) -> None:
+        """The work waiting, in order, and the timers as they fall due between."""
+        work = self._work
+        next_due = min(self._due, default=math.inf)
+        while not self.stopped:
+            if time.monotonic() >= min(next_due, self._looked_at + LOOK_EVERY_S):
+                self._run_due(time.monotonic())
+                next_due = min(self._due, default=math.inf)
+            if not work:
+                return
+            agent, fn, args = work.popleft()
+            guarded(agent, fn, *args)
+
+    def _run_due(self, now: float) -> None:
+        if now >= self._looked_at + LOOK_EVERY_S:
+            self._looked_at = now
+            for agent in self.agents:
+                guarded(agent, _look, agent, now)
+        for i, (agent, timer) in enumerate(self._timers):
+            if now >= self._due[i] and not agent.stopping:
+                self._due[i] = max(self._due[i] + timer.period_s, now)
+                guarded(agent, agent.dispatch.timer, timer.handler, timer.out)
 
     def route(self, sender: Agent, expr: str, full_key: str, payload: bytes,
               attachment: bytes) -> None:
@@ -101,14 +131,15 @@ class Runtime:
         size = len(payload)
         heard = size if size > sender.cfg.network.max_payload_bytes else payload
         relative = full_key[len(keys.prefix(sender.arm)) + 1:]
-        self.run(sender, self._local.extend, [(peer, slot, relative, heard, attachment)
-                                              for peer, slots in routes for slot in slots])
+        for peer, slots in routes:
+            for slot in slots:
+                self._work.append((peer, peer.dispatch.receive,
+                                   (slot, relative, heard, attachment)))
+        self.pump()
 
     def _subscribers(self, sender: Agent, full_key: str) -> list[tuple[Agent, tuple[int, ...]]]:
         """The other agents of this process that subscribe to `full_key`, with the inputs
         it matches."""
-        import zenoh
-
         sent = zenoh.KeyExpr(full_key)
         routes = [(peer, tuple(spec.slot for spec in peer.declared.inputs
                                if zenoh.KeyExpr(spec.key.on(peer.arm)).intersects(sent)))
@@ -116,34 +147,90 @@ class Runtime:
         return [(peer, slots) for peer, slots in routes if slots]
 
     def begin(self) -> None:
-        """Every agent is set up: what came meanwhile is handled, in order, and from now on
-        what comes as it comes."""
+        """Every agent is set up: what came meanwhile is done, in order, and from now on
+        what comes as it comes; the timers start."""
+        now = time.monotonic()
+        self._timers = [(agent, timer) for agent in self.agents
+                        for timer in agent.declared.timers]
+        self._due = [now + timer.period_s for _, timer in self._timers]
+        self.stopped |= any(a.stopping for a in self.agents)  # asked before the wires were
+        self._started = True
+        self.pump()
+
+    def declare_episodes(self) -> None:
+        """Each agent's `agents/<name>/episode` queryable, for the process's lifetime."""
+        for agent in self.agents:
+            self.session.declare_queryable(
+                keys.agent_episode(agent.name).on(agent.arm),
+                lambda query, name=agent.name: self._episodes.append((name, query)))
+
+    def _renew(self) -> None:
+        """The agents asked to begin a new episode (`agents/<name>/episode`): each left and
+        torn down, its journal closed and its declarations undone, then made anew from the
+        episode's config, with its files in the episode's folder, on the same session; each
+        query answered with the new agent's info once it is live, or why it is not."""
+        asked: dict[str, tuple[Agent, config.Config, EpisodeBegin, zenoh.Query]] = {}
+        while self._episodes:
+            name, query = self._episodes.popleft()
+            old = next(a for a in self.agents if a.name == name)
+            try:
+                begin = decode(EpisodeBegin, query.payload.to_bytes() if query.payload else b"")
+                cfg = config.loads(begin.config, f"episode {begin.episode}'s config")
+            except (BadPayload, config.ConfigError) as e:
+                query.reply_err(f"{name}: no new episode: {e}")
+                query.drop()
+                continue
+            asked[name] = (old, cfg, begin, query)
+        if not asked:
+            return
         with self.lock:
-            self._started = True
-            early, self._early = self._early, []
-            for agent, fn, args in early:
-                self.run(agent, fn, *args)
+            self._started = False
+            retired = [old for old, _, _, _ in asked.values()]
+            for old in retired:
+                guarded(old, _finish, old)
+                _retire(old)
+            self._work = deque(w for w in self._work if w[0] not in retired)
+            self._routes.clear()
+            fresh = []
+            for old, cfg, begin, _ in asked.values():
+                args = argparse.Namespace(**{**vars(old.args), "run_dir": begin.run_dir,
+                                             "resume": False})
+                new = type(old)(cfg, args)
+                self.agents[self.agents.index(old)] = new
+                setup_logging(new, named=self.composed)
+                new.session = self.session
+                new.dispatch.wire = Wire(new, self.session, self)
+                if guarded(new, lambda a: a.dispatch.wire.declare(), new):
+                    fresh.append(new)
+        bus.await_history(lambda: [a.dispatch.membership.changes for a in fresh],
+                          lambda: self.stopped)
+        for new in fresh:
+            if guarded(new, _start, new, False):
+                _, _, begin, query = asked[new.name]
+                query.reply(keys.agent_episode(new.name).on(new.arm), encode(new.info()))
+                query.drop()
+                new.log.info("episode %d in %s", begin.episode, begin.run_dir)
+        for name, (_, _, _, query) in asked.items():
+            if not any(a.name == name for a in fresh):
+                query.reply_err(f"{name}: could not begin the episode; see its log")
+                query.drop()
+        self.begin()
 
     def loop(self) -> None:
-        """The main thread until an agent stops: the timers, and the looks."""
-        timers = [(agent, timer) for agent in self.agents for timer in agent.declared.timers]
-        start = time.monotonic()
-        due = [start + timer.period_s for _, timer in timers]
-        looked_at = -math.inf
-        while not self.stopping():
-            now = time.monotonic()
-            wake = min([*due, looked_at + LOOK_EVERY_S])
-            if wake > now:
-                time.sleep(min(wake - now, LOOK_EVERY_S))
-                continue
-            if now >= looked_at + LOOK_EVERY_S:
-                looked_at = now
-                for agent in self.agents:
-                    self.run(agent, _look, agent, now)
-            for i, (agent, timer) in enumerate(timers):
-                if now >= due[i] and not agent.stopping:
-                    due[i] = max(due[i] + timer.period_s, now)
-                    self.run(agent, agent.dispatch.timer, timer.handler, timer.out)
+        """The main thread until an agent stops: the timers, and the looks, as they fall
+        due, unless another thread holding the lock does them meanwhile."""
+        while not self.stopped:
+            if self._episodes:
+                self._renew()
+            wake = min([*self._due, self._looked_at + LOOK_EVERY_S])
+            if (wait := wake - time.monotonic()) > 0:
+                time.sleep(min(wait, LOOK_EVERY_S))
+            if self.lock.acquire(blocking=False):
+                try:
+                    self._drain()
+                finally:
+                    self.lock.release()
+            self.pump()
 
 
 def _look(agent: Agent, now: float) -> None:
@@ -160,16 +247,17 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
     first = agents[0]
     for agent in agents:
         setup_logging(agent, named=composed)
-    runtime = Runtime(agents)
+    runtime = Runtime(agents, composed)
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: [a.stop() for a in agents])
-    signal.signal(signal.SIGHUP, lambda *_: [_orphan(a) for a in agents])
+        signal.signal(sig, lambda *_: [a.stop() for a in runtime.agents])
+    signal.signal(signal.SIGHUP, lambda *_: [_orphan(a) for a in runtime.agents])
     try:
         session = bus.open_session(first.endpoint, first.args.mode or first.cfg.network.mode,
                                    first.cfg.security, first.name)
     except bus.BusError as e:
         first.log.error("%s", e)
         return 1
+    runtime.session = session
     for agent in agents:
         agent.session = session
         agent.dispatch.wire = Wire(agent, session, runtime)
@@ -182,26 +270,30 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
                               lambda: any(a.stopping for a in agents))
             if _each(agents, _start):
                 _await_peers(agents)
+                runtime.declare_episodes()
                 runtime.begin()
                 runtime.loop()
-        with runtime.lock:
+        agents = runtime.agents
+        with runtime.lock:  # what is left waiting is let go
             if any(a.exit_code for a in agents):
                 for agent in agents:
                     agent.orphaned |= not agent.exit_code
             _each(agents, _finish, all_of_them=True)
         return max(a.exit_code for a in agents)
     finally:
-        for agent in agents:
+        for agent in runtime.agents:
             if agent.dispatch.journal is not None:
                 agent.dispatch.journal.close()
         session.close()
 
 
-def _start(agent: Agent) -> None:
+def _start(agent: Agent, first: bool = True) -> None:
     """From a session with the liveliness history in: set up, open the journal, and say
-    the agent is live (only once set up: a failed start is not a crash)."""
+    the agent is live (only once set up: a failed start is not a crash). The `first`
+    start of a process's agent refuses a namesake live already."""
     agent.dispatch.members()
-    _refuse_a_namesake(agent)
+    if first:
+        _refuse_a_namesake(agent)
     agent.setup()
     agent.dispatch.open_journal(Path(agent.args.run_dir), agent.args.resume)
     if not agent.exit_code:
@@ -215,6 +307,15 @@ def _finish(agent: Agent) -> None:
     if not agent.exit_code and not agent.orphaned:
         agent.dispatch.leave()
     agent.teardown()
+
+
+def _retire(agent: Agent) -> None:
+    """An agent's journal closed, its declarations undone, its log handlers gone."""
+    if agent.dispatch.journal is not None:
+        agent.dispatch.journal.close()
+    agent.dispatch.wire.close()
+    for handler in list(agent.log.handlers):
+        agent.log.removeHandler(handler)
 
 
 def _orphan(agent: Agent) -> None:

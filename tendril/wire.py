@@ -52,13 +52,15 @@ class Wire:
         # BLOCK, not zenoh's default DROP: a phase change or a tick lost to a full queue
         # on a loaded machine stalls the controller; the rates are small.
         block = zenoh.CongestionControl.BLOCK
-        for expr, key in agent.declared.outputs.items():
-            self._publishers[expr] = s.declare_publisher(key.on(arm), congestion_control=block)
+        for expr, key in agent.declared.outputs.items():  # this process's own: runtime.route
+            self._publishers[expr] = s.declare_publisher(
+                key.on(arm), congestion_control=block, allowed_destination=zenoh.Locality.REMOTE)
             self.full_keys[expr] = key.on(arm)
             token = f"{self.prefix}/{keys.publisher_token(agent.name, key)}"
             self._declared.append(s.liveliness().declare_token(token))
         self._publishers[self.done_key] = s.declare_publisher(
-            keys.tick_done(agent.name).on(arm), congestion_control=block)
+            keys.tick_done(agent.name).on(arm), congestion_control=block,
+            allowed_destination=zenoh.Locality.REMOTE)
         self.full_keys[self.done_key] = keys.tick_done(agent.name).on(arm)
         membership = agent.dispatch.membership
         self._declared.append(s.liveliness().declare_subscriber(
@@ -76,6 +78,12 @@ class Wire:
         for answer in agent.declared.answers:
             self._declared.append(s.declare_queryable(answer.key.on(arm),
                                                       self._answering(answer.handler)))
+
+    def close(self) -> None:
+        """Undo every declaration (a new episode's agent declares its own)."""
+        for declared in [*self._declared, *self._publishers.values(), *self.followed.values()]:
+            declared.undeclare()
+        self._declared, self._publishers, self.followed = [], {}, {}
 
     def live(self) -> None:
         """Say the agent is live: its token `agents/<agent>`."""

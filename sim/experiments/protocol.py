@@ -180,7 +180,11 @@ def _scenarios(entries: Any, fail) -> list[tuple[str, tuple[int, ...]]]:
 
 
 def trial_config(spec: TrialSpec) -> config.Config:
-    """The config a trial runs with: the defaults, its settings over them."""
+    """The config a trial runs with: the defaults, its settings over them, and its
+    scenario, placement, strategy, seed and physics over those."""
     values = {k: tomllib.loads(f"v = {v}")["v"]
               for k, v in (s.split("=", 1) for s in spec.settings)}
+    values |= {"sim.scenario": spec.scenario, "sim.placement": spec.placement,
+               "controller.strategy": spec.strategy, "sim.seed": spec.seed,
+               "sim.physics": spec.physics}
     return config.override(config.load(), values)

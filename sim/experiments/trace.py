@@ -15,6 +15,8 @@ angle is the tip tangent's from the base's z axis (paper II, Fig. 3).
 from __future__ import annotations
 
 import logging
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from numpy.typing import NDArray
 from agents.knowledge import load as load_records
 from sim.experiments.metrics import missing_ticks
 from sim.experiments.protocol import Protocol, trial_config
-from sim.experiments.worker import run_episode
+from sim.experiments.worker import ROOT, TRIAL_TIMEOUT_S, Observer
 from tendril import bus, kinematics
 from tendril.config import Config
 from tendril.messages import KnowledgeRecord, SimTruth, Target, TrialSpec
@@ -139,8 +141,10 @@ def trace_cell(specs: list[TrialSpec], out: Path) -> list[Trace]:
             folder = out / spec.strategy
             print(f"trace: {spec.scenario} placement {spec.placement} seed {spec.seed}, "
                   f"{spec.strategy} -> {folder}", flush=True)
-            done, observer = run_episode(session, endpoint, spec, folder,
-                                         f"trace-{spec.strategy}", recorded=True)
+            arm = f"trace-{spec.strategy}"
+            observer = Observer(session, arm)
+            done = _launch(endpoint, spec, folder, arm)
+            observer.close()
             if done is None or done.returncode not in (0, 3):
                 tail = "" if done is None else (done.stdout + done.stderr)[-600:]
                 raise TraceError(f"the {spec.strategy} episode did not end: {tail}")
@@ -149,6 +153,22 @@ def trace_cell(specs: list[TrialSpec], out: Path) -> list[Trace]:
         session.close()
         router.close()
     return traces
+
+
+def _launch(endpoint: str, spec: TrialSpec, folder: Path, arm: str
+            ) -> subprocess.CompletedProcess | None:
+    """`spec`'s episode on `arm` as `launch.py --sim`, with the Rerun bridge's recording in
+    `folder`; how the launcher ended (None: not in time)."""
+    cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--connect", endpoint, "--arm",
+           arm, "--out", str(folder), "--overwrite", "--quiet", "--compose", "all",
+           "--timeout", str(TRIAL_TIMEOUT_S), "--scenario", spec.scenario, "--placement",
+           str(spec.placement), "--strategy", spec.strategy, "--seed", str(spec.seed),
+           "--physics", spec.physics, *(f"--set={s}" for s in spec.settings)]
+    try:
+        return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                              timeout=TRIAL_TIMEOUT_S + 60)
+    except subprocess.TimeoutExpired:
+        return None
 
 
 def _trace(spec: TrialSpec, truth: dict[int, SimTruth], reach_tick: int | None,

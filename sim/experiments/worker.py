@@ -1,8 +1,12 @@
-"""A worker: takes trials from an experiment's runner over Zenoh and runs each as a whole
-`launch.py --sim` episode on its own arm, `<experiment>-<index>-<worker>`, joined to the
-runner's router (the launcher dies with its worker; a trial handed out again after a
-worker died runs on another arm, clear of what is left of the first); it measures the
-trial from the arm's `sim/truth` (sim.experiments.metrics) and puts the result. The
+"""A worker: takes trials from an experiment's runner over Zenoh and runs them, one after
+another, as episodes of one composed process that it keeps (docs/benchmarks.md): the
+simulator and the behaviours, composed, on a router of the worker's own, so that only
+specs and results cross to the runner. The first trial starts that process; each next one
+is a new episode of the same agents (`agents/<name>/episode`, tendril.episodes), begun
+with the trial's config in the trial's folder: the process, its imports, its session and
+the router live on. The worker measures each trial from the arm's `sim/truth`
+(sim.experiments.metrics) and puts the result. A process that dies, or a trial that does
+not end in TRIAL_TIMEOUT_S, fails the trial and is started afresh for the next. The
 runner starts workers on its machine; a worker started on another (`python -m
 sim.experiments worker --connect tcp/<runner>:<port> --experiment NAME`) takes trials
 from the same queue. It stops when the runner says `done`.
@@ -10,7 +14,6 @@ from the same queue. It stops when the runner says `done`.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -24,9 +27,20 @@ import zenoh
 
 from sim.experiments.metrics import measure, missing_ticks
 from sim.experiments.protocol import trial_config
-from tendril import bus, keys
+from tendril import bus, config, keys
+from tendril.episodes import EpisodeError, begin
+from tendril.launch_options import BEHAVIOURS, MODULES
 from tendril.launcher import die_with_parent
-from tendril.messages import BadPayload, Phase, SimTruth, TrialResult, TrialSpec, decode, encode
+from tendril.messages import (
+    BadPayload,
+    EpisodeResult,
+    Phase,
+    SimTruth,
+    TrialResult,
+    TrialSpec,
+    decode,
+    encode,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 TRIAL_TIMEOUT_S = 900
@@ -37,6 +51,11 @@ PATIENCE_S = 60.0
 with no queryable to answer it, before the runner's is known, returns at once)."""
 WAIT_S = 1.0
 """How long a worker waits to ask again when every trial is out."""
+ARM = "trial"
+"""The arm of every trial, on the worker's own router."""
+CLOCK = "sim"
+AGENTS = (*BEHAVIOURS, CLOCK)
+"""The agents of a trial, composed; the clock last."""
 
 
 def worker_name() -> str:
@@ -44,18 +63,24 @@ def worker_name() -> str:
 
 
 class Observer:
-    """The truth and the phase of one trial's arm, heard as they come."""
+    """The truth, the phase and the result of an arm, heard as they come; cleared for each
+    trial (`clear`)."""
 
-    def __init__(self, session: zenoh.Session, arm: str) -> None:
-        self.truth: dict[int, SimTruth] = {}
-        self.reach_tick: int | None = None
+    def __init__(self, session: zenoh.Session, arm: str = ARM) -> None:
         self.lock = threading.Lock()
+        self.clear()
         self.subscribers = [
-            session.declare_subscriber(keys.SIM_TRUTH.on(arm), zenoh.handlers.Callback(
-                self._truth, indirect=False)),
-            session.declare_subscriber(keys.PHASE.on(arm), zenoh.handlers.Callback(
-                self._phase, indirect=False)),
-        ]
+            session.declare_subscriber(key.on(arm), zenoh.handlers.Callback(
+                heard, indirect=False))
+            for key, heard in ((keys.SIM_TRUTH, self._truth), (keys.PHASE, self._phase),
+                               (keys.EPISODE_RESULT, self._result))]
+
+    def clear(self) -> None:
+        with self.lock:
+            self.truth: dict[int, SimTruth] = {}
+            self.reach_tick: int | None = None
+            self.result: EpisodeResult | None = None
+            self.ended = threading.Event()
 
     def _truth(self, sample: zenoh.Sample) -> None:
         try:
@@ -74,40 +99,90 @@ class Observer:
             if phase.phase == "reach" and self.reach_tick is None:
                 self.reach_tick = phase.tick
 
+    def _result(self, sample: zenoh.Sample) -> None:
+        try:
+            result = decode(EpisodeResult, sample.payload.to_bytes())
+        except BadPayload:
+            return
+        with self.lock:
+            if self.result is None:
+                self.result = result
+                self.ended.set()
+
     def close(self) -> None:
         for s in self.subscribers:
             s.undeclare()
 
 
-def run_episode(session: zenoh.Session, endpoint: str, spec: TrialSpec, folder: Path, arm: str,
-                *, recorded: bool = False) -> tuple[subprocess.CompletedProcess | None, Observer]:
-    """`spec`'s episode on `arm`, its launcher's run folder `folder` (with the Rerun bridge's
-    recording if `recorded`): how the launcher ended (None: it did not in time) and what
-    was heard of the arm. Its agents are composed into one process (the same episode byte
-    for byte as one process each, for about a third of the CPU: docs/benchmarks.md)."""
-    observer = Observer(session, arm)
-    cmd = [sys.executable, str(ROOT / "launch.py"), "--sim", "--connect", endpoint,
-           "--arm", arm, "--out", str(folder), "--overwrite", "--quiet", "--compose", "all",
-           "--timeout", str(TRIAL_TIMEOUT_S), *(() if recorded else ("--without", "rerun_bridge")),
-           "--scenario", spec.scenario, "--placement", str(spec.placement),
-           "--strategy", spec.strategy, "--seed", str(spec.seed), "--physics", spec.physics,
-           *(f"--set={s}" for s in spec.settings)]
-    try:
-        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
-                              timeout=TRIAL_TIMEOUT_S + 60,
-                              preexec_fn=lambda: die_with_parent(signal.SIGTERM))
-    except subprocess.TimeoutExpired:
-        done = None
-    observer.close()
-    return done, observer
+class Trials:
+    """The worker's arm: its router, its composed agents, kept across trials."""
+
+    def __init__(self, out: Path, worker: str) -> None:
+        self.out, self.worker = out, worker
+        self.endpoint = bus.free_endpoint()
+        self.router = bus.open_router(self.endpoint)
+        self.session = bus.open_session(self.endpoint, "client")
+        self.observer = Observer(self.session)
+        self.agents: subprocess.Popen | None = None
+        self.episode = 0
+        out.mkdir(parents=True, exist_ok=True)
+        self.log = (out / f"agents-{worker}.log").open("a")
+
+    def run(self, spec: TrialSpec) -> tuple[EpisodeResult | None, str]:
+        """The result of `spec`'s episode (None, with why, when there is none)."""
+        folder = self.out / f"{spec.index:05d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        text = config.dump(trial_config(spec))
+        (folder / "config.toml").write_text(text)
+        self.observer.clear()
+        try:
+            if self.agents is None or self.agents.poll() is not None:
+                self._start(folder)
+            else:
+                self.episode += 1
+                begin(self.session, ARM, BEHAVIOURS, self.episode, text, str(folder))
+                begin(self.session, ARM, (CLOCK,), self.episode, text, str(folder))
+        except EpisodeError as e:
+            self._stop()
+            return None, str(e)
+        if not self.observer.ended.wait(TRIAL_TIMEOUT_S):
+            self._stop()
+            return None, f"no result within {TRIAL_TIMEOUT_S} s"
+        return self.observer.result, ""
+
+    def _start(self, folder: Path) -> None:
+        """The agents, composed, in a process of their own, the trial's episode their first."""
+        self._stop()
+        self.episode = 0
+        self.agents = subprocess.Popen(
+            [sys.executable, "-m", "tendril.compose", *(MODULES[n] for n in AGENTS), "--arm",
+             ARM, "--connect", self.endpoint, "--run-dir", str(folder), "--config",
+             str(folder / "config.toml"), "--log-level", "WARNING"], cwd=ROOT,
+            stdout=self.log, stderr=subprocess.STDOUT,
+            preexec_fn=lambda: die_with_parent(signal.SIGTERM))
+
+    def _stop(self) -> None:
+        if self.agents is not None and self.agents.poll() is None:
+            self.agents.terminate()
+            try:
+                self.agents.wait(10)
+            except subprocess.TimeoutExpired:
+                self.agents.kill()
+                self.agents.wait()
+        self.agents = None
+
+    def close(self) -> None:
+        self._stop()
+        self.observer.close()
+        self.session.close()
+        self.router.close()
+        self.log.close()
 
 
-def run_trial(session: zenoh.Session, endpoint: str, spec: TrialSpec, out: Path,
-              worker: str) -> TrialResult:
-    """Run `spec` as one episode (its launcher's run folder under `out`) and measure it."""
-    started, folder = time.monotonic(), out / f"{spec.index:05d}"
-    done, observer = run_episode(session, endpoint, spec, folder,
-                                 f"{spec.experiment}-{spec.index}-{worker}")
+def run_trial(trials: Trials, spec: TrialSpec, worker: str) -> TrialResult:
+    """Run `spec` as one episode of the worker's agents and measure it."""
+    started = time.monotonic()
+    result, why = trials.run(spec)
     wall_s = time.monotonic() - started
 
     def failed(why: str) -> TrialResult:
@@ -117,24 +192,22 @@ def run_trial(session: zenoh.Session, endpoint: str, spec: TrialSpec, out: Path,
                            tip_sd_mm=None, distance_sd_mm=None, tip_speed_mm_per_s=None,
                            wall_s=wall_s)
 
-    if done is None or done.returncode not in (0, 3):
-        tail = "" if done is None else (done.stdout + done.stderr)[-600:]
-        return failed(f"the episode did not end (exit {None if done is None else done.returncode}"
-                      f"): {tail}")
-    summary = json.loads((folder / "summary.json").read_text())
-    if summary["failure"]:
-        return failed(summary["failure"])
+    if result is None:
+        return failed(f"the episode did not end: {why}")
+    if result.failure:
+        return failed(result.failure)
+    observer = trials.observer
     with observer.lock:
         truth, reach_tick = dict(observer.truth), observer.reach_tick
-    if gaps := missing_ticks(truth, summary["ticks"]):
+    if gaps := missing_ticks(truth, result.ticks):
         return failed(f"the truth of {len(gaps)} ticks was not heard (first {gaps[0]}): the "
                       "measures would not be the episode's")
     cfg = trial_config(spec)
-    m = measure(truth, reach_tick, summary["ticks"], cfg.sim.tick_s, cfg.controller.contact_mm)
+    m = measure(truth, reach_tick, result.ticks, cfg.sim.tick_s, cfg.controller.contact_mm)
     return TrialResult(
         experiment=spec.experiment, index=spec.index, worker=worker, failure="",
-        reached=summary["reached"], ticks=summary["ticks"],
-        best_sensed_mm=summary["best_sensed_mm"], final_distance_mm=summary["final_distance_mm"],
+        reached=result.reached, ticks=result.ticks,
+        best_sensed_mm=result.best_sensed_mm, final_distance_mm=result.final_distance_mm,
         best_distance_mm=m.best_distance_mm, reach_time_s=m.reach_time_s, tip_sd_mm=m.tip_sd_mm,
         distance_sd_mm=m.distance_sd_mm, tip_speed_mm_per_s=m.tip_speed_mm_per_s, wall_s=wall_s)
 
@@ -153,6 +226,7 @@ def work(endpoint: str, experiment: str, out: Path) -> int:
     results = session.declare_publisher(keys.EXPERIMENT_RESULT.on(experiment),
                                         congestion_control=zenoh.CongestionControl.BLOCK)
     answered = time.monotonic()
+    trials = Trials(out, name)
     try:
         while time.monotonic() - answered < PATIENCE_S:
             replies = list(session.get(f"{keys.EXPERIMENT_NEXT.on(experiment)}?worker={name}",
@@ -169,11 +243,12 @@ def work(endpoint: str, experiment: str, out: Path) -> int:
                 continue
             spec = decode(TrialSpec, reply.ok.payload.to_bytes())
             print(f"worker {name}: trial {spec.index}", flush=True)
-            results.put(encode(run_trial(session, endpoint, spec, out, name)))
+            results.put(encode(run_trial(trials, spec, name)))
             answered = time.monotonic()
         print(f"worker {name}: no answer from the runner of {experiment} at {endpoint} for "
               f"{PATIENCE_S:.0f} s: it is gone (its experiment may be over)", file=sys.stderr)
         return 1
     finally:
+        trials.close()
         token.undeclare()
         session.close()

@@ -20,7 +20,7 @@ from sim.experiments.trace import TraceError, cell_specs, section_bends, trace_c
 from sim.scenarios import load_scenario
 from tendril.config import load as load_config
 from tests.agents.test_rerun_bridge import read
-from tests.conftest import ROOT, free_endpoint, wait_for
+from tests.conftest import ROOT, alive, free_endpoint, wait_for
 from tests.test_lockstep import cpu_hog
 
 pytestmark = pytest.mark.timeout(600)
@@ -210,8 +210,7 @@ def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_t
                  "the first worker's trial")
         survivor = worker("survivor")
         trial = int(re.search(r"trial (\d+)", (tmp_path / "doomed.log").read_text()).group(1))
-        arm_of_doomed = f"small-{trial}-{socket.gethostname()}-{doomed.pid}"
-        wait_for(lambda: pgrep(arm_of_doomed), 30, "its episode")
+        agents_of_doomed = wait_for(lambda: agents_of(doomed.pid), 30, "its episode")
         time.sleep(2.0)  # mid-episode
         doomed.kill()
         output, _ = runner.communicate(timeout=400)
@@ -223,7 +222,7 @@ def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_t
     workers = {r["worker"] for r in map(json.loads, (tmp_path / "run" / "results.jsonl")
                                         .read_text().splitlines())}
     assert workers == {f"{socket.gethostname()}-{survivor.pid}"}
-    wait_for(lambda: not pgrep(arm_of_doomed), 30, "the killed worker's episode to stop")
+    wait_for(lambda: not alive(agents_of_doomed), 30, "the killed worker's agents to stop")
 
 
 def test_without_growth_the_reaching_holds_the_best_record_s_bend(reference, tmp_path):
@@ -244,8 +243,11 @@ def test_without_growth_the_reaching_holds_the_best_record_s_bend(reference, tmp
     assert steps >= 1 and rest == 0, (grown["ticks"], held["ticks"])
 
 
-def pgrep(pattern: str) -> bool:
-    return subprocess.run(["pgrep", "-f", pattern], capture_output=True).returncode == 0
+def agents_of(worker: int) -> int | None:
+    """The pid of a worker's composed agents, once it runs them."""
+    found = subprocess.run(["pgrep", "-P", str(worker), "-f", "tendril.compose"],
+                           capture_output=True, text=True).stdout.split()
+    return int(found[0]) if found else None
 
 
 def test_each_section_s_bend_is_read_off_the_backbone_of_a_known_arc():

@@ -212,7 +212,7 @@ def test_a_tick_beyond_the_window_is_far_and_a_member_joins_late_at_any_tick():
     assert stage.route(mode(1005), immediate=False, member=True) is Route.FAR
     far = TickDone(t=0.0, tick=2**62, sent=())
     assert stage.heard_done("reach", far, 0.0) is Route.FAR
-    assert 2**62 not in stage.barrier.said
+    assert 2**62 not in stage.barrier.ticks
     late = TickDone(t=0.0, tick=4, sent=())
     assert stage.heard_done("reach", late, 0.0) is Route.SEEN  # its mode had said it
     assert stage.heard_done("reach", late, 0.0, again=True) is Route.AGAIN
