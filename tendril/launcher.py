@@ -36,7 +36,7 @@ from sim.i2c_link import SOCKET_ENV
 from sim.scenarios import ScenarioError, load_scenario
 from sim.twin import SOCKET, TTY
 from sim.world import placed_targets, placement_of
-from tendril import bus, config, keys, recording
+from tendril import bus, config, episodes, keys, recording
 from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, holder
 from tendril.figure import draw_episode
 from tendril.files import DiskError, disk_error, write_atomic
@@ -138,9 +138,9 @@ class Launcher:
                              args.add)
         self.names = set(self.agents)
         self.several = args.episodes != 1 and bool({"sim", "proximity"} & self.names)
-        """Episodes one after another, each with its agents started afresh in its folder: a
-        launcher that runs the arm or the simulator. One that only adds agents to another's
-        network (--connect) keeps them running, until --episodes results (0: Ctrl-C)."""
+        """Episodes one after another, each in its folder: a launcher that runs the arm or
+        the simulator. One that only adds agents to another's network (--connect) keeps
+        them running, until --episodes results (0: Ctrl-C)."""
         self.replay = self._replay()
         self.settings = settings_of(args)
         if self.replay is not None:
@@ -161,6 +161,11 @@ class Launcher:
         would miss its `phase`, a driver not yet live its first goals)."""
         self.composed = composition(args.compose, self.agents, self.last_agent, self.secure)
         self.wait_for = set(split_names(args.wait_for))
+        self.renewing = self.several and args.mode == "sim" and not self.secure
+        """The simulator's episodes after the first are begun by the agents running already
+        (tendril.episodes): no process is started anew. On the arm, and in secure mode
+        (whose access control lets no one but an agent answer its queries), each episode's
+        agents are started afresh."""
         self.live: set[str] = set()
         self.live_changes = 0
         self.stopping = threading.Event()
@@ -173,7 +178,8 @@ class Launcher:
         """The result of every episode run so far."""
         self.resuming = args.resume
         """Only the first episode this launcher runs is resumed."""
-        self._begin(self._episode(self._first_episode() if args.resume else 0))
+        self._first_episode_number = self._first_episode() if args.resume else 0
+        self._begin(self._episode(self._first_episode_number))
 
     def _first_episode(self) -> int:
         """--resume of several episodes: the first whose folder holds no summary yet."""
@@ -246,12 +252,29 @@ class Launcher:
         return Episode(number, out, cfg)
 
     def _begin(self, episode: Episode) -> None:
-        """Everything of one episode: its agents as children, and what is heard of it."""
+        """Everything of one episode: its agents as children (unless they run already and
+        begin it themselves), and what is heard of it."""
         self.episode = episode
         self.out, self.cfg = episode.out, episode.cfg
         self.config_path = (self.out / "config.toml").resolve()
-        common = ["--arm", self.arm, "--connect", self.endpoint, "--run-dir", str(self.out),
-                  "--config", str(self.config_path)]
+        if self.renewing and episode.number > self._first_episode_number:
+            for child in self.children:
+                child.log_path = self.out / "logs" / f"{child.name}.log"
+        else:
+            self.children = self._children()
+        self.results: list[EpisodeResult] = []
+        self.clock = (-1, time.monotonic())
+        """The newest lockstep tick, and when it came."""
+        self.waiting: dict[str, str] = {}
+        """Per agent, its newest warning that a tick waits for something."""
+        self.summarised = False
+        self.disk_failure: DiskError | None = None
+        """The first agent log that could not be written: it ends the run (`_supervise`)."""
+
+    def _children(self) -> list[Child]:
+        """The agents' processes: one each, and one of the composed ones (--compose). Each
+        is started with the current episode's folder and config (`_start`)."""
+        common = ["--arm", self.arm, "--connect", self.endpoint]
         if self.args.log_level:
             common += ["--log-level", self.args.log_level]
         bridge = []  # flags for the Rerun bridge only
@@ -266,26 +289,19 @@ class Launcher:
         if self.emulate:
             own["proximity"] = ["--bus-factory", "sim.i2c_link:connect"]
             env["proximity"] = {SOCKET_ENV: str(self.out / SOCKET)}
-        self.children = [
+        children = [
             Child(name, module, [sys.executable, "-m", module, *common, *own.get(name, [])],
                   self.out / "logs" / f"{name}.log", env.get(name, {}))
             for name, module in self.agents.items() if name not in self.composed
         ]
         if self.composed:
             flags = [flag for name in self.composed for flag in own.get(name, [])]
-            self.children.append(Child(
+            children.append(Child(
                 COMPOSED, "tendril.compose",
                 [sys.executable, "-m", "tendril.compose", *self.composed.values(), *common,
                  *flags],
                 self.out / "logs" / f"{COMPOSED}.log", agents=tuple(self.composed)))
-        self.results: list[EpisodeResult] = []
-        self.clock = (-1, time.monotonic())
-        """The newest lockstep tick, and when it came."""
-        self.waiting: dict[str, str] = {}
-        """Per agent, its newest warning that a tick waits for something."""
-        self.summarised = False
-        self.disk_failure: DiskError | None = None
-        """The first agent log that could not be written: it ends the run (`_supervise`)."""
+        return children
 
     def say(self, line: str) -> None:
         """A line on the console, while there is one: once its pipe is closed (`| tee`
@@ -332,7 +348,8 @@ class Launcher:
                 number = self.episode.number + 1
                 if self.stopping.is_set() or not self.several or number == self.args.episodes:
                     return code
-                self._await_gone()
+                if not self.renewing:
+                    self._await_gone()
                 self.resuming = False
                 self._begin(self._episode(number))
                 self._write_folder()
@@ -383,6 +400,8 @@ class Launcher:
                                       config_text=config.dump(self.cfg)) \
             if self.args.record else None
         try:
+            if self.renewing and self.episode.number > self._first_episode_number:
+                return self._run_renewed()
             return self._run_agents()
         finally:
             if recorder is not None:
@@ -404,10 +423,31 @@ class Launcher:
                     and not self.stopping.is_set():
                 self._start(child)
         code = self._supervise()
-        self._stop_all()
+        if not self.renewing:
+            self._stop_all()
+        self._done_with_journals()
+        return code
+
+    def _run_renewed(self) -> int:
+        """An episode the agents running already begin (tendril.episodes): every other
+        agent (those of --wait-for too) first, then the last; supervised until its
+        result."""
+        others = sorted((self.names | self.wait_for) - {self.last_agent})
+        text = config.dump(self.cfg)
+        try:
+            for names in (others, [self.last_agent] if self.last_agent else []):
+                episodes.begin(self.session, self.arm, names, self.episode.number, text,
+                               str(self.out.resolve()))
+        except episodes.EpisodeError as e:
+            raise LaunchError(f"episode {self.episode.number} could not begin: {e}") from None
+        self.clock = (-1, time.monotonic())
+        code = self._supervise()
+        self._done_with_journals()
+        return code
+
+    def _done_with_journals(self) -> None:
         if self.summarised:  # the journals are for resuming: an episode over needs none
             shutil.rmtree(self.out / "journal", ignore_errors=True)
-        return code
 
     def _write_folder(self) -> None:
         """The episode's folder, its logs/ and its config.toml, for its agents."""
@@ -477,8 +517,9 @@ class Launcher:
         child.starts += 1
         child.was_live = False
         resume = ["--resume"] if child.starts > 1 or self.resuming else []
+        episode = ["--run-dir", str(self.out), "--config", str(self.config_path)]
         child.proc = subprocess.Popen(
-            [*child.argv, *resume], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            [*child.argv, *episode, *resume], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent,
             text=True, bufsize=1, env={**os.environ, LAUNCHED_ENV: "1", **child.env},
         )
@@ -494,14 +535,21 @@ class Launcher:
         kept in `disk_failure` for `_supervise` to end the run; the output is still read to
         its end, since a child whose output is not read blocks."""
         width = max(len(c.name) for c in self.children)
-        log = None
+        log, path = None, child.log_path
         try:
-            log = child.log_path.open("a")
+            log = path.open("a")
         except OSError as e:
             self._log_failed(e, child)
         for line in proc.stdout:
             line = line.rstrip("\n")
             child.tail.append(line)
+            if child.log_path != path and log is not None:  # a new episode's folder
+                log.close()
+                log, path = None, child.log_path
+                try:
+                    log = path.open("a")
+                except OSError as e:
+                    self._log_failed(e, child)
             if log is not None:
                 try:
                     log.write(line + "\n")

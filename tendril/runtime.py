@@ -158,8 +158,12 @@ class Runtime:
         self.pump()
 
     def declare_episodes(self) -> None:
-        """Each agent's `agents/<name>/episode` queryable, for the process's lifetime."""
+        """Each agent's `agents/<name>/episode` queryable, for the process's lifetime; none
+        in secure mode, whose access control does not tell the launcher from any other
+        identity that may query."""
         for agent in self.agents:
+            if agent.cfg.security.enabled:
+                continue
             self.session.declare_queryable(
                 keys.agent_episode(agent.name).on(agent.arm),
                 lambda query, name=agent.name: self._episodes.append((name, query)))

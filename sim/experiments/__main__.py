@@ -1,15 +1,19 @@
 """python -m sim.experiments: run an experiment's protocol, be a worker of one, or report.
 
-    python -m sim.experiments run PROTOCOL.toml [--workers N] [--out DIR] [--docs FILE]
+    python -m sim.experiments run PROTOCOL.toml [--workers N] [--shard I/N] [--out DIR]
+                                                [--docs FILE]
     python -m sim.experiments worker --connect ENDPOINT --experiment NAME [--out DIR]
-    python -m sim.experiments report RUN_DIR [--docs FILE]
+    python -m sim.experiments report RUN_DIR [RUN_DIR ...] [--out DIR] [--docs FILE]
     python -m sim.experiments trace PROTOCOL.toml --scenario S --placement N [--seed K]
 
 `run` writes `<out>/results.jsonl` as the trials end (started again on the same --out it
-runs only what is left), then `<out>/results.csv` (every field of every trial, and its
-placement's tags),
-`<out>/report.md` and its figures (sim.experiments.figures); a tracked doc is written
-only when --docs names it (its notes, below the line tendril.files.NOTES, kept).
+runs only what is left), then `<out>/results.csv` (every trial's spec and measures, and its
+placement's tags, in trial order; who ran it and how long it took are in results.jsonl
+only, so that the table is the same whoever ran the trials), `<out>/report.md` and its
+figures (sim.experiments.figures); a tracked doc is written only when --docs names it (its
+notes, below the line tendril.files.NOTES, kept). With `--shard I/N` it runs only the
+trials whose index is I modulo N (a job of a cluster's job array, each with its own
+--out); `report` of the N folders (and `--out`) merges them.
 
 `trace` runs one cell's trials, a strategy each, with the Rerun bridge on, and draws the
 paper's figures of a trial (sim.experiments.figures.draw_trace) in `<out>/`, each
@@ -28,7 +32,7 @@ from pathlib import Path
 
 from sim.experiments import protocol as protocols
 from sim.experiments.figures import draw, draw_trace
-from sim.experiments.runner import PROTOCOL, Runner, load_results
+from sim.experiments.runner import PROTOCOL, Runner, load_results, parse_shard
 from sim.experiments.stats import report
 from sim.experiments.trace import TraceError, cell_specs, trace_cell
 from sim.experiments.worker import work
@@ -50,12 +54,19 @@ def group_of(scenario: str, placement: int) -> str | None:
     return None if not observable else "reachable" if reachable else "not reachable"
 
 
+PROVENANCE = ("worker", "wall_s")
+"""Fields of a result that say who ran the trial and how long it took, not what it found:
+in results.jsonl, not in results.csv."""
+
+
 def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> str:
     """results.csv and report.md in `out` (and the report at `docs`); the report's text."""
+    out.mkdir(parents=True, exist_ok=True)
     with (out / "results.csv").open("w", newline="") as f:
-        table = [{**r, "settings": ";".join(r["settings"]),
+        table = [{**{k: v for k, v in r.items() if k not in PROVENANCE},
+                  "settings": ";".join(r["settings"]),
                   **dict(zip(("reachable", "observable"), tags(r["scenario"], r["placement"]),
-                             strict=True))} for r in rows]
+                             strict=True))} for r in sorted(rows, key=lambda r: r["index"])]
         writer = csv.DictWriter(f, fieldnames=list(table[0]))
         writer.writeheader()
         writer.writerows(table)
@@ -105,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--listen", metavar="ENDPOINT",
                      help="the runner's router (default: a free port on 127.0.0.1; "
                      "tcp/0.0.0.0:PORT lets workers on other machines join)")
+    run.add_argument("--shard", metavar="I/N",
+                     help="run only the trials whose index is I modulo N, e.g. 0/4 (one job "
+                     "of a job array; `report` merges the N folders)")
     run.add_argument("--out", help="the results' folder (default: runs/<name>-<time>)")
     run.add_argument("--docs", metavar="FILE", help="also write the report there")
     worker = commands.add_parser("worker", help="take trials from a runner")
@@ -113,8 +127,12 @@ def main(argv: list[str] | None = None) -> int:
     worker.add_argument("--experiment", required=True, help="the protocol's name")
     worker.add_argument("--out", default="runs/worker",
                         help="where the trials' run folders go (default: %(default)s)")
-    again = commands.add_parser("report", help="write the report of a run folder again")
-    again.add_argument("run_dir")
+    again = commands.add_parser("report", help="write the report of a run folder again, or "
+                                "of the shards' folders merged")
+    again.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
+                       help="a run's folder, or the folders of its shards (--shard)")
+    again.add_argument("--out", help="where the merged report goes (default: the first "
+                       "RUN_DIR)")
     again.add_argument("--docs", metavar="FILE", help="also write the report there")
     trace = commands.add_parser("trace", help="one cell's trials tick by tick, and their "
                                 "figures")
@@ -131,15 +149,25 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "worker":
         return work(args.connect, args.experiment, Path(args.out))
     if args.command == "report":
-        out = Path(args.run_dir)
+        folders = [Path(d) for d in args.run_dirs]
         try:
-            chosen = protocols.load(out / PROTOCOL)
+            chosen = [protocols.load(d / PROTOCOL) for d in folders]
         except protocols.ProtocolError as e:
-            parser.error(f"{out} is no experiment's folder: {e}")
-        rows = [r for _, r in sorted(load_results(out).items())]
-        if not rows:
-            parser.error(f"{out}: no results yet")
-        print(write_outputs(out, chosen.name, rows, args.docs))
+            parser.error(f"not an experiment's folder: {e}")
+        if any(p.trial_specs() != chosen[0].trial_specs() for p in chosen[1:]):
+            parser.error(f"{', '.join(map(str, folders))} hold other protocols: merge only "
+                         "the shards of one")
+        merged: dict[int, dict] = {}
+        for folder in folders:
+            merged |= load_results(folder)
+        if not merged:
+            parser.error(f"{', '.join(map(str, folders))}: no results yet")
+        if missing := len(chosen[0].trial_specs()) - len(merged):
+            print(f"sim.experiments: {missing} trials have no result yet; the report is of "
+                  f"the {len(merged)} that have", file=sys.stderr)
+        out = Path(args.out) if args.out else folders[0]
+        print(write_outputs(out, chosen[0].name, [r for _, r in sorted(merged.items())],
+                            args.docs))
         return 0
     try:
         chosen = protocols.load(args.protocol)
@@ -150,7 +178,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "trace":
         return run_trace(chosen, args, Path(args.out or f"runs/{chosen.name}-trace-{stamp}"))
     out = Path(args.out or f"runs/{chosen.name}-{stamp}")
-    rows = Runner(chosen, out, args.listen or free_endpoint()).run(args.workers)
+    try:
+        shard = parse_shard(args.shard) if args.shard else (0, 1)
+    except ValueError as e:
+        parser.error(str(e))
+    rows = Runner(chosen, out, args.listen or free_endpoint(), shard).run(args.workers)
     print(write_outputs(out, chosen.name, rows, args.docs))
     print(f"sim.experiments: {len(rows)} trials in {out}/results.csv, report {out}/report.md")
     return 0

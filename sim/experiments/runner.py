@@ -8,7 +8,10 @@ died) or when it has been out LEASE_S; a failed trial is tried again, up to ATTE
 times. A result for a trial already done is left out (a slow worker's, after a retry):
 trials are lockstep episodes of fixed seeds, so whichever worker ran one, its result is
 the same. Started again on the same `--out`, it runs only the trials not yet done, also
-of the same protocol with more trials.
+of the same protocol with more trials. With a shard (`--shard I/N`) it runs only the trials
+whose index is I modulo N: N runners, each with its own router and folder (a cluster
+scheduler's job array, say), run a protocol between them with no central service, and
+`report` merges their folders.
 """
 
 from __future__ import annotations
@@ -56,10 +59,24 @@ def load_results(out: Path) -> dict[int, dict]:
     return {row["index"]: row for row in rows}
 
 
+Shard = tuple[int, int]
+"""(I, N): the trials whose index is I modulo N."""
+
+
+def parse_shard(text: str) -> Shard:
+    """`I/N` -> (I, N); ValueError saying what is wrong."""
+    index, sep, count = text.partition("/")
+    if not (sep and index.isdigit() and count.isdigit() and 0 <= int(index) < int(count)):
+        raise ValueError(f"--shard {text}: expected I/N with 0 <= I < N, e.g. 0/4")
+    return int(index), int(count)
+
+
 class Runner:
-    def __init__(self, protocol: Protocol, out: Path, listen: str) -> None:
+    def __init__(self, protocol: Protocol, out: Path, listen: str, shard: Shard = (0, 1)
+                 ) -> None:
         self.protocol, self.out, self.endpoint = protocol, out, listen
         self.specs = protocol.trial_specs()
+        self.shard = shard
         out.mkdir(parents=True, exist_ok=True)
         saved = out / PROTOCOL
         if saved.exists() and not extends(protocol, load_protocol(saved)):
@@ -67,7 +84,8 @@ class Runner:
                              "another --out, or run that protocol (or it with more trials)")
         saved.write_text(protocol.path.read_text())
         self.rows = load_results(out)
-        self.pending = deque(s.index for s in self.specs if s.index not in self.rows)
+        self.pending = deque(s.index for s in self.specs if s.index not in self.rows
+                             and s.index % shard[1] == shard[0])
         self.leases: dict[int, tuple[str, float]] = {}
         self.failures: Counter[int] = Counter()
         self.live_workers: set[str] = set()
@@ -147,12 +165,16 @@ class Runner:
                       "out again", flush=True)
 
     def run(self, local_workers: int) -> list[dict]:
-        """Every trial's row, in trial order, once all are done; `local_workers` workers on
-        this machine (others may join from elsewhere)."""
-        total, already = len(self.specs), len(self.rows)
-        print(f"runner: experiment {self.protocol.name}, {total} trials ({already} done "
-              f"before), router on {self.endpoint}; more workers: python -m sim.experiments "
-              f"worker --connect {self.endpoint} --experiment {self.protocol.name}", flush=True)
+        """Every trial's row of the shard, in trial order, once all are done;
+        `local_workers` workers on this machine (others may join from elsewhere)."""
+        total = len(self.pending) + len(self.rows)
+        already = len(self.rows)
+        index, count = self.shard
+        which = f" (shard {index}/{count} of {len(self.specs)})" if count > 1 else ""
+        print(f"runner: experiment {self.protocol.name}, {total} trials{which} ({already} "
+              f"done before), router on {self.endpoint}; more workers: python -m "
+              f"sim.experiments worker --connect {self.endpoint} --experiment "
+              f"{self.protocol.name}", flush=True)
         logs = self.out / "workers"
         logs.mkdir(exist_ok=True)
         workers = [subprocess.Popen(
@@ -183,7 +205,7 @@ class Runner:
                 except subprocess.TimeoutExpired:
                     w.kill()
             self.router.close()
-        return [self.rows[s.index] for s in self.specs]
+        return [self.rows[s.index] for s in self.specs if s.index in self.rows]
 
 
 def _mm(value: float | None) -> str:

@@ -148,9 +148,9 @@ def test_the_sensitivity_says_at_which_settings_each_conclusion_of_the_paper_hol
     assert sensitivity([r for r in rows if not r["settings"]], lambda s, p: "reachable") == []
 
 
-def run(protocol, out, workers: int) -> subprocess.CompletedProcess:
+def run(protocol, out, workers: int, *more: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "sim.experiments", "run", str(protocol),
-                           "--workers", str(workers), "--out", str(out)], cwd=ROOT,
+                           "--workers", str(workers), "--out", str(out), *more], cwd=ROOT,
                           capture_output=True, text=True, timeout=500)
 
 
@@ -223,6 +223,31 @@ def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_t
                                         .read_text().splitlines())}
     assert workers == {f"{socket.gethostname()}-{survivor.pid}"}
     wait_for(lambda: not alive(agents_of_doomed), 30, "the killed worker's agents to stop")
+
+
+def test_a_protocol_run_in_two_shards_and_merged_gives_the_same_results_csv(reference,
+                                                                           tmp_path):
+    """The small protocol as two shards (`--shard 0/2` quiet, `--shard 1/2` beside a CPU
+    hog), each its own runner, router, worker and folder, as two jobs of a job array; their
+    folders merged by `report` give the results.csv of the run in one, byte for byte."""
+    protocol, _ = reference
+    zero = run(protocol, tmp_path / "shard-0", 1, "--shard", "0/2")
+    with cpu_hog():
+        one = run(protocol, tmp_path / "shard-1", 1, "--shard", "1/2")
+    for shard in (zero, one):
+        assert shard.returncode == 0, shard.stdout + shard.stderr
+        assert "1 trials (shard " in shard.stdout, shard.stdout
+    assert [r["index"] for r in results(tmp_path / "shard-0")] == [0]
+    assert [r["index"] for r in results(tmp_path / "shard-1")] == [1]
+    merged = subprocess.run([sys.executable, "-m", "sim.experiments", "report",
+                             str(tmp_path / "shard-0"), str(tmp_path / "shard-1"), "--out",
+                             str(tmp_path / "merged")], cwd=ROOT, capture_output=True,
+                            text=True, timeout=120)
+    assert merged.returncode == 0, merged.stdout + merged.stderr
+    whole = protocol.parent / "one" / "results.csv"
+    assert (tmp_path / "merged" / "results.csv").read_bytes() == whole.read_bytes()
+    bad = run(protocol, tmp_path / "bad", 1, "--shard", "2/2")
+    assert bad.returncode == 2 and "--shard 2/2: expected I/N with 0 <= I < N" in bad.stderr
 
 
 def test_without_growth_the_reaching_holds_the_best_record_s_bend(reference, tmp_path):
