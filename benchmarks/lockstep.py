@@ -41,8 +41,8 @@ class Episode:
     rss_mb: dict[str, float] = field(default_factory=dict)
     """The most resident memory seen of each process, by agent (or `launcher`)."""
     cpu_s: dict[str, float] = field(default_factory=dict)
-    """The CPU time (user and system) of each process from tick 0 to the last sample
-    before the episode ended: the lockstep's, without the start."""
+    """The CPU time (user and system) of each process from tick 0 to the episode's result:
+    the lockstep's, without the start or the way out (the summary's figure)."""
 
     @property
     def ticks_per_s(self) -> float:
@@ -66,7 +66,7 @@ def episode(endpoint: str, *flags: str, extra_agents: int = 0) -> Episode:
              endpoint, "--run-dir", folder, "--log-level", "WARNING"], cwd=ROOT,
             stdout=subprocess.DEVNULL) for name in extras]
         memory = _Memory(launcher.pid)
-        clock.then = memory.mark
+        clock.then, clock.ended = memory.mark, memory.mark_end
         output, _ = launcher.communicate(timeout=900)
         memory.stop()
         for helper in helpers:
@@ -77,20 +77,26 @@ def episode(endpoint: str, *flags: str, extra_agents: int = 0) -> Episode:
         summary = json.loads((out / "summary.json").read_text())
     clock.close()
     tick0 = None if clock.heard_at is None else clock.heard_at - started
-    cpu_s = {name: cpu - memory.marked.get(name, 0.0) for name, cpu in memory.cpu_s.items()}
+    cpu_s = {name: cpu - memory.marked.get(name, 0.0) for name, cpu in memory.at_end.items()}
     return Episode(summary["ticks"], summary["wall_s"], tick0, memory.peak_mb, cpu_s)
 
 
 class _FirstTick:
-    """When the first `clock` of arm0 is heard on the router."""
+    """When the first `clock` of arm0 is heard on the router, and its result."""
 
     def __init__(self, endpoint: str) -> None:
         self.heard_at: float | None = None
         self.then: Callable[[], None] = lambda: None
-        """Called on Zenoh's thread when the first clock comes."""
+        """Called on Zenoh's thread when the first clock comes..."""
+        self.ended: Callable[[], None] = lambda: None
+        """...and when the result does."""
         self.session = bus.open_session(endpoint, "client")
-        self.subscriber = self.session.declare_subscriber(
-            keys.CLOCK.on("arm0"), zenoh.handlers.Callback(self._heard, indirect=False))
+        self.subscribers = [
+            self.session.declare_subscriber(keys.CLOCK.on("arm0"), zenoh.handlers.Callback(
+                self._heard, indirect=False)),
+            self.session.declare_subscriber(keys.EPISODE_RESULT.on("arm0"),
+                                            zenoh.handlers.Callback(lambda _: self.ended(),
+                                                                    indirect=False))]
 
     def _heard(self, _: zenoh.Sample) -> None:
         if self.heard_at is None:
@@ -98,7 +104,8 @@ class _FirstTick:
             self.then()
 
     def close(self) -> None:
-        self.subscriber.undeclare()
+        for subscriber in self.subscribers:
+            subscriber.undeclare()
         self.session.close()
 
 
@@ -111,6 +118,7 @@ class _Memory:
         self.peak_mb: dict[str, float] = {}
         self.cpu_s: dict[str, float] = {}
         self.marked: dict[str, float] = {}
+        self.at_end: dict[str, float] = {}
         self.done = threading.Event()
         self.thread = threading.Thread(target=self._sample, daemon=True)
         self.thread.start()
@@ -120,9 +128,17 @@ class _Memory:
         self.thread.join()
 
     def mark(self) -> None:
-        """Take the CPU times now, for `cpu_s` to count from."""
-        self.marked = {name: cpu for pid, name in _descendants(self.root).items()
-                       if (cpu := _cpu_s(pid)) is not None}
+        """Take the CPU times now, for `cpu_s` to count from..."""
+        self.marked = self._cpu_now()
+
+    def mark_end(self) -> None:
+        """...and to count to."""
+        if not self.at_end:
+            self.at_end = self._cpu_now()
+
+    def _cpu_now(self) -> dict[str, float]:
+        return {name: cpu for pid, name in _descendants(self.root).items()
+                if (cpu := _cpu_s(pid)) is not None}
 
     def _sample(self) -> None:
         while not self.done.wait(RSS_EVERY_S):

@@ -37,7 +37,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from drivers import xm430
-from sim.servo_model import profile_velocity
+from sim.servo_model import profile_speed
 
 HEADER = bytes([0xFF, 0xFF, 0xFD, 0x00])
 BROADCAST_ID = 0xFE
@@ -323,7 +323,7 @@ class Servo:
                                           or self.peek(xm430.VELOCITY_LIMIT))
             acceleration = self.peek(xm430.PROFILE_ACCELERATION)
             if acceleration:
-                self.velocity_tps = float(profile_velocity(
+                self.velocity_tps = float(profile_speed(
                     gap, self.velocity_tps, self._ticks_per_s(acceleration * ACCELERATION_UNIT),
                     max_speed, elapsed_s))
             else:

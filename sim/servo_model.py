@@ -35,8 +35,8 @@ _ARRIVE_MM = 1e-9
 """A motor this close to its goal after a step is at its goal (float rounding)."""
 
 
-def profile_velocity(error: ArrayLike, velocity: ArrayLike, max_accel: float,
-                     max_speed: float, dt_s: float) -> NDArray[np.float64]:
+def profile_speed(error: float, velocity: float, max_accel: float, max_speed: float,
+                  dt_s: float) -> float:
     """The next step's velocity of a trapezoidal profile (e-Manual, Profile Velocity(112)
     and Profile Acceleration(108)): toward the goal `error` away, as fast as `max_speed`
     and `max_accel` allow from `velocity`, in any one unit of length.
@@ -44,14 +44,15 @@ def profile_velocity(error: ArrayLike, velocity: ArrayLike, max_accel: float,
     From speed k*a*dt, decelerating by a*dt per step covers h*(m+1)*(k - m/2) including
     the present step, h = a*dt^2, m = floor(k). Its inverse for the remaining error e
     is the braking speed: m = floor((sqrt(1 + 8 e/h) - 1) / 2), k = e/(h (m+1)) + m/2.
+    On floats: nine motors' worth of numpy costs many times the arithmetic.
     """
-    error = np.asarray(error, float)
     dv = max_accel * dt_s
-    steps_to_go = np.abs(error) / (dv * dt_s)
-    m = np.floor((np.sqrt(1.0 + 8.0 * steps_to_go) - 1.0) / 2.0)
+    steps_to_go = abs(error) / (dv * dt_s)
+    m = float(math.floor((math.sqrt(1.0 + 8.0 * steps_to_go) - 1.0) / 2.0))
     braking = (steps_to_go / (m + 1.0) + m / 2.0) * dv
-    wanted = np.sign(error) * np.minimum(braking, max_speed)
-    return np.clip(wanted, np.asarray(velocity) - dv, np.asarray(velocity) + dv)
+    sign = 1.0 if error > 0.0 else -1.0 if error < 0.0 else 0.0
+    wanted = sign * min(braking, max_speed)
+    return min(max(wanted, velocity - dv), velocity + dv)
 
 
 class ServoBank:
@@ -89,29 +90,29 @@ class ServoBank:
         self._ambient_c = ambient_c
         self._heating = heating_c_per_a2
         self._thermal_time_s = thermal_time_s
-        start = np.zeros(n) if initial_pull_mm is None else np.asarray(initial_pull_mm, float)
-        self._pull = np.array(start, float)
-        self._velocity = np.zeros(n)
-        self._current_ma = np.zeros(n)
-        self._temperature = np.full(n, ambient_c)
+        start = [0.0] * n if initial_pull_mm is None else np.asarray(initial_pull_mm, float)
+        self._pull = [float(p) for p in start]
+        self._velocity = [0.0] * n
+        self._current_ma = [0.0] * n
+        self._temperature = [ambient_c] * n
         self._torque_on = True
 
     @property
     def pull_mm(self) -> NDArray[np.float64]:
-        return self._pull.copy()
+        return np.array(self._pull)
 
     @property
     def velocity_mm_s(self) -> NDArray[np.float64]:
         """Each motor's tendon speed over the last step."""
-        return self._velocity.copy()
+        return np.array(self._velocity)
 
     @property
     def current_ma(self) -> NDArray[np.float64]:
-        return self._current_ma.copy()
+        return np.array(self._current_ma)
 
     @property
     def temperature_c(self) -> NDArray[np.float64]:
-        return self._temperature.copy()
+        return np.array(self._temperature)
 
     @property
     def hw_error(self) -> NDArray[np.int64]:
@@ -125,7 +126,7 @@ class ServoBank:
     def torque_off(self) -> None:
         """Disable torque: the motors stop where they are and ignore their goals."""
         self._torque_on = False
-        self._velocity[:] = 0.0
+        self._velocity = [0.0] * len(self._velocity)
 
     def torque_enable(self) -> None:
         """Enable torque: the motors follow their goals again, from rest."""
@@ -140,33 +141,39 @@ class ServoBank:
         current = (tension * r + inertia * spool acceleration) / torque constant,
         clipped to `motors.current_limit_ma`.
         """
-        goal = np.asarray(goal_pull_mm, float)
+        goal = np.asarray(goal_pull_mm, float).tolist()
         previous = self._velocity
         if self._torque_on:
-            velocity = profile_velocity(goal - self._pull, self._velocity, self.max_accel_mm_s2,
-                                        self.max_speed_mm_s, dt_s)
-            pull = self._pull + velocity * dt_s
-            pull = np.where(np.abs(goal - pull) <= _ARRIVE_MM, goal, pull)
-            self._velocity = (pull - self._pull) / dt_s
+            accel, speed = self.max_accel_mm_s2, self.max_speed_mm_s
+            pull = []
+            for g, p, v in zip(goal, self._pull, self._velocity, strict=True):
+                moved = p + profile_speed(g - p, v, accel, speed, dt_s) * dt_s
+                pull.append(g if abs(g - moved) <= _ARRIVE_MM else moved)
+            self._velocity = [(p - q) / dt_s for p, q in zip(pull, self._pull, strict=True)]
             self._pull = pull
         self._update_current(previous, dt_s, tension_n)
         self._update_temperature(dt_s)
         return self.pull_mm
 
-    def _update_current(
-        self, previous: NDArray[np.float64], dt_s: float, tension_n: ArrayLike | None
-    ) -> None:
+    def _update_current(self, previous: list[float], dt_s: float,
+                        tension_n: ArrayLike | None) -> None:
         if not self._torque_on:
-            self._current_ma[:] = 0.0
+            self._current_ma = [0.0] * len(self._pull)
             return
-        radius_m = self.motors.spool_radius_mm / 1000.0
-        tension = np.zeros_like(self._pull) if tension_n is None else np.asarray(tension_n, float)
-        spool_accel = (self._velocity - previous) / dt_s / self.motors.spool_radius_mm  # rad/s^2
-        torque = tension * radius_m + self._inertia * spool_accel
+        radius_mm = self.motors.spool_radius_mm
+        radius_m = radius_mm / 1000.0
+        tension = [0.0] * len(self._pull) if tension_n is None else \
+            np.asarray(tension_n, float).tolist()
         limit = self.motors.current_limit_ma
-        self._current_ma = np.clip(torque / self._torque_constant * 1000.0, -limit, limit)
+        current = []
+        for f, v, u in zip(tension, self._velocity, previous, strict=True):
+            spool_accel = (v - u) / dt_s / radius_mm  # rad/s^2
+            torque = f * radius_m + self._inertia * spool_accel
+            current.append(min(max(torque / self._torque_constant * 1000.0, -limit), limit))
+        self._current_ma = current
 
     def _update_temperature(self, dt_s: float) -> None:
-        steady = self._ambient_c + self._heating * (self._current_ma / 1000.0) ** 2
         settled = -math.expm1(-dt_s / self._thermal_time_s)  # first-order lag over dt_s
-        self._temperature += (steady - self._temperature) * settled
+        self._temperature = [
+            t + (self._ambient_c + self._heating * (c / 1000.0) ** 2 - t) * settled
+            for t, c in zip(self._temperature, self._current_ma, strict=True)]

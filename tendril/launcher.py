@@ -36,7 +36,7 @@ from sim.i2c_link import SOCKET_ENV
 from sim.scenarios import ScenarioError, load_scenario
 from sim.twin import SOCKET, TTY
 from sim.world import placed_targets, placement_of
-from tendril import bus, config, episodes, keys, recording
+from tendril import bus, config, episodes, keys, recording, zygote
 from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, holder
 from tendril.figure import draw_episode
 from tendril.files import DiskError, disk_error, write_atomic
@@ -321,6 +321,7 @@ class Launcher:
         EXIT_EPISODE_FAILED when an episode could not be carried out."""
         self._check_root()
         self._write_folder()
+        self.zygote = zygote.Zygote()  # importing meanwhile what the agents import
         sec = self.cfg.security
         router = None if self.args.connect else bus.open_router(self.listen, sec, self.arm)
         # a peer, like the agents: it hears the episode's result over their direct links
@@ -358,6 +359,7 @@ class Launcher:
             return 1
         finally:
             self._stop_all()
+            self.zygote = self.zygote.close() if self.zygote is not None else None
             for w in watchers:
                 w.undeclare()
             session.close()
@@ -518,11 +520,20 @@ class Launcher:
         child.was_live = False
         resume = ["--resume"] if child.starts > 1 or self.resuming else []
         episode = ["--run-dir", str(self.out), "--config", str(self.config_path)]
-        child.proc = subprocess.Popen(
-            [*child.argv, *episode, *resume], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent,
-            text=True, bufsize=1, env={**os.environ, LAUNCHED_ENV: "1", **child.env},
-        )
+        argv = [*child.argv, *episode, *resume]
+        env = {LAUNCHED_ENV: "1", **child.env}
+        child.proc = None
+        if self.zygote is not None and child.module in zygote.FORKED:
+            try:
+                child.proc = self.zygote.spawn(child.module, argv[3:], env, Path.cwd())
+            except RuntimeError as e:
+                self.say(f"tendril: {e}; starting {child.name} as a process of its own")
+                self.zygote = None
+        if child.proc is None:
+            child.proc = subprocess.Popen(
+                argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent,
+                text=True, bufsize=1, env={**os.environ, **env})
         child.pump = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
         child.pump.start()
         again = f" (restart {child.starts - 1})" if child.starts > 1 else ""

@@ -206,8 +206,8 @@ class Runtime:
                 new.dispatch.wire = Wire(new, self.session, self)
                 if guarded(new, lambda a: a.dispatch.wire.declare(), new):
                     fresh.append(new)
-        bus.await_history(lambda: [a.dispatch.membership.changes for a in fresh],
-                          lambda: self.stopped)
+        for new in fresh:
+            guarded(new, lambda a: a.dispatch.wire.take_history(), new)
         for new in fresh:
             if guarded(new, _start, new, False):
                 _, _, begin, query = asked[new.name]
@@ -266,17 +266,16 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
         agent.session = session
         agent.dispatch.wire = Wire(agent, session, runtime)
     try:
-        if _each(agents, lambda a: a.dispatch.wire.declare()):
-            # the liveliness history (who publishes what) in before the first tick: a stage
-            # that ran a tick without knowing of a member would not have waited for it (nor
-            # could it tell a namesake); done once no token came for a while
-            bus.await_history(lambda: [a.dispatch.membership.changes for a in agents],
-                              lambda: any(a.stopping for a in agents))
-            if _each(agents, _start):
-                _await_peers(agents)
-                runtime.declare_episodes()
-                runtime.begin()
-                runtime.loop()
+        # the liveliness history (who publishes what) in before the first tick: a stage
+        # that ran a tick without knowing of a member would not have waited for it (nor
+        # could it tell a namesake)
+        if _each(agents, lambda a: a.dispatch.wire.declare()) and \
+                _each(agents, lambda a: a.dispatch.wire.take_history()) and \
+                _each(agents, _start):
+            _await_peers(agents)
+            runtime.declare_episodes()
+            runtime.begin()
+            runtime.loop()
         agents = runtime.agents
         with runtime.lock:  # what is left waiting is let go
             if any(a.exit_code for a in agents):

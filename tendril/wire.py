@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from tendril import keys
+from tendril.bus import HISTORY_WAIT_S
 from tendril.dispatch import TICK_DONE
 from tendril.messages import encode
 
@@ -63,16 +64,16 @@ class Wire:
             allowed_destination=zenoh.Locality.REMOTE)
         self.full_keys[self.done_key] = keys.tick_done(agent.name).on(arm)
         membership = agent.dispatch.membership
-        self._declared.append(s.liveliness().declare_subscriber(
-            f"{self.prefix}/{keys.AGENTS_ANY}", _direct(self._agent_token(membership)),
-            history=True))
+        self._watches = [(zenoh.KeyExpr(f"{self.prefix}/{keys.AGENTS_ANY}"),
+                          self._agent_token(membership))]
         for spec in agent.declared.inputs:
             self._declared.append(s.declare_subscriber(
                 spec.key.on(arm), self._input(spec.slot, spec.key),
                 allowed_origin=zenoh.Locality.REMOTE))
-            watch = f"{self.prefix}/agents/*/pub/{spec.key.expr}"
-            self._declared.append(s.liveliness().declare_subscriber(
-                watch, _direct(self._publisher_token(membership, spec.key)), history=True))
+            self._watches.append((zenoh.KeyExpr(f"{self.prefix}/agents/*/pub/{spec.key.expr}"),
+                                  self._publisher_token(membership, spec.key)))
+        for watch, update in self._watches:
+            self._declared.append(s.liveliness().declare_subscriber(watch, _direct(update)))
         self._declared.append(s.declare_queryable(keys.agent_info(agent.name).on(arm),
                                                   self._answer_info))
         for answer in agent.declared.answers:
@@ -84,6 +85,17 @@ class Wire:
         for declared in [*self._declared, *self._publishers.values(), *self.followed.values()]:
             declared.undeclare()
         self._declared, self._publishers, self.followed = [], {}, {}
+
+    def take_history(self) -> None:
+        """The tokens live now, asked for once the subscribers are declared (which hear
+        every change from then on): who publishes what is known before the first tick."""
+        for reply in self.session.liveliness().get(f"{self.prefix}/agents/**",
+                                                   timeout=HISTORY_WAIT_S):
+            if reply.ok is None:
+                continue
+            for watch, update in self._watches:
+                if watch.intersects(reply.ok.key_expr):
+                    update(reply.ok)
 
     def live(self) -> None:
         """Say the agent is live: its token `agents/<agent>`."""

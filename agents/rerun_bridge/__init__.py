@@ -22,7 +22,8 @@ copies of a tick that stages send again to heal a loss are left out (`sent_again
 
 The bridge is built to stay out of the control loop's way: it publishes nothing into it;
 the whole process runs on CPU time the loop leaves idle (`idle_priority`; its exit, which
-writes the recording's tail, at normal priority); Zenoh queues
+writes the recording's tail, at normal priority), and it is live before it imports the
+Rerun SDK (0.8 s), which it does at its first round; Zenoh queues
 what comes in a ring of QUEUE_MAX samples, with no Python on its threads (when the ring
 is full Zenoh lets the oldest go, and the round that finds it full counts a drop in
 `dropped_payloads`); the main thread decodes and logs what has come every FLUSH_S, as
@@ -39,4 +40,13 @@ Its modules: `entities` (the paths and names logged), `recorder` (a handler per 
 
 
 from agents.rerun_bridge.entities import *  # noqa: F403  (`rerun_bridge.TICK`, ...)
-from agents.rerun_bridge.recorder import Recorder as Recorder
+
+
+def __getattr__(name: str) -> object:
+    """`rerun_bridge.Recorder`, imported when asked for: the Rerun SDK takes 0.8 s to import,
+    which the bridge spends after it is live (`RerunBridge.drain`), not before tick 0."""
+    if name == "Recorder":
+        from agents.rerun_bridge.recorder import Recorder
+
+        return Recorder
+    raise AttributeError(name)

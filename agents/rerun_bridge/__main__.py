@@ -14,8 +14,6 @@ import msgspec
 import zenoh
 
 from agents.rerun_bridge.entities import DEFAULT_URL, DEFAULT_WEB_PORT, OUTPUTS, VIEWERS
-from agents.rerun_bridge.recorder import Recorder
-from agents.rerun_bridge.viewer import open_recording
 from tendril import keys
 from tendril.__main__ import list_agents
 from tendril.agent import Agent, every
@@ -70,8 +68,10 @@ def normal_priority() -> None:
 class RerunBridge(Agent):
     """Log the arm's whole network to Rerun: 3D arm, time series, agents' graph, logs."""
 
-    recorder: Recorder | None = None
-    """None with `--rerun off`: the bridge is live but logs nothing."""
+    recorder = None
+    """The Recorder, from the first round on; None with `--rerun off`: the bridge is live
+    but logs nothing."""
+    opened = False
 
     def run(self) -> int:
         # before the session opens, whose threads inherit both: one Zenoh receiving thread
@@ -111,8 +111,8 @@ class RerunBridge(Agent):
         if self.args.rerun == "off":
             self.log.info("rerun off: logging nothing")
             return
-        self.rec, self.page = open_recording(self.args, self.arm, self.log)
-        self.recorder = Recorder(self.rec, self.cfg, max(self.args.shape_every, 1))
+        self.opened = True
+        self.page = None
         self.prefix_len = len(keys.prefix(self.arm)) + 1
         self.changed = threading.Event()
         """Set when an agent came or went."""
@@ -132,8 +132,17 @@ class RerunBridge(Agent):
         self.querier = threading.Thread(target=self.query_agents, name="agents", daemon=True)
         self.querier.start()
 
+    def open(self) -> None:
+        """The recording, and the viewer `--rerun` asks for: the Rerun SDK imported now,
+        after the bridge is live (what came meanwhile waits in the ring)."""
+        from agents.rerun_bridge.recorder import Recorder
+        from agents.rerun_bridge.viewer import open_recording
+
+        self.rec, self.page = open_recording(self.args, self.arm, self.log)
+        self.recorder = Recorder(self.rec, self.cfg, max(self.args.shape_every, 1))
+
     def info(self) -> AgentInfo:
-        subscribes = () if self.recorder is None else ("**", keys.AGENTS_ANY)
+        subscribes = () if not self.opened else ("**", keys.AGENTS_ANY)
         return msgspec.structs.replace(super().info(), subscribes=subscribes)
 
     def query_agents(self) -> None:
@@ -155,8 +164,10 @@ class RerunBridge(Agent):
     @every(FLUSH_S)
     def drain(self) -> None:
         """Log what has come since the last round, then send it."""
-        if self.recorder is None:
+        if not self.opened:
             return
+        if self.recorder is None:
+            self.open()
         for _ in range(self.queue):
             sample = self.inbox.try_recv()
             if sample is None:
@@ -201,7 +212,7 @@ class RerunBridge(Agent):
                 self.log.exception("could not log %s", relative_key)
 
     def teardown(self) -> None:
-        if self.recorder is None:
+        if not self.opened:
             return
         self.done.set()
         normal_priority()
