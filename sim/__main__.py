@@ -48,6 +48,12 @@ from tendril.messages import (
 )
 from tendril.servo import limited
 
+FIRST_TICK_AGAIN_S = 0.1
+"""How long the first tick's goal may take before the tick is sent again (unsaid: its copies
+change nothing), and again: the first puts of a new session (or of one whose stages have
+just begun a new episode, redeclaring their subscribers) can go out before the routes to
+every stage have reached it, and a lost first tick would otherwise wait the whole lockstep
+timeout."""
 MAX_TARGETS = 64
 """The most targets a `sim/disturb` may place."""
 MAX_COORD_MM = 5000.0
@@ -84,6 +90,9 @@ class Simulator(Agent):
         """...from the newest goal heard (realtime)."""
         self.clipped = 0
         self.sim_tick = 0
+        self.first_tick: int | None = None
+        """The tick this simulator sent first (the newest of its journal, resumed): set at
+        the first look for a goal that has not come (`resend`)."""
         self.lockstep = self.cfg.sim.lockstep
         self.over = False
         self.estop: str | None = None
@@ -163,16 +172,27 @@ class Simulator(Agent):
             self.goal_mm = self.limited(self.wanted_mm)
             self.send(self.world.step(self.goal_mm, self.cfg.sim.tick_s, -1))
 
-    @every(lambda cfg: cfg.arbiter.lockstep_timeout_s / 4)
+    @every(lambda cfg: min(cfg.arbiter.lockstep_timeout_s / 4, FIRST_TICK_AGAIN_S))
     def resend(self) -> None:
         """Tick n again when its goal has not come within the lockstep timeout: every stage
-        that hears it again sends again what it sent, and a message lost on the way comes."""
+        that hears it again sends again what it sent, and a message lost on the way comes.
+        The first tick goes again every FIRST_TICK_AGAIN_S, unsaid, until its goal comes: a
+        session's first puts can go out before it has heard of every stage's subscriber."""
         waited_s = time.monotonic() - self.sent_at
-        if self.lockstep and not self.over and waited_s >= self.cfg.arbiter.lockstep_timeout_s:
+        if not self.lockstep or self.over:
+            return
+        if self.first_tick is None:
+            self.first_tick = self.sim_tick
+        if self.sim_tick == self.first_tick and waited_s >= FIRST_TICK_AGAIN_S:
+            self.log.debug("no goal for tick %d after %.1f s; sending it again", self.sim_tick,
+                           waited_s)
+        elif waited_s >= self.cfg.arbiter.lockstep_timeout_s:
             self.log.info("no goal for tick %d after %.1f s; sending it again", self.sim_tick,
                           waited_s)
-            self.sent_at = time.monotonic()
-            self.send_again()
+        else:
+            return
+        self.sent_at = time.monotonic()
+        self.send_again()
 
     @on(keys.SIM_DISTURB, immediate=True)
     def disturb(self, disturbance: SimDisturb) -> None:

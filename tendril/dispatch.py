@@ -151,7 +151,7 @@ class Dispatch:
                                       again=source is not None and source.again)
         if route is Route.AGAIN:
             self.send_again(tick=done.tick)
-        elif route is Route.FAR:
+        elif route in (Route.FAR, Route.STRAY):
             self.agent.drop(keys.tick_done(agent).expr, f"tick {done.tick} {route.value}")
 
     def members(self) -> dict[str, frozenset[str]]:

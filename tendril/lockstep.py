@@ -435,6 +435,8 @@ class Route(enum.Enum):
     FAR = "more than arbiter.lockstep_window ticks after the newest tick handled"
     NO_TICK = "tick -1 in lockstep: a message of no tick drives no stage (publish it " \
               "while handling a tick, which stamps it)"
+    STRAY = "of the episode before: a stage that begins a new episode takes part from its " \
+            "tick 0"
 
 
 class Stage:
@@ -450,6 +452,9 @@ class Stage:
         """Set once a message of a tick has come: the agent is in lockstep from then on."""
         self.warned = -1
         self.to_drop = _drops(os.environ.get(DROP_ENV, ""), agent)
+        self.first_tick: int | None = None
+        """The tick a stage of a new episode begins at (0): until it has handled it, a
+        message of another tick is the episode before's, sent as it ended."""
 
     @staticmethod
     def stamp(msg: Message, tick: int, now: Callable[[], float]) -> Message:
@@ -470,6 +475,8 @@ class Stage:
             return Route.NOW
         if msg.tick < 0:
             return Route.NO_TICK
+        if self.stray(msg.tick):
+            return Route.STRAY
         if self.far(msg.tick, member=member):
             return Route.FAR
         if msg.tick > self.barrier.done:
@@ -478,6 +485,10 @@ class Stage:
         if member:
             return Route.AGAIN if again else Route.SEEN
         return Route.IN_TICK if msg.tick == self.barrier.done else Route.LATE
+
+    def stray(self, tick: int) -> bool:
+        """Whether `tick` is another than the first of a new episode not handled yet."""
+        return self.first_tick is not None and self.barrier.done < self.first_tick != tick
 
     def far(self, tick: int, *, member: bool) -> bool:
         """Whether `tick` is beyond the window: more than `window` ticks after the newest
@@ -492,6 +503,8 @@ class Stage:
         that tick again), else SEEN; FAR beyond the window (drop it); else HOLD."""
         if done.tick <= self.barrier.done:
             return Route.AGAIN if again else Route.SEEN
+        if self.stray(done.tick):
+            return Route.STRAY
         if self.far(done.tick, member=True):
             return Route.FAR
         self.barrier.tick_done(agent, done, now)

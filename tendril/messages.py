@@ -296,7 +296,8 @@ PhysicsName = Literal["kinematic", "mujoco"]
 
 class TrialSpec(Message, kw_only=True):
     """One trial of an experiment (sim.experiments): the runner's answer to a worker's
-    `experiment/next`. It runs as `launch.py --sim` on arm `<experiment>-<index>-<worker>`."""
+    `experiment/next`. It runs as an episode of the worker's agents, on its own router
+    (sim.experiments.worker)."""
 
     experiment: str
     index: int

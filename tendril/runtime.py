@@ -169,10 +169,12 @@ class Runtime:
                 lambda query, name=agent.name: self._episodes.append((name, query)))
 
     def _renew(self) -> None:
-        """The agents asked to begin a new episode (`agents/<name>/episode`): each left and
-        torn down, its journal closed and its declarations undone, then made anew from the
-        episode's config, with its files in the episode's folder, on the same session; each
-        query answered with the new agent's info once it is live, or why it is not."""
+        """The agents asked to begin a new episode (`agents/<name>/episode`): each torn
+        down and its journal closed, then made anew from the episode's config, with its
+        files in the episode's folder, on the same wire: its declarations and tokens stay
+        (it never looks gone, nor lets a namesake in), and so does what it knows of who is
+        live. Each query is answered with the new agent's info once it is live, or why it
+        is not."""
         asked: dict[str, tuple[Agent, config.Config, EpisodeBegin, zenoh.Query]] = {}
         while self._episodes:
             name, query = self._episodes.popleft()
@@ -191,8 +193,11 @@ class Runtime:
             self._started = False
             retired = [old for old, _, _, _ in asked.values()]
             for old in retired:
-                guarded(old, _finish, old)
-                _retire(old)
+                guarded(old, Agent.teardown, old)
+                if old.dispatch.journal is not None:
+                    old.dispatch.journal.close()
+                for handler in list(old.log.handlers):
+                    old.log.removeHandler(handler)
             self._work = deque(w for w in self._work if w[0] not in retired)
             self._routes.clear()
             fresh = []
@@ -203,17 +208,14 @@ class Runtime:
                 self.agents[self.agents.index(old)] = new
                 setup_logging(new, named=self.composed)
                 new.session = self.session
-                new.dispatch.wire = Wire(new, self.session, self)
-                if guarded(new, lambda a: a.dispatch.wire.declare(), new):
+                old.dispatch.wire.renew(new)
+                if guarded(new, _start, new, False):
                     fresh.append(new)
         for new in fresh:
-            guarded(new, lambda a: a.dispatch.wire.take_history(), new)
-        for new in fresh:
-            if guarded(new, _start, new, False):
-                _, _, begin, query = asked[new.name]
-                query.reply(keys.agent_episode(new.name).on(new.arm), encode(new.info()))
-                query.drop()
-                new.log.info("episode %d in %s", begin.episode, begin.run_dir)
+            _, _, begin, query = asked[new.name]
+            query.reply(keys.agent_episode(new.name).on(new.arm), encode(new.info()))
+            query.drop()
+            new.log.info("episode %d in %s", begin.episode, begin.run_dir)
         for name, (_, _, _, query) in asked.items():
             if not any(a.name == name for a in fresh):
                 query.reply_err(f"{name}: could not begin the episode; see its log")
@@ -266,12 +268,14 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
         agent.session = session
         agent.dispatch.wire = Wire(agent, session, runtime)
     try:
-        # the liveliness history (who publishes what) in before the first tick: a stage
-        # that ran a tick without knowing of a member would not have waited for it (nor
-        # could it tell a namesake)
-        if _each(agents, lambda a: a.dispatch.wire.declare()) and \
-                _each(agents, lambda a: a.dispatch.wire.take_history()) and \
-                _each(agents, _start):
+        if _each(agents, lambda a: a.dispatch.wire.declare()):
+            # the liveliness history (who publishes what) in before the first tick: a stage
+            # that ran a tick without knowing of a member would not have waited for it (nor
+            # could it tell a namesake); done once no token came for a while: a new peer
+            # session hears of the others' tokens as its links to them come up, one by one
+            bus.await_history(lambda: [a.dispatch.membership.changes for a in agents],
+                              lambda: any(a.stopping for a in agents))
+        if not any(a.exit_code for a in agents) and _each(agents, _start):
             _await_peers(agents)
             runtime.declare_episodes()
             runtime.begin()
@@ -293,13 +297,14 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
 def _start(agent: Agent, first: bool = True) -> None:
     """From a session with the liveliness history in: set up, open the journal, and say
     the agent is live (only once set up: a failed start is not a crash). The `first`
-    start of a process's agent refuses a namesake live already."""
+    start of a process's agent refuses a namesake live already; a new episode's agent is
+    live already (its wire's token stays)."""
     agent.dispatch.members()
     if first:
         _refuse_a_namesake(agent)
     agent.setup()
     agent.dispatch.open_journal(Path(agent.args.run_dir), agent.args.resume)
-    if not agent.exit_code:
+    if not agent.exit_code and first:
         agent.dispatch.wire.live()
         agent.log.info("%s live on %s (pid %d)", agent.name, agent.endpoint, os.getpid())
 
@@ -310,15 +315,6 @@ def _finish(agent: Agent) -> None:
     if not agent.exit_code and not agent.orphaned:
         agent.dispatch.leave()
     agent.teardown()
-
-
-def _retire(agent: Agent) -> None:
-    """An agent's journal closed, its declarations undone, its log handlers gone."""
-    if agent.dispatch.journal is not None:
-        agent.dispatch.journal.close()
-    agent.dispatch.wire.close()
-    for handler in list(agent.log.handlers):
-        agent.log.removeHandler(handler)
 
 
 def _orphan(agent: Agent) -> None:

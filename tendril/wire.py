@@ -20,7 +20,6 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from tendril import keys
-from tendril.bus import HISTORY_WAIT_S
 from tendril.dispatch import TICK_DONE
 from tendril.messages import encode
 
@@ -64,38 +63,32 @@ class Wire:
             allowed_destination=zenoh.Locality.REMOTE)
         self.full_keys[self.done_key] = keys.tick_done(agent.name).on(arm)
         membership = agent.dispatch.membership
-        self._watches = [(zenoh.KeyExpr(f"{self.prefix}/{keys.AGENTS_ANY}"),
-                          self._agent_token(membership))]
+        self._watches = [(f"{self.prefix}/{keys.AGENTS_ANY}", self._agent_token(membership))]
         for spec in agent.declared.inputs:
             self._declared.append(s.declare_subscriber(
                 spec.key.on(arm), self._input(spec.slot, spec.key),
                 allowed_origin=zenoh.Locality.REMOTE))
-            self._watches.append((zenoh.KeyExpr(f"{self.prefix}/agents/*/pub/{spec.key.expr}"),
+            self._watches.append((f"{self.prefix}/agents/*/pub/{spec.key.expr}",
                                   self._publisher_token(membership, spec.key)))
-        for watch, update in self._watches:
-            self._declared.append(s.liveliness().declare_subscriber(watch, _direct(update)))
+        for watch, update in self._watches:  # with the tokens live already
+            self._declared.append(s.liveliness().declare_subscriber(watch, _direct(update),
+                                                                     history=True))
         self._declared.append(s.declare_queryable(keys.agent_info(agent.name).on(arm),
                                                   self._answer_info))
         for answer in agent.declared.answers:
             self._declared.append(s.declare_queryable(answer.key.on(arm),
                                                       self._answering(answer.handler)))
 
-    def close(self) -> None:
-        """Undo every declaration (a new episode's agent declares its own)."""
-        for declared in [*self._declared, *self._publishers.values(), *self.followed.values()]:
-            declared.undeclare()
-        self._declared, self._publishers, self.followed = [], {}, {}
-
-    def take_history(self) -> None:
-        """The tokens live now, asked for once the subscribers are declared (which hear
-        every change from then on): who publishes what is known before the first tick."""
-        for reply in self.session.liveliness().get(f"{self.prefix}/agents/**",
-                                                   timeout=HISTORY_WAIT_S):
-            if reply.ok is None:
-                continue
-            for watch, update in self._watches:
-                if watch.intersects(reply.ok.key_expr):
-                    update(reply.ok)
+    def renew(self, agent: Agent) -> None:
+        """Serve `agent`, the same agent made anew for a new episode (tendril.runtime): its
+        declarations, tokens and TickDone subscriptions are this wire's already, and what
+        this wire knows of who is live stays; only the stage starts afresh, at tick 0."""
+        membership = self.agent.dispatch.membership
+        membership.expect({})  # nobody of the episode before is waited for
+        self.agent = agent
+        agent.dispatch.membership = membership
+        agent.dispatch.wire = self
+        agent.dispatch.stage.first_tick = 0
 
     def live(self) -> None:
         """Say the agent is live: its token `agents/<agent>`."""
@@ -141,19 +134,21 @@ class Wire:
         return list(self.session.get(ask.selector, timeout=ask.timeout_s))
 
     def _input(self, slot: int, key: keys.Key) -> zenoh.handlers.Callback:
-        """The callback of an input's subscriber: the sample to the agent's dispatch."""
-        run, agent, receive = self.runtime.run, self.agent, self.agent.dispatch.receive
-        limit = agent.cfg.network.max_payload_bytes
+        """The callback of an input's subscriber: the sample to the dispatch of the agent
+        this wire serves (a new episode's, once it is made anew)."""
+        run = self.runtime.run
+        limit = self.agent.cfg.network.max_payload_bytes
         relative = None if "*" in key.expr else key.expr
         prefix_len = len(self.prefix) + 1
 
         def on_sample(sample: zenoh.Sample) -> None:
             heard = relative or str(sample.key_expr)[prefix_len:]
+            agent = self.agent
             if (size := len(sample.payload)) > limit:
-                run(agent, receive, slot, heard, size, None)
+                run(agent, agent.dispatch.receive, slot, heard, size, None)
                 return
             attachment = sample.attachment
-            run(agent, receive, slot, heard, sample.payload.to_bytes(),
+            run(agent, agent.dispatch.receive, slot, heard, sample.payload.to_bytes(),
                 attachment.to_bytes() if attachment is not None else None)
 
         return _direct(on_sample)
@@ -162,7 +157,7 @@ class Wire:
         def update(sample: zenoh.Sample) -> None:
             membership.agent_token(str(sample.key_expr).rsplit("/", 1)[1],
                                    sample.kind == zenoh.SampleKind.PUT)
-            self.runtime.run(self.agent, self.agent.dispatch.members)
+            self.runtime.run(self.agent, _members, self)
 
         return update
 
@@ -171,7 +166,7 @@ class Wire:
             agent, published = str(sample.key_expr).split("/agents/", 1)[1].split("/pub/", 1)
             membership.publisher_token(key.expr, agent, published,
                                        sample.kind == zenoh.SampleKind.PUT)
-            self.runtime.run(self.agent, self.agent.dispatch.members)
+            self.runtime.run(self.agent, _members, self)
 
         return update
 
@@ -195,6 +190,11 @@ class Wire:
             self.runtime.run(self.agent, handle)
 
         return answer
+
+
+def _members(wire: Wire) -> None:
+    """The members of the agent the wire serves now, known afresh (it follows new ones)."""
+    wire.agent.dispatch.members()
 
 
 def _direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:

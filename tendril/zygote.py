@@ -28,6 +28,7 @@ import socket
 import subprocess
 import sys
 import threading
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -194,6 +195,8 @@ def _fork(request: dict, output: int, sock: socket.socket) -> int:
             signal.signal(sig, signal.SIG_DFL)
         sys.argv = [request["module"], *request["args"]]
         setproctitle.setproctitle(" ".join([sys.executable, "-m", *sys.argv]))  # for ps
+        warnings.filterwarnings("ignore", ".* found in sys.modules after import of package",
+                                RuntimeWarning)  # it was: the zygote imported it
         runpy.run_module(request["module"], run_name="__main__", alter_sys=True)
         code = 0
     except SystemExit as e:
