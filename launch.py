@@ -3,7 +3,12 @@
 
 import sys
 
-from tendril.launcher import main
+from tendril.zygote import Zygote
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # the zygote imports what the agents import while the launcher imports its own
+    zygote = Zygote() if {"--sim", "--hardware"} & set(sys.argv) and \
+        not {"-h", "--help"} & set(sys.argv) else None
+    from tendril.launcher import main
+
+    sys.exit(main(zygote=zygote))

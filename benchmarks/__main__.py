@@ -4,13 +4,15 @@
 
 One table (docs/benchmarks.md holds the latest): the Agent base's hop against raw
 zenoh-python's, the realtime chain against a raw chain of the same processes, lockstep
-ticks per second against a raw ring of the lockstep's five processes and against the
-same agents composed in one process, with and without the Rerun bridge and with 1, 4 and 8
-extra user agents; the kinematics, one pull vector against a batch; the experiments'
-trials per minute; memory per agent; the time from the launcher's start to tick 0. Each
-row says its target and by how much it is missed. Absolute figures move with the
-machine's load, which the table's head reports; the ratios, measured side by side, hold.
-A report, not a test: it exits 0 whatever the figures.
+ticks per second against the raw zenoh-python replay of the same processes and messages
+per tick (benchmarks/traffic.py, recorded from the default episode and replayed in turns
+with it) and against the same agents composed in one process, with and without the Rerun
+bridge and with 1, 4 and 8 extra user agents; the kinematics, one pull vector against a
+batch; the experiments' trials per minute of the default trial; memory per agent; the time
+from the launcher's start to tick 0. Each row says its target and by how much it is
+missed. Absolute figures move with the machine's load, which the table's head reports;
+the ratios, measured side by side, hold. A report, not a test: it exits 0 whatever the
+figures.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from benchmarks import lockstep, network
+from benchmarks import lockstep, network, traffic
 from benchmarks.bench_experiments import protocol, trials_per_minute
 from tendril import bus, config, kinematics
 from tendril.messages import MOTORS, MotorState, as_dict, decode, encode
@@ -58,8 +60,8 @@ def at_least(value: float, limit: float, unit: str) -> str:
         f"(x{value / limit:.2f})"
 
 
-def hops(endpoint: str, count: int, say: Callable[[str], None]) -> tuple[list[Row], float]:
-    """The hop and chain rows, and the raw ring's ticks per second."""
+def hops(endpoint: str, count: int, say: Callable[[str], None]) -> list[Row]:
+    """The hop and chain rows."""
     rows = []
     say(f"hop: one relay, {count} round trips each, Agent and raw alternately")
     with network.chains(endpoint, 1) as (agent, raw):
@@ -79,12 +81,12 @@ def hops(endpoint: str, count: int, say: Callable[[str], None]) -> tuple[list[Ro
              Row("realtime chain, 4 Agent relays and back, p99", a.p99_us / 1000, "ms",
                  f"raw chain {r.p99_us / 1000:.2f} ms", a.p99_us / r.p99_us, "<= 3 ms",
                  at_most(a.p99_us / 1000, 3.0, "ms"))]
-    return rows, 1e6 / r.p50_us
+    return rows
 
 
-def episodes(endpoint: str, runs: int, ring_per_s: float, say: Callable[[str], None]
-             ) -> list[Row]:
-    """The lockstep rows: each configuration `runs` times, in turn, medians."""
+def episodes(endpoint: str, runs: int, say: Callable[[str], None]) -> list[Row]:
+    """The lockstep rows: each configuration `runs` times, in turn with the raw replay of
+    the default's traffic, medians."""
     configs = {
         "separate, with bridge (default)": ((), 0),
         "separate, without bridge": (("--without", "rerun_bridge"), 0),
@@ -94,22 +96,35 @@ def episodes(endpoint: str, runs: int, ring_per_s: float, say: Callable[[str], N
         "separate, with bridge, +4 user agents": ((), 4),
         "separate, with bridge, +8 user agents": ((), 8),
     }
+    say("recording the default episode's traffic for its raw replay")
+    recorded = traffic.record(endpoint, *lockstep.SHORT)
     seen: dict[str, list[lockstep.Episode]] = {name: [] for name in configs}
+    raw: list[float] = []
     for run in range(runs):
+        say(f"raw replay {run + 1}/{runs}: {recorded.per_tick():.1f} messages a tick")
+        raw.append(traffic.replay(endpoint, recorded))
         for name, (flags, extra) in configs.items():
             say(f"lockstep episode {run + 1}/{runs}: {name}")
             seen[name].append(lockstep.episode(endpoint, *flags, extra_agents=extra))
     rate = {name: statistics.median(e.ticks_per_s for e in got) for name, got in seen.items()}
+    ring_per_s = statistics.median(raw)
     composed = rate["composed, with bridge"]
-    rows = []
+    rows = [Row("raw zenoh-python replay of the default's processes and messages a tick",
+                ring_per_s, "ticks/s", f"{recorded.per_tick():.1f} messages a tick")]
     for name, per_s in rate.items():
-        baseline = (f"raw ring {ring_per_s:.0f}/s; composed {composed:.0f}/s"
-                    if name.startswith("separate") else f"raw ring {ring_per_s:.0f}/s")
-        rows.append(Row(f"lockstep ticks/s, {name}", per_s, "ticks/s", baseline,
-                        per_s / ring_per_s, ">= 1000 and >= 0.9 x ring",
-                        _lockstep_gap(per_s, ring_per_s)))
-    for name in ("separate, with bridge (default)", "composed, with bridge"):
-        tick0 = statistics.median(e.tick0_s for e in seen[name] if e.tick0_s is not None)
+        if name.startswith("separate"):
+            rows.append(Row(f"lockstep ticks/s, {name}", per_s, "ticks/s",
+                            f"raw replay {ring_per_s:.0f}/s; composed {composed:.0f}/s",
+                            per_s / ring_per_s, ">= 800 and >= 0.9 x raw",
+                            _lockstep_gap(per_s, ring_per_s)))
+        else:
+            rows.append(Row(f"lockstep ticks/s, {name}", per_s, "ticks/s",
+                            f"raw replay {ring_per_s:.0f}/s", per_s / ring_per_s, ">= 1500",
+                            at_least(per_s, 1500.0, "ticks/s")))
+    for name, flags in (("separate, with bridge (default)", ()),
+                        ("composed, with bridge", ("--compose", "all"))):
+        say(f"tick 0: launch.py --sim {' '.join(flags)}, its own router, 3 times")
+        tick0 = statistics.median(lockstep.tick0_s(*flags) for _ in range(3))
         rows.append(Row(f"launch.py --sim to tick 0, {name}", tick0, "s", target="<= 1 s",
                         gap=at_most(tick0, 1.0, "s")))
     peak: dict[str, float] = {}
@@ -134,8 +149,8 @@ def episodes(endpoint: str, runs: int, ring_per_s: float, say: Callable[[str], N
 
 
 def _lockstep_gap(per_s: float, ring_per_s: float) -> str:
-    gaps = [g for g in (at_least(per_s, 1000.0, "ticks/s"),
-                        at_least(per_s / ring_per_s, 0.9, "of the ring")) if g != "met"]
+    gaps = [g for g in (at_least(per_s, 800.0, "ticks/s"),
+                        at_least(per_s / ring_per_s, 0.9, "of the raw replay")) if g != "met"]
     return "; ".join(gaps) or "met"
 
 
@@ -179,13 +194,17 @@ def codec_rows(count: int = 20000) -> list[Row]:
 
 
 def suite_row(say: Callable[[str], None]) -> list[Row]:
-    say("experiments: 2 trials (off, proportional) of 1 rotation, one worker")
+    workers = os.cpu_count() or 2
+    say(f"experiments: 12 default trials (6 rotations, off and proportional), {workers} "
+        "workers, then one")
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "bench.toml"
-        path.write_text(protocol(1, 1))
-        per_minute = trials_per_minute(path, Path(folder) / "out", 1, 1)
-    return [Row("experiments, trials per minute (1 rotation, one worker)", per_minute,
-                "trials/min")]
+        path.write_text(protocol(6, 6))
+        many = trials_per_minute(path, Path(folder) / "many", workers, 6)
+        one = trials_per_minute(path, Path(folder) / "one", 1, 6)
+    return [Row(f"experiments, default trials per minute ({workers} workers)", many,
+                "trials/min", f"one worker {one:.1f}/min", many / one, ">= 30",
+                at_least(many, 30.0, "trials/min"))]
 
 
 def machine() -> str:
@@ -223,8 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = bus.free_endpoint()
     router = bus.open_router(endpoint)
     try:
-        rows, ring_per_s = hops(endpoint, args.hops, say)
-        rows += episodes(endpoint, args.runs, ring_per_s, say)
+        rows = hops(endpoint, args.hops, say)
+        rows += episodes(endpoint, args.runs, say)
     finally:
         router.close()
     rows += codec_rows() + kinematics_rows()

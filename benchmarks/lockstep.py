@@ -5,8 +5,9 @@ second are the episode's ticks over its wall_s), with the Rerun bridge or withou
 one process per agent or composed (`--compose all`), and with extra user agents joined
 from outside the launcher, as from another machine (benchmarks/extra_agent.py, each a
 lockstep stage the arbiter waits for). The processes' resident memory is sampled from
-/proc while the episode runs; the time to tick 0 is from starting the launcher to the
-first `clock` heard.
+/proc while the episode runs. The time to tick 0 is of `launch.py --sim` as a user runs it,
+with its own router (`tick0_s`): from its start to its console's line of the first reading
+handled.
 """
 
 from __future__ import annotations
@@ -79,6 +80,30 @@ def episode(endpoint: str, *flags: str, extra_agents: int = 0) -> Episode:
     tick0 = None if clock.heard_at is None else clock.heard_at - started
     cpu_s = {name: cpu - memory.marked.get(name, 0.0) for name, cpu in memory.at_end.items()}
     return Episode(summary["ticks"], summary["wall_s"], tick0, memory.peak_mb, cpu_s)
+
+
+TICK_0_LINE = "exploring: "
+"""Circumnutation's line as it handles the first reading: tick 0 has come."""
+
+
+def tick0_s(*flags: str) -> float:
+    """From starting `python launch.py --sim` (its own router, as a user runs it) to tick
+    0's first reading handled, as its console shows it."""
+    with tempfile.TemporaryDirectory() as folder:
+        started = time.monotonic()
+        launcher = subprocess.Popen(
+            [sys.executable, "launch.py", "--sim", "--listen", bus.free_endpoint(), "--out",
+             f"{folder}/run", "--timeout", "120", *SHORT, *flags], cwd=ROOT,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        took = None
+        for line in launcher.stdout:
+            if took is None and TICK_0_LINE in line:
+                took = time.monotonic() - started
+                launcher.terminate()
+        launcher.wait()
+    if took is None:
+        raise RuntimeError(f"launch.py {' '.join(flags)} showed no tick 0")
+    return took
 
 
 class _FirstTick:
@@ -174,11 +199,13 @@ def _agent_of(pid: int) -> str | None:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
         return None
-    words = [a.decode() for a in argv if a]
-    if "launch.py" in words:
+    words = [w for a in argv if a for w in a.decode().split()]  # a forked agent's title
+    if "launch.py" in words:                                    # is one string: setproctitle
         return "launcher"
     if "-m" in words and words.index("-m") + 1 < len(words):
         module = words[words.index("-m") + 1]
+        if module == "tendril.zygote":
+            return None
         return "composed" if module == "tendril.compose" else module.rsplit(".", 1)[-1]
     return None
 

@@ -67,6 +67,10 @@ def _config(mode: str, connect: Sequence[str], listen: Sequence[str]) -> zenoh.C
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    # Zenoh's open waits scouting/delay (0.5 s) for scouted peers before it returns; with
+    # no multicast and named endpoints there is nothing to wait for: the links to the other
+    # peers come up meanwhile, and a new agent waits for the tokens they bring (await_history)
+    cfg.insert_json5("scouting/delay", "0")
     if mode != "client":
         # Peers and the router pass on what they hear of others' links (multihop gossip),
         # so that a link lost between two agents that both keep their router's (a lease run

@@ -173,7 +173,7 @@ class Dispatch:
     def run_ready_ticks(self) -> None:
         while not self.asking and (ready := self.stage.barrier.next_ready(self.members())):
             tick, t, arrivals = ready
-            self.journal.tick(tick, t, [Handled(a.slot, a.key, a.payload) for a in arrivals])
+            self.journal.tick(tick, t, arrivals)
             self._run_tick(tick, t, arrivals)
 
     def _run_tick(self, tick: int, t: float, arrivals: list[Arrival]) -> None:

@@ -19,6 +19,7 @@ losing power (the run folder holds an episode, not a database).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -141,8 +142,9 @@ class Journal:
             raise disk_error(e, path, "resume the journal") from None
         return cls(path, file), entries
 
-    def tick(self, tick: int, t: float, messages: list[Handled]) -> None:
-        """Tick `tick` is about to be handled, with these messages in this order."""
+    def tick(self, tick: int, t: float, messages: Sequence[Handled]) -> None:
+        """Tick `tick` is about to be handled, with these messages in this order (anything
+        with their `slot`, `key` and `payload`)."""
         self._write([TICK, tick, t, False, [[m.slot, m.key, m.payload] for m in messages]])
 
     def at_once(self, message: Handled, tick: int, t: float, in_tick: bool) -> None:

@@ -36,7 +36,7 @@ from sim.i2c_link import SOCKET_ENV
 from sim.scenarios import ScenarioError, load_scenario
 from sim.twin import SOCKET, TTY
 from sim.world import placed_targets, placement_of
-from tendril import bus, config, episodes, keys, recording, zygote
+from tendril import bus, config, episodes, keys, recording
 from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, holder
 from tendril.figure import draw_episode
 from tendril.files import DiskError, disk_error, write_atomic
@@ -50,6 +50,7 @@ from tendril.launch_options import (
     split_names,
 )
 from tendril.messages import Clock, EpisodeResult, Log, as_dict, decode
+from tendril.zygote import FORKED, Zygote
 
 COMPOSED = "composed"
 """The name of the process of the composed agents (--compose), and of its log file."""
@@ -122,8 +123,10 @@ class Episode:
 
 
 class Launcher:
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, args: argparse.Namespace, zygote: Zygote | None = None) -> None:
         self.args = args
+        self.zygote = zygote
+        """Forks the agents' processes (tendril.zygote); None: each starts on its own."""
         self.emulate = args.emulate
         if self.emulate and args.mode != "hardware":
             raise LaunchError("--emulate is a dry run of the hardware configuration: use it "
@@ -321,7 +324,7 @@ class Launcher:
         EXIT_EPISODE_FAILED when an episode could not be carried out."""
         self._check_root()
         self._write_folder()
-        self.zygote = zygote.Zygote()  # importing meanwhile what the agents import
+        self.zygote = self.zygote or Zygote()  # importing meanwhile what agents import
         sec = self.cfg.security
         router = None if self.args.connect else bus.open_router(self.listen, sec, self.arm)
         # a peer, like the agents: it hears the episode's result over their direct links
@@ -359,7 +362,9 @@ class Launcher:
             return 1
         finally:
             self._stop_all()
-            self.zygote = self.zygote.close() if self.zygote is not None else None
+            if self.zygote is not None:
+                self.zygote.close()
+                self.zygote = None
             for w in watchers:
                 w.undeclare()
             session.close()
@@ -523,7 +528,7 @@ class Launcher:
         argv = [*child.argv, *episode, *resume]
         env = {LAUNCHED_ENV: "1", **child.env}
         child.proc = None
-        if self.zygote is not None and child.module in zygote.FORKED:
+        if self.zygote is not None and child.module in FORKED:
             try:
                 child.proc = self.zygote.spawn(child.module, argv[3:], env, Path.cwd())
             except RuntimeError as e:
@@ -789,10 +794,15 @@ def _local(listen: str) -> str:
     return listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(argv)
+def main(argv: Sequence[str] | None = None, zygote: Zygote | None = None) -> int:
+    """The launcher's command; `zygote`, one started already (launch.py starts it before it
+    imports the launcher), else the launcher starts its own."""
     try:
-        return Launcher(args).run()
+        args = parse_args(argv)
+        return Launcher(args, zygote).run()
     except (LaunchError, DiskError, config.ConfigError, bus.BusError) as e:
         print(f"tendril: {e}", file=sys.stderr)
         return 1
+    finally:
+        if zygote is not None:
+            zygote.close()

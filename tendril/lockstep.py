@@ -42,6 +42,7 @@ from collections import Counter
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import NamedTuple
 
 import msgspec
 
@@ -117,8 +118,7 @@ def publisher(attachment: bytes | None) -> str | None:
     return source.agent if source else attachment.decode(errors="replace")
 
 
-@dataclass(frozen=True)
-class Arrival:
+class Arrival(NamedTuple):
     """A message of a tick, with the input it came on and where it came from."""
 
     slot: int
@@ -260,8 +260,8 @@ class Outbox:
         self.held: list[tuple[int, str, bytes]] = []
         self.tick = -1
         """The newest tick sent."""
-        self.copies: list[Outgoing] = []
-        """What was sent of the newest tick, as its copies to send again."""
+        self.sent: list[Outgoing] = []
+        """What was sent of the newest tick, to send again as copies."""
         self.resent_at = -math.inf
 
     def add(self, tick: int, expr: str, payload: bytes) -> None:
@@ -285,8 +285,9 @@ class Outbox:
                                                        for k, c in sorted(counts.items())))
             out.append((self.done_key, encode(done), source_attachment(self.agent, 0, counts)))
         if tick != self.tick:
-            self.tick, self.copies, self.resent_at = tick, [], -math.inf
-        self.copies += [(k, p, a + AGAIN) for k, p, a in out]
+            self.tick, self.sent, self.resent_at = tick, out, -math.inf
+        else:
+            self.sent = self.sent + out
         return out
 
     def again(self, tick: int, now: float, *, force: bool = False) -> list[Outgoing]:
@@ -294,12 +295,12 @@ class Outbox:
         not the newest or was sent again less than a hold-off ago (`force` skips the
         hold-off). A stage that answered every copy of every input would multiply copies
         round the loop, tick after tick, into a storm."""
-        if tick != self.tick or not self.copies:
+        if tick != self.tick or not self.sent:
             return []
         if not force and now - self.resent_at < self.holdoff_s:
             return []
         self.resent_at = now
-        return list(self.copies)
+        return [(k, p, a + AGAIN) for k, p, a in self.sent]
 
 
 class Join:

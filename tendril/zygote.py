@@ -132,6 +132,9 @@ class Zygote:
             self.answered.notify_all()
 
     def close(self) -> None:
+        """The zygote gone (its children are not: they end as their launcher ends them)."""
+        if self.proc.poll() is not None:
+            return
         with contextlib.suppress(OSError):
             self.sock.shutdown(socket.SHUT_RDWR)
         self.proc.terminate()
