@@ -21,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -71,9 +72,21 @@ class Observer:
         self.clear()
         self.subscribers = [
             session.declare_subscriber(key.on(arm), zenoh.handlers.Callback(
-                heard, indirect=False))
-            for key, heard in ((keys.SIM_TRUTH, self._truth), (keys.PHASE, self._phase),
-                               (keys.EPISODE_RESULT, self._result))]
+                self._heard(key.message, take), indirect=False))
+            for key, take in ((keys.SIM_TRUTH, self._truth), (keys.PHASE, self._phase),
+                              (keys.EPISODE_RESULT, self._result))]
+
+    def _heard(self, cls: type, take: Callable) -> Callable[[zenoh.Sample], None]:
+        """A callback: the sample's message to `take`, under the lock (none if it is bad)."""
+        def heard(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(cls, sample.payload.to_bytes())
+            except BadPayload:
+                return
+            with self.lock:
+                take(msg)
+
+        return heard
 
     def clear(self) -> None:
         with self.lock:
@@ -82,32 +95,17 @@ class Observer:
             self.result: EpisodeResult | None = None
             self.ended = threading.Event()
 
-    def _truth(self, sample: zenoh.Sample) -> None:
-        try:
-            truth = decode(SimTruth, sample.payload.to_bytes())
-        except BadPayload:
-            return
-        with self.lock:
-            self.truth.setdefault(truth.tick, truth)
+    def _truth(self, truth: SimTruth) -> None:
+        self.truth.setdefault(truth.tick, truth)
 
-    def _phase(self, sample: zenoh.Sample) -> None:
-        try:
-            phase = decode(Phase, sample.payload.to_bytes())
-        except BadPayload:
-            return
-        with self.lock:
-            if phase.phase == "reach" and self.reach_tick is None:
-                self.reach_tick = phase.tick
+    def _phase(self, phase: Phase) -> None:
+        if phase.phase == "reach" and self.reach_tick is None:
+            self.reach_tick = phase.tick
 
-    def _result(self, sample: zenoh.Sample) -> None:
-        try:
-            result = decode(EpisodeResult, sample.payload.to_bytes())
-        except BadPayload:
-            return
-        with self.lock:
-            if self.result is None:
-                self.result = result
-                self.ended.set()
+    def _result(self, result: EpisodeResult) -> None:
+        if self.result is None:
+            self.result = result
+            self.ended.set()
 
     def close(self) -> None:
         for s in self.subscribers:
