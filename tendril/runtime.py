@@ -96,11 +96,18 @@ class Runtime:
                 return
 
     def _drain(self) -> None:
-        """The work waiting, in order, and the timers as they fall due between."""
+        """The work waiting, in order, and the timers as they fall due between: what waits
+        when a timer is due is done first, so that a slow timer (a bus cycle) acts on the
+        newest messages, not on those of the cycle before."""
         work = self._work
         next_due = min(self._due, default=math.inf)
         while not self.stopped:
             if time.monotonic() >= min(next_due, self._looked_at + LOOK_EVERY_S):
+                for _ in range(len(work)):
+                    if self.stopped:
+                        return
+                    agent, fn, args = work.popleft()
+                    guarded(agent, fn, *args)
                 self._run_due(time.monotonic())
                 next_due = min(self._due, default=math.inf)
             if not work:
