@@ -51,10 +51,6 @@ NAMESAKE_WAIT_S = 15.0
 """--resume: how long a restarted agent waits for its predecessor's token to go (a machine
 that vanished is noticed after Zenoh's lease, 10 s)."""
 
-Local = tuple[Agent, int, str, "bytes | int", bytes]
-"""(agent, input slot, relative key, payload or its size, attachment) to hand over."""
-
-
 class Runtime:
     """The agents of one process, their lock, and the work waiting for it: samples that
     came, what the agents hand each other, and the timers. Whichever thread holds the lock
