@@ -3,7 +3,7 @@
     python -m tendril.compose agents.circumnutation agents.bend ... [agent flags]
 
 Each agent is the same class, with the same handlers, as when it runs alone. The agents
-share one Zenoh session and one thread (`tendril.agent.serve`): what one publishes is
+share one Zenoh session and one lock (`tendril.runtime.serve`): what one publishes is
 handed at once to those of the process that subscribe to it, and put on Zenoh for every
 other process, so the bridge, `tendril echo` and agents elsewhere see the same network. In
 lockstep an episode is the same, tick for tick and byte for byte, composed or not: every
