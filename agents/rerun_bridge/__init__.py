@@ -22,8 +22,9 @@ copies of a tick that stages send again to heal a loss are left out (`sent_again
 
 The bridge is built to stay out of the control loop's way: it publishes nothing into it;
 the whole process runs on CPU time the loop leaves idle (`idle_priority`; its exit, which
-writes the recording's tail, at normal priority), and it is live before it imports the
-Rerun SDK (0.8 s), which it does at its first round; Zenoh queues
+writes the recording's tail, at normal priority), and, saving only, it is live before it
+imports the Rerun SDK (0.8 s), which it does at its first round (with a viewer, before it
+is live, so that the URL it prints opens at once); Zenoh queues
 what comes in a ring of QUEUE_MAX samples, with no Python on its threads (when the ring
 is full Zenoh lets the oldest go, and the round that finds it full counts a drop in
 `dropped_payloads`); the main thread decodes and logs what has come every FLUSH_S, as

@@ -69,8 +69,8 @@ class RerunBridge(Agent):
     """Log the arm's whole network to Rerun: 3D arm, time series, agents' graph, logs."""
 
     recorder = None
-    """The Recorder, from the first round on; None with `--rerun off`: the bridge is live
-    but logs nothing."""
+    """The Recorder: with `--rerun save` from the first round on, with a viewer before the
+    bridge is live; None with `--rerun off`: the bridge is live but logs nothing."""
     opened = False
 
     def run(self) -> int:
@@ -131,10 +131,13 @@ class RerunBridge(Agent):
             f"{prefix}/{keys.AGENTS_ANY}", lambda _: self.changed.set(), history=True)
         self.querier = threading.Thread(target=self.query_agents, name="agents", daemon=True)
         self.querier.start()
+        if self.args.rerun in VIEWERS:  # whoever watches opens the printed URL once live
+            self.open()
 
     def open(self) -> None:
-        """The recording, and the viewer `--rerun` asks for: the Rerun SDK imported now,
-        after the bridge is live (what came meanwhile waits in the ring)."""
+        """The recording, and the viewer `--rerun` asks for: the Rerun SDK imported now.
+        To save only, that is after the bridge is live (what came meanwhile waits in the
+        ring), so that its 0.8 s is not before tick 0; a viewer is open before then."""
         from agents.rerun_bridge.recorder import Recorder
         from agents.rerun_bridge.viewer import open_recording
 
