@@ -1,6 +1,7 @@
 """Every speed and memory figure of tendril, each beside its baseline in the same run.
 
-    python -m benchmarks [--runs N] [--hops N] [--skip-suite] [--markdown FILE]
+    python -m benchmarks [--runs N] [--hops N] [--skip-suite] [--skip-defence]
+                         [--markdown FILE]
 
 One table (docs/benchmarks.md holds the latest): the Agent base's hop against raw
 zenoh-python's, the realtime chain against a raw chain of the same processes, lockstep
@@ -9,7 +10,8 @@ per tick (benchmarks/traffic.py, recorded from the default episode and replayed 
 with it) and against the same agents composed in one process, with and without the Rerun
 bridge and with 1, 4 and 8 extra user agents; the kinematics, one pull vector against a
 batch; the experiments' trials per minute of the default trial; memory per agent; the time
-from the launcher's start to tick 0. Each row says its target and by how much it is
+from the launcher's start to tick 0; the ticks' rate with each of a stranger's attacks on
+against off (benchmarks/defence.py). Each row says its target and by how much it is
 missed. Absolute figures move with the machine's load, which the table's head reports;
 the ratios, measured side by side, hold. A report, not a test: it exits 0 whatever the
 figures.
@@ -31,7 +33,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from benchmarks import lockstep, network, traffic
+from benchmarks import defence, lockstep, network, traffic
 from benchmarks.bench_experiments import protocol, trials_per_minute
 from tendril import bus, config, kinematics
 from tendril.messages import MOTORS, MotorState, as_dict, decode, encode
@@ -207,6 +209,15 @@ def suite_row(say: Callable[[str], None]) -> list[Row]:
                 at_least(many, 30.0, "trials/min"))]
 
 
+def defence_rows(endpoint: str, say: Callable[[str], None]) -> list[Row]:
+    limit = 1.0 - defence.RATE_TOLERANCE
+    return [Row(f"lockstep ticks/s with the {name} attack on", ratio, "x off",
+                f"off, same episode; at most {bound:.3f} at {defence.CONFIDENCE:.0%} "
+                f"({phases} phases on)", ratio, f"bound >= {limit:.2f}",
+                at_least(bound, limit, "(bound)"))
+            for name, ratio, bound, phases in defence.rates(endpoint, say)]
+
+
 def machine() -> str:
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     return (f"{platform.node()}: {os.cpu_count()} cores, {platform.python_implementation()} "
@@ -231,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hops", type=int, default=3000,
                    help="round trips per hop and chain figure (default: %(default)s)")
     p.add_argument("--skip-suite", action="store_true", help="leave out the experiments' row")
+    p.add_argument("--skip-defence", action="store_true",
+                   help="leave out the rates under a stranger's attacks")
     p.add_argument("--markdown", metavar="FILE", help="also write the table to FILE")
     args = p.parse_args(argv)
 
@@ -244,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rows = hops(endpoint, args.hops, say)
         rows += episodes(endpoint, args.runs, say)
+        if not args.skip_defence:
+            rows += defence_rows(endpoint, say)
     finally:
         router.close()
     rows += codec_rows() + kinematics_rows()

@@ -85,7 +85,7 @@ def draw_episode(folder: Path, cfg: Config, records: Sequence[KnowledgeRecord],
     outcome = summary.get("failure") or ("reached" if summary.get("reached") else "not reached")
     fig.suptitle(f"episode {summary.get('episode', 0)}: {summary.get('strategy')}{where}, "
                  f"{summary.get('backend')}: {outcome}", fontsize=10)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.06, right=0.985, bottom=0.12, top=0.86, wspace=0.3)
     path = folder / FIGURE
     fig.savefig(path, dpi=100)
     plt.close(fig)

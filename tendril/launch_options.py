@@ -131,6 +131,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    "(--set changes it)")
     p.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--quiet", action="store_true", help="do not echo the agents' log lines")
+    p.add_argument("--no-figure", action="store_true",
+                   help="leave out <out>/episode.png (drawing it takes about a second of CPU "
+                   "after each episode; for scripted runs of many)")
     return p.parse_args(argv)
 
 

@@ -724,7 +724,8 @@ class Launcher:
                 raise disk_error(e, self.root / EPISODES, "write") from None
         self.summarised = True
         self.outcomes.append(result)
-        self._draw(summary)
+        if not self.args.no_figure:
+            self._draw(summary)
         which = f"episode {self.episode.number}" if self.several else "episode"
         done = "FAILED:" if result.failure else "done:"
         self.say(f"tendril: {which} {done} {result.describe().removeprefix('FAILED: ')} -> "

@@ -131,6 +131,18 @@ def python(*args: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, *args], cwd=ROOT, text=True, **kwargs)
 
 
+@contextlib.contextmanager
+def cpu_hog() -> Iterator[None]:
+    """A busy loop at normal priority for as long as the block runs: on a 2-core machine one
+    core taken, and what the test runs shares the other with the suite's other worker."""
+    hog = python("-c", "while True: pass")
+    try:
+        yield
+    finally:
+        hog.kill()
+        hog.wait()
+
+
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

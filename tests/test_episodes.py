@@ -15,8 +15,7 @@ import time
 
 import pytest
 
-from tests.conftest import ROOT, alive, free_endpoint, wait_for
-from tests.test_lockstep import cpu_hog
+from tests.conftest import ROOT, alive, cpu_hog, free_endpoint, wait_for
 
 pytestmark = pytest.mark.timeout(600)
 

@@ -28,7 +28,8 @@ from tests.conftest import Launch, free_endpoint, wait_for
 
 pytestmark = pytest.mark.timeout(900)
 
-SHORT = ("--seed", "5", "--set", "controller.rotations=2", "--quiet", "--timeout", "300")
+SHORT = ("--seed", "5", "--set", "controller.rotations=2", "--quiet", "--timeout", "300",
+         "--no-figure")
 """600 ticks of exploration (2 rotations), then the reaching: about 790 ticks."""
 EXPLORED = 600
 

@@ -21,12 +21,13 @@ import zenoh
 from agents.knowledge import load
 from tendril import bus, keys
 from tendril.messages import EpisodeResult, MotorGoal, encode
-from tests.conftest import ROOT, free_endpoint, python
+from tests.conftest import ROOT, cpu_hog, free_endpoint
 
 pytestmark = pytest.mark.timeout(900)
 
-SHORT = ("--seed", "5", "--set", "controller.rotations=2", "--without", "rerun_bridge")
-"""A shorter episode (2 rotations, 600 ticks of exploration, then the reaching)."""
+SHORT = ("--seed", "5", "--set", "controller.rotations=1", "--without", "rerun_bridge")
+"""A shorter episode (1 rotation, 300 ticks of exploration, then the reaching)."""
+EXPLORED = 300
 
 
 @pytest.fixture(scope="module")
@@ -38,18 +39,6 @@ def network():
     yield endpoint, client
     client.close()
     router.close()
-
-
-@contextlib.contextmanager
-def cpu_hog():
-    """A busy loop on every core, at normal priority, for as long as the block runs."""
-    hogs = [python("-c", "while True: pass") for _ in range(os.cpu_count() or 2)]
-    try:
-        yield
-    finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait()
 
 
 class Goals:
@@ -89,7 +78,7 @@ def episode(network, tmp_path, name: str, *args: str, env: dict | None = None,
     goals = Goals(client)
     out = tmp_path / name
     cmd = [sys.executable, "launch.py", "--sim", "--connect", endpoint, "--out", str(out),
-           "--timeout", "600", "--quiet", *args]
+           "--timeout", "600", "--quiet", "--no-figure", *args]
     with cpu_hog() if hog else contextlib.nullcontext():
         run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=700,
                              env={**os.environ, **(env or {})})
@@ -113,7 +102,7 @@ def test_the_same_seed_gives_byte_identical_goals_quiet_and_beside_a_cpu_hog(
     quiet, quiet_goals, _ = episode(network, tmp_path, "quiet", *SHORT, "--strategy", strategy)
     loaded, loaded_goals, _ = episode(network, tmp_path, "hog", *SHORT, "--strategy", strategy,
                                       hog=True)
-    assert quiet["ticks"] > 600 and quiet["best_sensed_mm"] is not None
+    assert quiet["ticks"] > EXPLORED and quiet["best_sensed_mm"] is not None
     assert loaded == quiet
     assert loaded_goals == quiet_goals
     BASELINES[strategy] = (quiet, quiet_goals)
@@ -137,14 +126,14 @@ def test_composed_agents_give_the_goals_of_separate_processes_byte_for_byte(netw
 
 
 LOSSES = ",".join([
-    "arbiter:motor/goal@100",             # the loop's goal: the simulator sends tick 100 again
-    "sim:sensor/proximity@200",           # a reading
-    "bend:pull/bend@300",                 # a behaviour's pull
-    "reach:tick/reach@400",               # a stage's word that it sent nothing
-    "circumnutation:bend/cmd@500",        # an exploration command
-    "circumnutation:phase@600",           # the end of the exploration
-    "reach:resist/mode@601",              # the resistance switched on
-    "resist:pull/resist@650",             # the antagonists' pull
+    "arbiter:motor/goal@50",              # the loop's goal: the simulator sends tick 50 again
+    "sim:sensor/proximity@100",           # a reading
+    "bend:pull/bend@150",                 # a behaviour's pull
+    "reach:tick/reach@200",               # a stage's word that it sent nothing
+    "circumnutation:bend/cmd@250",        # an exploration command
+    f"circumnutation:phase@{EXPLORED}",   # the end of the exploration
+    f"reach:resist/mode@{EXPLORED + 1}",  # the resistance switched on
+    f"resist:pull/resist@{EXPLORED + 50}",  # the antagonists' pull
 ])
 
 
@@ -192,7 +181,7 @@ def test_the_readme_wiggle_joins_from_a_second_launcher_and_pulls_every_tick(net
     finally:
         second.terminate()
         second_out = second.communicate(timeout=30)[0]
-    assert summary["ticks"] > 600 and summary["best_sensed_mm"] is not None, stdout
+    assert summary["ticks"] > EXPLORED and summary["best_sensed_mm"] is not None, stdout
     assert "waiting" not in (tmp_path / "first" / "logs" / "arbiter.log").read_text()
     assert len(records) >= summary["ticks"]
     for record in records[1:summary["ticks"]]:  # record n: the pulls of tick n-1

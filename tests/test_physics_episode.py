@@ -1,8 +1,9 @@
 """Whole episodes on the physical simulator (`launch.py --sim --physics mujoco`): real
-router, every agent a process, the Rerun bridge saving. The default episode reaches the
-default target; the same seed gives the same goals and knowledge base byte for byte, quiet
-and beside a CPU hog with the simulator killed mid-episode (it resumes its MuJoCo world
-from its journal); the bridge draws the MuJoCo arm as it draws the kinematic one."""
+router, the Rerun bridge saving. The default episode reaches the default target; the same
+seed gives the same goals and knowledge base byte for byte, composed and quiet, and with
+every agent a process beside a CPU hog with the simulator killed mid-episode (it resumes
+its MuJoCo world from its journal); the bridge draws the MuJoCo arm as it draws the
+kinematic one."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ import pytest
 
 from agents import rerun_bridge as rb
 from tests.agents.test_rerun_bridge import read
+from tests.conftest import cpu_hog
 from tests.test_faults import Episode
-from tests.test_lockstep import cpu_hog
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -28,10 +29,10 @@ LINKS = 6 * 2
 
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory) -> tuple[tuple[dict, str, bytes], dict]:
-    """The episode undisturbed: (summary, goals' digest, knowledge base), and the bridge's
-    recording read back."""
+    """The episode undisturbed, its agents composed: (summary, goals' digest, knowledge
+    base), and the bridge's recording read back."""
     out = tmp_path_factory.mktemp("physical") / "clean"
-    result = Episode(out, *PHYSICAL).finish()
+    result = Episode(out, *PHYSICAL, "--compose", "all").finish()
     return result, read(out / rb.RECORDING)
 
 
@@ -56,9 +57,10 @@ def test_a_physical_episode_reaches_the_default_target_and_is_drawn_as_the_kinem
 
 def test_the_physical_simulator_killed_beside_a_cpu_hog_resumes_into_the_same_episode(
         clean, tmp_path):
-    """Beside a busy loop on every core, SIGKILL to the simulator at tick 500: restarted with
-    --resume, it replays its journal through a new MuJoCo world (the same goals, step for
-    step, so the same state), and the episode is the clean, quiet one byte for byte."""
+    """Every agent a process, beside a CPU hog (tests.conftest), SIGKILL to the simulator at
+    tick 500: restarted with --resume, it replays its journal through a new MuJoCo world
+    (the same goals, step for step, so the same state), and the episode is the clean,
+    quiet, composed one byte for byte."""
     with cpu_hog():
         killed = Episode(tmp_path / "killed", *PHYSICAL)
         pid = killed.pid("sim")

@@ -15,8 +15,7 @@ import pytest
 from sim.sweep import placements, scenario_text
 from sim.workspace import sample
 from tendril import config
-from tests.conftest import ROOT, free_endpoint
-from tests.test_lockstep import cpu_hog
+from tests.conftest import ROOT, cpu_hog, free_endpoint
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -29,7 +28,7 @@ EDGE = {
 """The paper's reach (the best record, then growth) leaves the first two 6.5 and 6.7 mm
 away and the third 1.9; this goal 2.7, 2.5 and 3.5 (docs/sweep-sensed_surface.md)."""
 SURFACE = ("--set", "controller.reach_goal=sensed_surface", "--without", "rerun_bridge",
-           "--compose", "all")
+           "--compose", "all", "--no-figure")
 """Composed (tendril.compose): the same episodes byte for byte as separate processes
 (tests/test_lockstep.py), for a third of the CPU: three run at once on 2 cores."""
 

@@ -21,8 +21,7 @@ from tendril import bus, config, keys
 from tendril.episodes import begin
 from tendril.launch_options import BEHAVIOURS, MODULES
 from tendril.messages import EpisodeResult, decode
-from tests.conftest import ROOT, wait_for
-from tests.test_lockstep import cpu_hog
+from tests.conftest import ROOT, cpu_hog, wait_for
 
 pytestmark = pytest.mark.timeout(900)
 

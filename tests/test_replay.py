@@ -14,8 +14,7 @@ import pytest
 
 from tendril import keys, recording
 from tendril.messages import MotorGoal, decode
-from tests.conftest import ROOT, free_endpoint
-from tests.test_lockstep import cpu_hog
+from tests.conftest import ROOT, cpu_hog, free_endpoint
 
 pytestmark = pytest.mark.timeout(600)
 

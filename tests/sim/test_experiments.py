@@ -20,8 +20,7 @@ from sim.experiments.trace import TraceError, cell_specs, section_bends, trace_c
 from sim.scenarios import load_scenario
 from tendril.config import load as load_config
 from tests.agents.test_rerun_bridge import read
-from tests.conftest import ROOT, alive, free_endpoint, wait_for
-from tests.test_lockstep import cpu_hog
+from tests.conftest import ROOT, alive, cpu_hog, free_endpoint, wait_for
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -227,16 +226,20 @@ def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_t
 
 def test_a_protocol_run_in_two_shards_and_merged_gives_the_same_results_csv(reference,
                                                                            tmp_path):
-    """The small protocol as two shards (`--shard 0/2` quiet, `--shard 1/2` beside a CPU
-    hog), each its own runner, router, worker and folder, as two jobs of a job array; their
-    folders merged by `report` give the results.csv of the run in one, byte for byte."""
+    """The small protocol as two shards (`--shard 0/2`, `--shard 1/2`) at once beside a CPU
+    hog, each its own runner, router, worker and folder, as two jobs of a job array; their
+    folders merged by `report` give the results.csv of the run in one (quiet), byte for
+    byte."""
     protocol, _ = reference
-    zero = run(protocol, tmp_path / "shard-0", 1, "--shard", "0/2")
     with cpu_hog():
-        one = run(protocol, tmp_path / "shard-1", 1, "--shard", "1/2")
-    for shard in (zero, one):
-        assert shard.returncode == 0, shard.stdout + shard.stderr
-        assert "1 trials (shard " in shard.stdout, shard.stdout
+        shards = [subprocess.Popen([sys.executable, "-m", "sim.experiments", "run", str(protocol),
+                                    "--workers", "1", "--out", str(tmp_path / f"shard-{i}"),
+                                    "--shard", f"{i}/2"], cwd=ROOT, stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, text=True) for i in (0, 1)]
+        outputs = [shard.communicate(timeout=500)[0] for shard in shards]
+    for shard, output in zip(shards, outputs, strict=True):
+        assert shard.returncode == 0, output
+        assert "1 trials (shard " in output, output
     assert [r["index"] for r in results(tmp_path / "shard-0")] == [0]
     assert [r["index"] for r in results(tmp_path / "shard-1")] == [1]
     merged = subprocess.run([sys.executable, "-m", "sim.experiments", "report",

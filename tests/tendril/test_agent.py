@@ -128,6 +128,7 @@ def test_a_bad_config_is_named_before_anything_starts(tmp_path):
 @pytest.mark.parametrize("command", [
     ["launch.py"], ["-m", "tendril"], ["-m", "tendril", "echo"], ["-m", "tests.fixtures.talker"],
     ["-m", "sim.fit_physics"], ["-m", "benchmarks.bench_physics"],
+    ["-m", "benchmarks.defence"],
 ])
 def test_every_command_has_help(command):
     out = subprocess.run([sys.executable, *command, "--help"], cwd=ROOT, capture_output=True,

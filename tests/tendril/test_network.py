@@ -206,7 +206,7 @@ def test_a_session_that_blocks_its_puts_loses_none_of_a_burst_beside_a_cpu_hog(r
     """300 puts of 1 MB to a subscriber that takes 20 ms over each, on a loaded machine:
     with `block_puts` every one arrives; with Zenoh's default some are let go."""
     from tendril import bus
-    from tests.test_lockstep import cpu_hog
+    from tests.conftest import cpu_hog
 
     heard: list[int] = []
     listener = bus.open_session(router, "client")
