@@ -31,10 +31,7 @@ from functools import cache
 from pathlib import Path
 
 from sim.experiments import protocol as protocols
-from sim.experiments.figures import draw, draw_trace
 from sim.experiments.runner import PROTOCOL, Runner, load_results, parse_shard
-from sim.experiments.stats import report
-from sim.experiments.trace import TraceError, cell_specs, trace_cell
 from sim.experiments.worker import work
 from sim.scenarios import load_scenario
 from tendril.bus import free_endpoint
@@ -60,7 +57,11 @@ in results.jsonl, not in results.csv."""
 
 
 def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> str:
-    """results.csv and report.md in `out` (and the report at `docs`); the report's text."""
+    """results.csv and report.md in `out` (and the report at `docs`); the report's text.
+    SciPy and matplotlib are imported here, not by a worker (1-3 s before its first trial)."""
+    from sim.experiments.figures import draw
+    from sim.experiments.stats import report
+
     out.mkdir(parents=True, exist_ok=True)
     with (out / "results.csv").open("w", newline="") as f:
         table = [{**{k: v for k, v in r.items() if k not in PROVENANCE},
@@ -88,6 +89,9 @@ def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> s
 
 
 def run_trace(chosen: protocols.Protocol, args: argparse.Namespace, out: Path) -> int:
+    from sim.experiments.figures import draw_trace
+    from sim.experiments.trace import TraceError, cell_specs, trace_cell
+
     seed = chosen.seed if args.seed is None else args.seed
     try:
         traces = trace_cell(cell_specs(chosen, args.scenario, args.placement, seed), out)
