@@ -131,11 +131,24 @@ def python(*args: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, *args], cwd=ROOT, text=True, **kwargs)
 
 
+HOG = """
+import random, time
+draw = random.Random(0).uniform
+while True:
+    busy_until = time.perf_counter() + draw(0.002, 0.03)
+    while time.perf_counter() < busy_until:
+        pass
+    time.sleep(draw(0.002, 0.03))
+"""
+"""A load that comes and goes: busy for 2-30 ms, idle for 2-30 ms, over and over."""
+
+
 @contextlib.contextmanager
 def cpu_hog() -> Iterator[None]:
-    """A busy loop at normal priority for as long as the block runs: on a 2-core machine one
-    core taken, and what the test runs shares the other with the suite's other worker."""
-    hog = python("-c", "while True: pass")
+    """A CPU hog at normal priority for as long as the block runs (HOG): on a 2-core machine
+    half of a core, taken and given back at random, so that what the test runs is preempted
+    at any point, and the suite's other worker shares the rest."""
+    hog = python("-c", HOG)
     try:
         yield
     finally:
