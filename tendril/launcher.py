@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
-import ctypes
 import itertools
 import json
 import logging
@@ -50,7 +49,7 @@ from tendril.launch_options import (
     split_names,
 )
 from tendril.messages import Clock, EpisodeResult, Log, as_dict, decode
-from tendril.zygote import FORKED, Zygote
+from tendril.zygote import FORKED, Zygote, die_with_parent
 
 COMPOSED = "composed"
 """The name of the process of the composed agents (--compose), and of its log file."""
@@ -95,14 +94,6 @@ class Child:
 
     def __post_init__(self) -> None:
         self.agents = self.agents or (self.name,)
-
-
-def die_with_parent(sig: int = signal.SIGHUP) -> None:
-    """In a child, before exec: `sig` when its parent dies (Linux prctl; elsewhere
-    nothing). An agent takes SIGHUP when its launcher dies: it stops without leaving the
-    lockstep, for a restarted launcher to resume it."""
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, sig)  # PR_SET_PDEATHSIG
 
 
 @dataclass(frozen=True)

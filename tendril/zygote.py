@@ -46,9 +46,18 @@ REAP_S = 0.05
 MAX_REQUEST = 1 << 20
 
 
-def _die_with_parent(sig: int) -> None:
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, sig)  # PR_SET_PDEATHSIG
+PRCTL = getattr(ctypes.CDLL(None), "prctl", None)
+"""Linux's prctl (None elsewhere), looked up at import: a child forked from a process with
+threads may call it, but not load a library."""
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(sig: int = signal.SIGHUP) -> None:
+    """In a child, before exec: `sig` when its parent dies (Linux prctl; elsewhere
+    nothing). An agent takes SIGHUP when its launcher dies: it stops without leaving the
+    lockstep, for a restarted launcher to resume it."""
+    if PRCTL is not None:
+        PRCTL(PR_SET_PDEATHSIG, sig)
 
 
 class Forked:
@@ -83,7 +92,7 @@ class Zygote:
             [sys.executable, "-m", "tendril.zygote", str(theirs.fileno())],
             pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,
             env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, start_new_session=True,
-            preexec_fn=lambda: _die_with_parent(signal.SIGKILL))
+            preexec_fn=lambda: die_with_parent(signal.SIGKILL))
         theirs.close()
         self.sock = ours
         self.file = ours.makefile("r")
@@ -188,7 +197,7 @@ def _fork(request: dict, output: int, sock: socket.socket) -> int:
     try:
         sock.close()
         os.setsid()
-        _die_with_parent(signal.SIGHUP)
+        die_with_parent(signal.SIGHUP)
         os.dup2(output, 1)
         os.dup2(output, 2)
         os.close(output)

@@ -11,7 +11,6 @@ page and the gRPC URL are named by the same host, whose page origin the server a
 from __future__ import annotations
 
 import argparse
-import ctypes
 import importlib.util
 import itertools
 import logging
@@ -28,6 +27,7 @@ import rerun as rr
 
 from agents.rerun_bridge.blueprint import blueprint
 from agents.rerun_bridge.entities import APP_ID, RECORDING
+from tendril.zygote import die_with_parent
 
 GRPC_PORT = 9876
 """The gRPC port of a `--rerun-url` without one."""
@@ -126,7 +126,8 @@ def web_page(bind: str, port: int, grpc: str) -> subprocess.Popen:
     bridge. Given `grpc`, it serves only the page, no gRPC server of its own."""
     return subprocess.Popen([rerun_cli(), "--serve-web", "--bind", bind, "--web-viewer-port",
                              str(port), grpc], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, preexec_fn=die_with_parent)
+                            stderr=subprocess.DEVNULL,
+                            preexec_fn=lambda: die_with_parent(signal.SIGTERM))
 
 
 def rerun_cli() -> str:
@@ -137,11 +138,3 @@ def rerun_cli() -> str:
     return str(binary) if binary and binary.exists() else "rerun"
 
 
-PRCTL = getattr(ctypes.CDLL(None), "prctl", None)
-"""Linux's prctl, looked up before any fork: a child of a process with threads only calls it."""
-
-
-def die_with_parent() -> None:
-    """In a child, before exec: SIGTERM when the bridge dies (Linux; elsewhere nothing)."""
-    if PRCTL is not None:
-        PRCTL(1, signal.SIGTERM)  # PR_SET_PDEATHSIG

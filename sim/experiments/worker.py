@@ -31,7 +31,6 @@ from sim.experiments.protocol import trial_config
 from tendril import bus, config, keys
 from tendril.episodes import EpisodeError, begin
 from tendril.launch_options import BEHAVIOURS, MODULES
-from tendril.launcher import die_with_parent
 from tendril.messages import (
     BadPayload,
     EpisodeResult,
@@ -42,6 +41,7 @@ from tendril.messages import (
     decode,
     encode,
 )
+from tendril.zygote import die_with_parent
 
 ROOT = Path(__file__).resolve().parents[2]
 TRIAL_TIMEOUT_S = 900
