@@ -71,7 +71,6 @@ class RerunBridge(Agent):
     recorder = None
     """The Recorder: with `--rerun save` from the first round on, with a viewer before the
     bridge is live; None with `--rerun off`: the bridge is live but logs nothing."""
-    opened = False
 
     def run(self) -> int:
         # before the session opens, whose threads inherit both: one Zenoh receiving thread
@@ -108,10 +107,9 @@ class RerunBridge(Agent):
                             "tick (default: %(default)s)")
 
     def setup(self) -> None:
-        if self.args.rerun == "off":
+        if not self.logging_on:
             self.log.info("rerun off: logging nothing")
             return
-        self.opened = True
         self.page = None
         self.prefix_len = len(keys.prefix(self.arm)) + 1
         self.changed = threading.Event()
@@ -144,8 +142,13 @@ class RerunBridge(Agent):
         self.rec, self.page = open_recording(self.args, self.arm, self.log)
         self.recorder = Recorder(self.rec, self.cfg, max(self.args.shape_every, 1))
 
+    @property
+    def logging_on(self) -> bool:
+        """Whether the bridge logs (`--rerun` other than off)."""
+        return self.args.rerun != "off"
+
     def info(self) -> AgentInfo:
-        subscribes = () if not self.opened else ("**", keys.AGENTS_ANY)
+        subscribes = ("**", keys.AGENTS_ANY) if self.logging_on else ()
         return msgspec.structs.replace(super().info(), subscribes=subscribes)
 
     def query_agents(self) -> None:
@@ -167,7 +170,7 @@ class RerunBridge(Agent):
     @every(FLUSH_S)
     def drain(self) -> None:
         """Log what has come since the last round, then send it."""
-        if not self.opened:
+        if not self.logging_on:
             return
         if self.recorder is None:
             self.open()
@@ -215,7 +218,7 @@ class RerunBridge(Agent):
                 self.log.exception("could not log %s", relative_key)
 
     def teardown(self) -> None:
-        if not self.opened:
+        if not self.logging_on:
             return
         self.done.set()
         normal_priority()
