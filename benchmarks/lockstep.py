@@ -135,13 +135,12 @@ class _FirstTick:
 
 
 class _Memory:
-    """The peak resident memory and the CPU time of a process and its descendants, sampled
-    from /proc."""
+    """The peak resident memory of a process and its descendants, sampled from /proc, and
+    their CPU times at two marks (tick 0, the result)."""
 
     def __init__(self, root: int) -> None:
         self.root = root
         self.peak_mb: dict[str, float] = {}
-        self.cpu_s: dict[str, float] = {}
         self.marked: dict[str, float] = {}
         self.at_end: dict[str, float] = {}
         self.done = threading.Event()
@@ -153,7 +152,7 @@ class _Memory:
         self.thread.join()
 
     def mark(self) -> None:
-        """Take the CPU times now, for `cpu_s` to count from..."""
+        """Take the CPU times now, for the episode's `cpu_s` to count from..."""
         self.marked = self._cpu_now()
 
     def mark_end(self) -> None:
@@ -170,8 +169,6 @@ class _Memory:
             for pid, name in _descendants(self.root).items():
                 if (mb := _rss_mb(pid)) is not None:
                     self.peak_mb[name] = max(self.peak_mb.get(name, 0.0), mb)
-                if (cpu := _cpu_s(pid)) is not None:
-                    self.cpu_s[name] = cpu
 
 
 def _descendants(root: int) -> dict[int, str]:
