@@ -234,7 +234,9 @@ class Runtime:
             wake = min([*self._due, self._looked_at + LOOK_EVERY_S])
             if (wait := wake - time.monotonic()) > 0:
                 time.sleep(min(wait, LOOK_EVERY_S))
-            if self.lock.acquire(blocking=False):
+            # waits while another thread holds the lock (which runs what falls due
+            # meanwhile): a loop that tried again at once would take the GIL from it
+            if self.lock.acquire(timeout=LOOK_EVERY_S):
                 try:
                     self._drain()
                 finally:
