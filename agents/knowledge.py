@@ -336,7 +336,8 @@ class Knowledge(Agent):
         else:
             motors = heard(keys.MOTOR_STATE.expr, same_tick=True)
             motor_pull = motors.pull_mm if motors else None
-        pulls = {k: p for k in sorted(self.heard) if k.startswith("pull/") and (p := heard(k))}
+        pulls = {k: p for k in sorted(self.heard) if k.startswith("pull/") and (p := heard(k))
+                 and (reading.tick < 0 or p.tick == reading.tick - 1)}  # the arbiter's
         return KnowledgeRecord(
             t=reading.t,
             tick=reading.tick,

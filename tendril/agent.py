@@ -386,6 +386,10 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", default="runs/standalone", metavar="DIR",
                         help="folder for the files this agent writes, its journal among them "
                         "(default: %(default)s)")
+    parser.add_argument("--join-at", type=int, metavar="TICK",
+                        help="take part in a running lockstep from this tick (default: tick 0, "
+                        "or arbiter.join_ahead_ticks after the newest tick handled when the "
+                        "episode has begun); refused if a stage has handled it already")
     parser.add_argument("--resume", action="store_true",
                         help="after a crash: replay this agent's journal in --run-dir and go "
                         "on where it was (the launcher restarts agents so); without it the "

@@ -228,6 +228,10 @@ class Arbiter:
     lockstep_window: int = 1000
     """A stage drops a message of a tick more than this many ticks after the newest it has
     handled (docs/protocol.md, Lockstep, 9): a far tick held would never run."""
+    join_ahead_ticks: int = 20
+    """An agent that joins a running lockstep takes part from this many ticks after the
+    newest any stage has handled (docs/protocol.md, Lockstep, 8): time for every stage
+    to take the join before it gets there."""
 
 
 @dataclass(frozen=True)
@@ -512,6 +516,7 @@ def _checked(cfg: Config, where: str) -> Config:
         "controller.steps_per_rotation": cfg.controller.steps_per_rotation,
         "controller.step_s": cfg.controller.step_s,
         "arbiter.lockstep_window": cfg.arbiter.lockstep_window,
+        "arbiter.join_ahead_ticks": cfg.arbiter.join_ahead_ticks,
         "network.max_payload_bytes": cfg.network.max_payload_bytes,
         "mujoco.links_per_unit": cfg.mujoco.links_per_unit,
         "mujoco.timestep_s": cfg.mujoco.timestep_s,

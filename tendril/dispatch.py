@@ -23,8 +23,17 @@ from tendril import config, keys
 from tendril.agent import Agent, Fatal, Input
 from tendril.files import DiskError
 from tendril.journal import AT_ONCE, MEMBERS, Entry, Handled, Journal, header
-from tendril.lockstep import LEAVING, Arrival, Membership, Outgoing, Route, Stage, parse_source
-from tendril.messages import BadPayload, Message, TickDone, decode, encode
+from tendril.lockstep import (
+    LEAVING,
+    Arrival,
+    Member,
+    Membership,
+    Outgoing,
+    Route,
+    Stage,
+    parse_source,
+)
+from tendril.messages import BadPayload, JoinAnswer, JoinAsk, Message, TickDone, decode, encode
 
 if TYPE_CHECKING:
     from tendril.wire import Wire
@@ -55,10 +64,12 @@ class Dispatch:
         """While the journal is replayed: what the handlers publish is kept, not sent."""
         self.asking = 0
         """Asks of the tick being handled whose replies have not come: it stays open."""
-        self._members: dict[str, frozenset[str]] = {}
+        self.joined_at = 0
+        """The tick this agent takes part from (Lockstep, 8)."""
+        self._members: dict[str, Member] = {}
         self._members_asked: tuple[int, bool, bool] | None = None
         """What `members` was last asked with: its answer holds while they are the same."""
-        self._journaled_members: dict[str, frozenset[str]] = {}
+        self._journaled_members: dict[str, Member] = {}
 
     # -- what the agent publishes ----------------------------------------------------
 
@@ -144,7 +155,7 @@ class Dispatch:
             self.agent.drop(keys.tick_done(agent).expr, str(e))
             return
         if done.tick == LEAVING:
-            self.membership.leaving(agent)
+            self.membership.leaving(agent, done.leaves_at)
             return
         source = parse_source(attachment)
         route = self.stage.heard_done(agent, done, time.monotonic(),
@@ -154,14 +165,14 @@ class Dispatch:
         elif route in (Route.FAR, Route.STRAY):
             self.agent.drop(keys.tick_done(agent).expr, f"tick {done.tick} {route.value}")
 
-    def members(self) -> dict[str, frozenset[str]]:
-        """The agents this stage waits for in lockstep, each with the keys it publishes of
-        them (`Membership`); the wire follows the TickDones of each new one, and the
-        journal notes every change while the lockstep runs."""
+    def members(self) -> dict[str, Member]:
+        """The agents this stage waits for in lockstep, each with the keys and the ticks it
+        is waited for in (`Membership`); the wire follows the TickDones of each new one,
+        and the journal notes every change while the lockstep runs."""
         asked = (self.membership.changes, self.stage.running, self.muted)
         if asked == self._members_asked:  # nothing came or went since
             return self._members
-        members = self.membership.members(self.stage.running)
+        members = self.membership.members()
         for agent in members:
             self.wire.follow(agent)
         if self.stage.running and members != self._journaled_members and not self.muted:
@@ -275,9 +286,46 @@ class Dispatch:
             self.agent.log.warning("%s%s", waiting, gone)
 
     def leave(self) -> None:
-        """Say the agent leaves the lockstep: a TickDone of tick LEAVING."""
-        done = TickDone(t=self.agent.now(), tick=LEAVING, sent=())
+        """Say the agent leaves the lockstep: a TickDone of tick LEAVING, from the tick after
+        the newest it has sent (Lockstep, 8), which no stage can have handled without it."""
+        until = max(self.stage.barrier.done, self.stage.outbox.tick) + 1
+        done = TickDone(t=self.agent.now(), tick=LEAVING, sent=(), leaves_at=until)
         self.wire.send(self.stage.outbox.done_key, encode(done))
+
+    # -- joining (Lockstep, 8) ---------------------------------------------------------
+
+    def take_join(self, ask: JoinAsk) -> JoinAnswer:
+        """Another agent's ask to take part from tick `ask.from_tick`: taken, unless the
+        stage waits for one of its keys and has handled that tick already."""
+        if ask.from_tick < 0:
+            self.membership.withdraw(ask.agent)
+        elif ask.from_tick <= self.newest and self.membership.waits_for(ask.keys):
+            return self._answer(False)
+        else:
+            self.membership.join(ask.agent, ask.from_tick, ask.keys)
+        return self._answer(True)
+
+    def introduction(self) -> JoinAnswer:
+        """This agent's own join, for an agent that has not heard it."""
+        return self._answer(True)
+
+    @property
+    def newest(self) -> int:
+        """The newest tick handled; -1 before the first (the tick it joined at)."""
+        done = self.stage.barrier.done
+        return done if done >= self.joined_at else -1
+
+    def _answer(self, taken: bool) -> JoinAnswer:
+        return JoinAnswer(t=self.agent.now(), taken=taken, newest=self.newest,
+                          since=self.joined_at, keys=tuple(sorted(self.stage.outbox.outputs)),
+                          members=tuple(sorted(self.membership.members())))
+
+    def join_at(self, tick: int) -> None:
+        """Take part from tick `tick` on: what comes of the ticks before is not waited for."""
+        self.joined_at = tick
+        if tick > 0:
+            self.stage.barrier.done = tick - 1
+            self.stage.barrier.forget(tick - 1)
 
     # -- the journal -----------------------------------------------------------------
 

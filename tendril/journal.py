@@ -19,7 +19,7 @@ losing power (the run folder holds an episode, not a database).
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,8 +28,9 @@ import msgpack
 
 from tendril.files import disk_error
 from tendril.frames import read_frames
+from tendril.lockstep import Member
 
-VERSION = 1
+VERSION = 2
 TICK, AT_ONCE, MEMBERS = 0, 1, 2
 
 
@@ -47,14 +48,14 @@ class Handled:
 class Entry:
     """One frame: a lockstep tick (`tick`, `t`, its messages in handling order), a message
     handled at once (`in_tick`: in the tick just handled, else outside any), or the
-    stage's members from then on (agent -> the keys it is waited for on)."""
+    stage's members from then on (agent -> the keys and ticks it is waited for in)."""
 
     kind: int
     messages: tuple[Handled, ...] = ()
     tick: int = -1
     t: float = 0.0
     in_tick: bool = False
-    members: dict[str, frozenset[str]] = field(default_factory=dict)
+    members: dict[str, Member] = field(default_factory=dict)
 
 
 class JournalError(RuntimeError):
@@ -83,8 +84,9 @@ def _entry(frame: Any) -> Entry:
     try:
         kind, tick, t, in_tick, messages = frame
         if kind == MEMBERS:
-            return Entry(kind, members={str(a): frozenset(map(str, k))
-                                        for a, k in messages.items()})
+            return Entry(kind, members={str(a): Member(frozenset(map(str, k)), int(since),
+                                                       int(until))
+                                        for a, (k, since, until) in messages.items()})
         if kind not in (TICK, AT_ONCE):
             raise ValueError(f"kind {kind}")
         handled = tuple(Handled(int(s), str(k), bytes(p)) for s, k, p in messages)
@@ -152,9 +154,10 @@ class Journal:
         `in_tick`)."""
         self._write([AT_ONCE, tick, t, in_tick, [[message.slot, message.key, message.payload]]])
 
-    def members(self, members: dict[str, frozenset[str]]) -> None:
+    def members(self, members: Mapping[str, Member]) -> None:
         """The stage's members from now on."""
-        self._write([MEMBERS, -1, 0.0, False, {a: sorted(k) for a, k in members.items()}])
+        self._write([MEMBERS, -1, 0.0, False,
+                     {a: [sorted(m.keys), m.since, m.until] for a, m in members.items()}])
 
     def _write(self, frame: list) -> None:
         try:

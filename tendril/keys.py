@@ -50,13 +50,16 @@ LOG_ANY = Key("log/*", m.Log)
 TICK_DONE_ANY = Key("tick/*", m.TickDone)
 AGENT_INFO_ANY = Key("agents/*/info", m.AgentInfo, queryable=True)
 AGENT_EPISODE_ANY = Key("agents/*/episode", m.AgentInfo, queryable=True)
+AGENT_JOIN_ANY = Key("agents/*/join", m.JoinAnswer, queryable=True)
+"""Every agent's queryable of the lockstep's joins (docs/protocol.md, Lockstep, 8): a
+JoinAsk in the query, a JoinAnswer in the reply."""
 
 AGENTS_ANY = "agents/*"
 """Liveliness tokens of the live agents, one per agent."""
 
 ALL = (CLOCK, MOTOR_GOAL, MOTOR_STATE, SENSOR_PROXIMITY, SIM_TRUTH, SIM_DISTURB, BEND_CMD,
        PULL_ANY, RESIST_MODE, PHASE, ESTOP, EPISODE_RESULT, LOG_ANY, TICK_DONE_ANY, AGENT_INFO_ANY,
-       AGENT_EPISODE_ANY)
+       AGENT_EPISODE_ANY, AGENT_JOIN_ANY)
 
 
 KNOWLEDGE_RECORD = Key("knowledge/record", m.KnowledgeRecord)
@@ -118,6 +121,11 @@ def agent_episode(name: str) -> Key:
     """The queryable an agent begins a new episode on (EpisodeBegin, its query's payload),
     answered with its AgentInfo once it is live in it."""
     return Key(f"agents/{name}/episode", m.AgentInfo, queryable=True)
+
+
+def agent_join(name: str) -> Key:
+    """The queryable an agent answers joins on (AGENT_JOIN_ANY)."""
+    return Key(f"agents/{name}/join", m.JoinAnswer, queryable=True)
 
 
 def publisher_token(agent_name: str, key: Key) -> str:

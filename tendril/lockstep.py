@@ -11,13 +11,16 @@ come in, on the link they take, or on how loaded the machine is.
   key (`Outbox`), so that any one of them tells a stage all it is to wait for.
 - Tick done: a stage that sent nothing on one of its keys for tick n says so, with a
   TickDone of tick n on `tick/<agent>` that counts what it sent on each key.
-- The barrier: tick n runs once every *member* (another live agent holding a publisher
-  token `agents/<agent>/pub/<key>` of one of the stage's inputs) has said what it sent of
-  tick n, and all of it on the stage's keys has come (`Barrier`). There is no time-out: a
-  member that is slow is waited for; one that dies leaves (its tokens go).
-- Leaving: a member that stops on purpose says so with a TickDone of tick LEAVING and is
-  waited for no more; one whose tokens go without it (killed, crashed, its machine lost)
-  is waited for until it is back, resumed from its journal (`Membership`).
+- The barrier: tick n runs once every *member* of tick n (an agent that has joined the
+  lockstep sending on one of the stage's inputs, from the tick it joined at until the tick
+  it leaves at: `Member`, `Membership`) has said what it sent of tick n, and all of it on
+  the stage's keys has come (`Barrier`). There is no time-out: a member that is slow is
+  waited for.
+- Joining and leaving: an agent takes part from a tick every stage that waits for it has
+  taken (tendril.runtime asks, `Dispatch.take_join` answers); one that stops on purpose
+  says so with a TickDone of tick LEAVING naming the tick it leaves at, and is waited for
+  no more from then; one whose tokens go without it (killed, crashed, its machine lost) is
+  waited for until it is back, resumed from its journal.
 - Others: a message without a source, or from an agent that is not a member, cannot be
   waited for. It joins its tick if the stage has not moved past it, and is late (dropped,
   counted) if it has.
@@ -58,8 +61,26 @@ DROP_ENV = "TENDRIL_DROP"
 the first sending of its message on KEY of tick TICK (`tick/AGENT` is its TickDone), as a
 lossy link would. Copies sent again are not left out."""
 
-Members = Mapping[str, Collection[str]]
-"""Member agent -> the relative keys it publishes that the stage waits for."""
+NEVER = 2**62
+"""The tick a member that has not said it leaves leaves at."""
+
+
+class Member(NamedTuple):
+    """An agent a stage waits for: on which keys, and in which ticks (Lockstep, 8)."""
+
+    keys: frozenset[str]
+    """The relative keys it sends on in its ticks that the stage waits for."""
+    since: int = 0
+    """The tick it joined at."""
+    until: int = NEVER
+    """The first tick it sends nothing of: the tick it leaves at."""
+
+    def takes_part(self, tick: int) -> bool:
+        return self.since <= tick < self.until
+
+
+Members = Mapping[str, Member]
+"""Member agent -> what the stage waits for from it."""
 Counts = Mapping[str, int]
 """Relative key -> how many messages an agent sent on it in a tick (a key not named: 0)."""
 
@@ -200,11 +221,13 @@ class Barrier:
             return self.next_ready(members)
         held = self.ticks[tick]
         counted, came = held.counts, held.came
-        for agent, agent_keys in members.items():
+        for agent, member in members.items():
+            if not member.takes_part(tick):
+                continue
             counts = counted.get(agent)
             if counts is None:
                 return None
-            for key in agent_keys:
+            for key in member.keys:
                 if came.get((agent, key), 0) < counts.get(key, 0):
                     return None
         arrivals = sorted(held.held.values(), key=Arrival.order.fget)
@@ -224,9 +247,11 @@ class Barrier:
         """What tick `tick` still waits for: one phrase per member and key."""
         held = self.ticks.get(tick) or _Tick(0.0)
         out = []
-        for agent, agent_keys in members.items():
+        for agent, member in members.items():
+            if not member.takes_part(tick):
+                continue
             counts = held.counts.get(agent)
-            for key in agent_keys:
+            for key in member.keys:
                 came = held.came.get((agent, key), 0)
                 if counts is None:
                     out.append(f"{agent} on {key} (nothing yet)")
@@ -353,74 +378,101 @@ class Join:
 
 
 class Membership:
-    """Who a stage waits for, from the liveliness tokens (docs/protocol.md, Lockstep, 4):
-    the other agents holding a publisher token of one of its inputs and their agent token;
-    and, once the lockstep runs, those gone without saying they leave, until they are back.
-    Tokens and leavings come on Zenoh's threads; `members` is asked on the stage's own."""
+    """Who a stage waits for (docs/protocol.md, Lockstep, 4 and 8): the agents that have
+    joined the lockstep, each from the tick it joined at until the tick it leaves at, on
+    the keys of its join that the stage waits for (`Member`). An agent is introduced by its
+    join's ask, or by the answer of a stage it asked; one gone without a word is still
+    waited for. Tokens, joins and leavings come on Zenoh's threads; `members` is asked on
+    the stage's own."""
 
     def __init__(self, me: str, waited: Collection[str]) -> None:
         self.me = me
         self.waited = waited
         """The input expressions the stage waits for in lockstep."""
         self.changes = 0
-        """Counts every token and leaving heard."""
+        """Counts every token, join and leaving heard."""
         self.agents: set[str] = set()
         """The agents whose `agents/<name>` token is live."""
-        self._published: dict[str, set[tuple[str, str]]] = {}
-        """Per input expression, (agent, relative key) of every live publisher token."""
-        self._left: set[str] = set()
-        self.absent: dict[str, frozenset[str]] = {}
-        """Members gone without a word, still waited for."""
+        self._joined: dict[str, Member] = {}
+        self._introduced: set[str] = set()
+        """Every agent whose join the stage has heard, member or not."""
         self._lock = threading.Lock()
-        self._cached: tuple[int, dict[str, frozenset[str]]] = (-1, {})
 
     def agent_token(self, agent: str, live: bool) -> None:
         with self._lock:
-            if live:
-                self.agents.add(agent)
-                self._left.discard(agent)
-            else:
-                self.agents.discard(agent)
+            (self.agents.add if live else self.agents.discard)(agent)
             self.changes += 1
 
-    def publisher_token(self, expr: str, agent: str, key: str, live: bool) -> None:
+    def knows(self, agent: str) -> bool:
+        """Whether the stage has heard `agent`'s join (or has it from its journal)."""
         with self._lock:
-            tokens = self._published.setdefault(expr, set())
-            if live:
-                tokens.add((agent, key))
-            else:
-                tokens.discard((agent, key))
+            return agent in self._joined or agent in self._introduced
+
+    def waits_for(self, published: Collection[str]) -> frozenset[str]:
+        """Those of the keys an agent sends on in its ticks that the stage waits for."""
+        return frozenset(k for k in published if any(matches(e, k) for e in self.waited))
+
+    def join(self, agent: str, since: int, published: Collection[str]) -> bool:
+        """`agent` takes part from tick `since` on, sending on `published` in its ticks;
+        whether the stage waits for it (it sends on a key the stage waits for)."""
+        waited = self.waits_for(published)
+        with self._lock:
+            self._introduced.add(agent)
+            if agent == self.me or not waited:
+                return False
+            self._joined[agent] = Member(waited, since)
             self.changes += 1
+            return True
+
+    def withdraw(self, agent: str) -> None:
+        """`agent`'s join is taken back: it takes part in no tick."""
+        with self._lock:
+            if self._joined.pop(agent, None) is not None:
+                self.changes += 1
+
+    def leaving(self, agent: str, until: int) -> None:
+        """`agent` sends nothing of tick `until` or after."""
+        with self._lock:
+            if (member := self._joined.get(agent)) is not None:
+                self._joined[agent] = member._replace(until=min(until, member.until))
+                self.changes += 1
 
     def expect(self, members: Members) -> None:
-        """Wait for these members, as before a restart, until they are back."""
+        """These members, and no others, as journaled before a restart."""
         with self._lock:
-            self.absent = {a: frozenset(k) for a, k in members.items()}
+            self._joined = dict(members)
             self.changes += 1
 
-    def leaving(self, agent: str) -> None:
+    def renew(self) -> None:
+        """A new episode begins at tick 0: the live members of this one take part in it
+        from its start."""
         with self._lock:
-            self._left.add(agent)
+            self._joined = {a: Member(m.keys) for a, m in self._joined.items()
+                            if a in self.agents and m.until == NEVER}
             self.changes += 1
 
-    def members(self, running: bool) -> dict[str, frozenset[str]]:
-        """Member -> the relative keys it publishes that the stage waits for; the absent
-        are kept only while the lockstep `running`."""
+    def members(self) -> dict[str, Member]:
         with self._lock:
-            if self._cached[0] == self.changes:
-                return self._cached[1]
-            published: dict[str, set[str]] = {}
-            for expr in self.waited:
-                for agent, key in self._published.get(expr, ()):
-                    if agent != self.me and agent in self.agents:
-                        published.setdefault(agent, set()).add(key)
-            live = {a: frozenset(k) for a, k in published.items()}
-            if running:
-                gone = {a: k for a, k in self._cached[1].items() if a not in live}
-                self.absent = {a: k for a, k in {**self.absent, **gone}.items()
-                               if a not in live and a not in self._left}
-            self._cached = (self.changes, {**self.absent, **live})
-            return self._cached[1]
+            return dict(self._joined)
+
+    @property
+    def absent(self) -> list[str]:
+        """The members whose agent token is not live: gone without a word, or not yet said
+        to be live."""
+        with self._lock:
+            return sorted(a for a in self._joined if a not in self.agents)
+
+
+def matches(expr: str, key: str) -> bool:
+    """Whether the key expression `expr` (`*` a chunk, `**` any chunks) matches `key`."""
+    def match(ex: list[str], ks: list[str]) -> bool:
+        if not ex:
+            return not ks
+        if ex[0] == "**":
+            return any(match(ex[1:], ks[i:]) for i in range(len(ks) + 1))
+        return bool(ks) and ex[0] in ("*", ks[0]) and match(ex[1:], ks[1:])
+
+    return match(expr.split("/"), key.split("/"))
 
 
 class Route(enum.Enum):

@@ -283,6 +283,33 @@ class TickDone(Message, kw_only=True):
     Lockstep): how many messages on each relative key, keys without a message left out."""
 
     sent: tuple[Sent, ...]
+    leaves_at: int = -1
+    """With `tick` -1 (LEAVING): the agent leaves the lockstep, sending nothing of this tick
+    or after (Lockstep, 8)."""
+
+
+class JoinAsk(Message, kw_only=True):
+    """The query of `agents/<stage>/join` (docs/protocol.md, Lockstep, 8): agent `agent`
+    takes part in the lockstep from tick `from_tick` on, sending on `keys` (relative) in
+    every tick; `from_tick` -1 takes back an earlier ask."""
+
+    agent: str
+    from_tick: int
+    keys: tuple[str, ...]
+
+
+class JoinAnswer(Message, kw_only=True):
+    """A stage's reply to a JoinAsk: whether it waits for the joiner from that tick on
+    (`taken`; a stage that waits for none of its keys takes it too), the newest tick it has
+    handled (-1: none yet), its own join, for the joiner to wait for it (the tick it takes
+    part from, and the keys it sends on in its ticks), and the members it waits for, each
+    of which the joiner must hear from (one being resumed would not know of the join)."""
+
+    taken: bool
+    newest: int
+    since: int
+    keys: tuple[str, ...]
+    members: tuple[str, ...]
 
 
 class KnowledgeHistory(Message, kw_only=True):

@@ -41,12 +41,16 @@ from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, Agent, Fatal, NameTaken, Tim
 from tendril.dispatch import TICK_DONE
 from tendril.files import DiskError
 from tendril.journal import JournalError
-from tendril.messages import BadPayload, EpisodeBegin, Log, decode, encode
+from tendril.messages import BadPayload, EpisodeBegin, JoinAsk, Log, decode, encode
 from tendril.wire import Wire
 
 LOOK_EVERY_S = 0.02
 """How often the main thread looks for new members and for ticks waited on too long, and
 the longest it sleeps (a stop asked by a signal or a handler is seen within it)."""
+JOIN_ASKS = 5
+"""How many times an agent asks to join the lockstep before it gives up."""
+JOIN_TIMEOUT_S = 2.0
+"""How long a join's ask waits for the answers."""
 NAMESAKE_WAIT_S = 15.0
 """--resume: how long a restarted agent waits for its predecessor's token to go (a machine
 that vanished is noticed after Zenoh's lease, 10 s)."""
@@ -65,6 +69,8 @@ class Runtime:
         self._work: deque[tuple[Agent, Callable, tuple]] = deque()
         """(agent, fn, args) to run under the lock, oldest first."""
         self._started = False
+        self.begun = False
+        """Set once every agent is set up and the work that waits is done (`begin`)."""
         self.stopped = False
         """Set as soon as one of the agents stops (`Agent.stop`)."""
         self._routes: dict[tuple[str, str], list[tuple[Agent, tuple[int, ...]]]] = {}
@@ -73,6 +79,10 @@ class Runtime:
         self._looked_at = -math.inf
         self._episodes: deque[tuple[str, zenoh.Query]] = deque()
         """The `agents/<name>/episode` queries come, for the main thread (`_renew`)."""
+
+    def hosts(self, name: str) -> bool:
+        """Whether agent `name` is one of this process's."""
+        return any(a.name == name for a in self.agents)
 
     def run(self, agent: Agent, fn: Callable, *args: Any) -> None:
         """`fn(*args)` for `agent` under the lock, from any thread: now, or by the thread
@@ -157,7 +167,7 @@ class Runtime:
                         for timer in agent.declared.timers]
         self._due = [now + timer.period_s for _, timer in self._timers]
         self.stopped |= any(a.stopping for a in self.agents)  # asked before the wires were
-        self._started = True
+        self._started = self.begun = True
         self.pump()
 
     def declare_episodes(self) -> None:
@@ -280,7 +290,8 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
             # session hears of the others' tokens as its links to them come up, one by one
             bus.await_history(lambda: [a.dispatch.membership.changes for a in agents],
                               lambda: any(a.stopping for a in agents))
-        if not any(a.exit_code for a in agents) and _each(agents, _start):
+        if not any(a.exit_code for a in agents) and _each(
+                agents, lambda a: _start(a, colocated=[b for b in agents if b is not a])):
             _await_peers(agents)
             runtime.declare_episodes()
             runtime.begin()
@@ -299,19 +310,73 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
         session.close()
 
 
-def _start(agent: Agent, first: bool = True) -> None:
-    """From a session with the liveliness history in: set up, open the journal, and say
-    the agent is live (only once set up: a failed start is not a crash). The `first`
-    start of a process's agent refuses a namesake live already; a new episode's agent is
-    live already (its wire's token stays)."""
+def _start(agent: Agent, first: bool = True, colocated: Sequence[Agent] = ()) -> None:
+    """From a session with the liveliness history in: join the lockstep, set up, open the
+    journal, and say the agent is live (only once set up: a failed start is not a crash).
+    The `first` start of a process's agent refuses a namesake live already, and joins
+    unless it resumes (its journal has its members); a new episode's agent is live already
+    (its wire's token stays)."""
     agent.dispatch.members()
     if first:
         _refuse_a_namesake(agent)
+        if not agent.args.resume:
+            _join(agent, colocated)
     agent.setup()
     agent.dispatch.open_journal(Path(agent.args.run_dir), agent.args.resume)
     if not agent.exit_code and first:
         agent.dispatch.wire.live()
         agent.log.info("%s live on %s (pid %d)", agent.name, agent.endpoint, os.getpid())
+
+
+def _join(agent: Agent, colocated: Sequence[Agent]) -> None:
+    """Take part in the lockstep (docs/protocol.md, Lockstep, 8): ask every agent of the
+    other processes to wait for this one from a tick (0, or --join-at) until every live one
+    and every member one names has taken it; one that has handled that tick already says
+    its newest, and the ask goes again for `arbiter.join_ahead_ticks` ticks after the
+    newest. Then wait for those that answered, from their own joins, and introduce this
+    agent and those of its process to each other (they start together). Fatal, with the
+    ask taken back, when it cannot."""
+    dispatch, wanted = agent.dispatch, agent.args.join_at
+    published = tuple(sorted(dispatch.stage.outbox.outputs))
+    if not published and not dispatch.membership.waited:
+        return
+    here = {agent.name, *(a.name for a in colocated)}
+    tick, why = wanted or 0, ""
+    for _ in range(JOIN_ASKS):
+        answers = dispatch.wire.ask_join(
+            JoinAsk(agent=agent.name, from_tick=tick, keys=published), JOIN_TIMEOUT_S)
+        refused = sorted(n for n, a in answers.items() if not a.taken)
+        named = {m for a in answers.values() for m in a.members}
+        unheard = sorted((dispatch.membership.agents | named) - set(answers) - here)
+        if refused:
+            why = f"{', '.join(refused)} handled tick " \
+                  f"{max(answers[n].newest for n in refused)} already"
+            if wanted is not None:
+                break
+            tick = max(a.newest for a in answers.values()) + agent.cfg.arbiter.join_ahead_ticks
+        elif unheard:
+            why = f"{', '.join(unheard)} did not answer in {JOIN_TIMEOUT_S:g} s (stalled, or " \
+                  f"being resumed?)"
+        else:
+            break
+    else:
+        wanted = None
+    if refused or unheard:
+        dispatch.wire.ask_join(JoinAsk(agent=agent.name, from_tick=-1, keys=published),
+                               JOIN_TIMEOUT_S)
+        if wanted is not None:
+            raise Fatal(f"{agent.name} cannot join the lockstep at tick {wanted} (--join-at): "
+                        f"{why}; give a later tick, or no --join-at to join at the next one "
+                        f"it can")
+        raise Fatal(f"{agent.name} could not join the lockstep in {JOIN_ASKS} asks: {why}")
+    for name, answer in answers.items():
+        dispatch.membership.join(name, answer.since, answer.keys)
+    for peer in colocated:
+        peer.dispatch.membership.join(agent.name, tick, published)
+        dispatch.membership.join(peer.name, peer.dispatch.joined_at,
+                                 peer.dispatch.stage.outbox.outputs)
+    dispatch.join_at(tick)
+    agent.log.info("joins the lockstep at tick %d", tick)
 
 
 def _finish(agent: Agent) -> None:

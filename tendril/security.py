@@ -51,7 +51,8 @@ identity is a remote behaviour: it may put only `pull/<its name>`."""
 QUERYABLES: dict[str, tuple[keys.Key, ...]] = {
     "knowledge": (keys.KNOWLEDGE_BEST, keys.KNOWLEDGE_HISTORY),
 }
-"""The queryables each identity may declare and reply on, besides its `agents/<name>/info`."""
+"""The queryables each identity may declare and reply on, besides its `agents/<name>/info`
+and `agents/<name>/join`."""
 READS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
 DELIVERS = [*READS, "put", "delete", "reply", "declare_queryable", "liveliness_token"]
 CA_FILE, CERT_FILE, KEY_FILE, CREDENTIALS_FILE = "ca.pem", "cert.pem", "key.pem", "credentials.txt"
@@ -124,7 +125,7 @@ def acl(arm: str, users: Sequence[str]) -> dict:
     for user in users:
         writes = [*ROLES.get(user, (keys.pull(user),)), keys.log(user), keys.tick_done(user)]
         tokens = [keys.agent(user), *(keys.publisher_token(user, k) for k in writes)]
-        answers = [keys.agent_info(user), *QUERYABLES.get(user, ())]
+        answers = [keys.agent_info(user), keys.agent_join(user), *QUERYABLES.get(user, ())]
         rules += [
             {"id": f"put {user}", "permission": "allow", "flows": ["ingress"],
              "messages": ["put"], "key_exprs": [k.on(arm) for k in writes]},

@@ -1,9 +1,9 @@
 """An agent's declarations on the process's Zenoh session, and its puts and gets.
 
 Per agent: a publisher and a publisher token (`agents/<agent>/pub/<key>`) for every key it
-publishes, its TickDone publisher, a subscriber per input, the liveliness of the agents
-and of every input's publishers (the lockstep's members), its `agents/<agent>/info`
-queryable, the queryables it answers, and a TickDone subscriber per member it follows.
+publishes, its TickDone publisher, a subscriber per input, the liveliness of the agents,
+its `agents/<agent>/info` and `agents/<agent>/join` queryables (the lockstep's joins), the
+queryables it answers, and a TickDone subscriber per member it follows.
 Every callback runs on Zenoh's own thread (docs/protocol.md, Transport: samples come in
 the order each link delivered them) and hands the sample to the agent's dispatch through
 the runtime, which holds the process's lock; a payload above `network.max_payload_bytes`
@@ -21,11 +21,15 @@ import zenoh
 
 from tendril import keys
 from tendril.dispatch import TICK_DONE
-from tendril.messages import encode
+from tendril.messages import BadPayload, JoinAnswer, JoinAsk, decode, encode
 
 if TYPE_CHECKING:
     from tendril.agent import Agent, Ask
     from tendril.runtime import Runtime
+
+
+JOIN_INTRODUCTION_S = 2.0
+"""How long an agent waits for a new agent's answer with its join."""
 
 
 class Wire:
@@ -62,19 +66,16 @@ class Wire:
             keys.tick_done(agent.name).on(arm), congestion_control=block,
             allowed_destination=zenoh.Locality.REMOTE)
         self.full_keys[self.done_key] = keys.tick_done(agent.name).on(arm)
-        membership = agent.dispatch.membership
-        self._watches = [(f"{self.prefix}/{keys.AGENTS_ANY}", self._agent_token(membership))]
         for spec in agent.declared.inputs:
             self._declared.append(s.declare_subscriber(
                 spec.key.on(arm), self._input(spec.slot, spec.key),
                 allowed_origin=zenoh.Locality.REMOTE))
-            self._watches.append((f"{self.prefix}/agents/*/pub/{spec.key.expr}",
-                                  self._publisher_token(membership, spec.key)))
-        for watch, update in self._watches:  # with the tokens live already
-            self._declared.append(s.liveliness().declare_subscriber(watch, _direct(update),
-                                                                     history=True))
+        self._declared.append(s.liveliness().declare_subscriber(  # with the tokens live already
+            f"{self.prefix}/{keys.AGENTS_ANY}", _direct(self._agent_token), history=True))
         self._declared.append(s.declare_queryable(keys.agent_info(agent.name).on(arm),
                                                   self._answer_info))
+        self._declared.append(s.declare_queryable(keys.agent_join(agent.name).on(arm),
+                                                  self._answer_join))
         for answer in agent.declared.answers:
             self._declared.append(s.declare_queryable(answer.key.on(arm),
                                                       self._answering(answer.handler)))
@@ -84,7 +85,7 @@ class Wire:
         declarations, tokens and TickDone subscriptions are this wire's already, and what
         this wire knows of who is live stays; only the stage starts afresh, at tick 0."""
         membership = self.agent.dispatch.membership
-        membership.expect({})  # nobody of the episode before is waited for
+        membership.renew()
         self.agent = agent
         agent.dispatch.membership = membership
         agent.dispatch.wire = self
@@ -153,26 +154,70 @@ class Wire:
 
         return _direct(on_sample)
 
-    def _agent_token(self, membership) -> Callable[[zenoh.Sample], None]:
-        def update(sample: zenoh.Sample) -> None:
-            membership.agent_token(str(sample.key_expr).rsplit("/", 1)[1],
-                                   sample.kind == zenoh.SampleKind.PUT)
+    def _agent_token(self, sample: zenoh.Sample) -> None:
+        name, live = str(sample.key_expr).rsplit("/", 1)[1], sample.kind == zenoh.SampleKind.PUT
+        membership = self.agent.dispatch.membership
+        membership.agent_token(name, live)
+        if live and name != self.agent.name and not membership.knows(name) \
+                and not self.runtime.hosts(name):
+            self._introduce(name)
+        self.runtime.run(self.agent, _members, self)
+
+    def _introduce(self, name: str) -> None:
+        """Ask an agent just live that this one has not heard join for its join (a query of
+        `agents/<name>/join` with no ask): it joined while this one was starting, and its
+        token says its join is done (Lockstep, 8)."""
+        def on_reply(reply: zenoh.Reply) -> None:
+            try:
+                answer = decode(JoinAnswer, reply.ok.payload.to_bytes())
+            except (AttributeError, BadPayload):
+                return
+            self.agent.dispatch.membership.join(name, answer.since, answer.keys)
             self.runtime.run(self.agent, _members, self)
 
-        return update
+        self.session.get(keys.agent_join(name).on(self.agent.arm),
+                         zenoh.handlers.Callback(on_reply, indirect=False),
+                         timeout=JOIN_INTRODUCTION_S)
 
-    def _publisher_token(self, membership, key: keys.Key) -> Callable[[zenoh.Sample], None]:
-        def update(sample: zenoh.Sample) -> None:
-            agent, published = str(sample.key_expr).split("/agents/", 1)[1].split("/pub/", 1)
-            membership.publisher_token(key.expr, agent, published,
-                                       sample.kind == zenoh.SampleKind.PUT)
-            self.runtime.run(self.agent, _members, self)
-
-        return update
+    def ask_join(self, ask: JoinAsk, timeout_s: float) -> dict[str, JoinAnswer]:
+        """The answers of the other processes' agents to `ask` (Lockstep, 8), by the agent
+        each answered as: the key it answered on names it."""
+        answers = {}
+        for reply in self.session.get(
+                f"{self.prefix}/{keys.AGENT_JOIN_ANY.expr}", payload=encode(ask),
+                target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                allowed_destination=zenoh.Locality.REMOTE, timeout=timeout_s):
+            try:
+                answered = decode(JoinAnswer, reply.ok.payload.to_bytes())
+            except (AttributeError, BadPayload):  # an error reply, or not an answer
+                continue
+            answers[str(reply.ok.key_expr).split("/agents/", 1)[1].split("/", 1)[0]] = answered
+        return answers
 
     def _answer_info(self, query: zenoh.Query) -> None:
         query.reply(keys.agent_info(self.agent.name).on(self.agent.arm),
                     encode(self.agent.info()))
+
+    def _answer_join(self, query: zenoh.Query) -> None:
+        """Another agent's JoinAsk, taken or not by this agent's dispatch, or with no ask, this
+        agent's own join: at once before the process handles anything (it may itself be
+        joining), else under the process's lock."""
+        def answer() -> None:
+            dispatch = self.agent.dispatch
+            try:
+                answer = dispatch.take_join(decode(JoinAsk, query.payload.to_bytes())) \
+                    if query.payload else dispatch.introduction()
+            except BadPayload as e:
+                self.agent.drop(keys.agent_join(self.agent.name).expr, str(e))
+                query.reply_err(f"not a JoinAsk: {e}")
+            else:
+                query.reply(keys.agent_join(self.agent.name).on(self.agent.arm), encode(answer))
+            query.drop()
+
+        if self.runtime.begun:
+            self.runtime.run(self.agent, answer)
+        else:
+            answer()
 
     def _answering(self, handler: str) -> Callable[[zenoh.Query], None]:
         """A queryable's callback: the agent's handler under the process's lock; a query

@@ -190,19 +190,18 @@ def test_the_readme_wiggle_joins_from_a_second_launcher_and_pulls_every_tick(net
     assert set(pulls) == {"bend", "resist", "wiggle"}
 
 
-def test_a_stage_waiting_for_an_agent_that_answers_no_tick_is_a_clear_error(tmp_path):
-    """An agent that says it publishes pull/stuck but only from a timer: the arbiter waits
-    for it, and the launcher gives up naming what tick 0 waits for; exit 1, no summary."""
+def test_an_agent_that_sends_only_from_a_timer_is_waited_for_by_nobody(tmp_path):
+    """An agent that publishes pull/stuck only from a timer sends on no key in its ticks:
+    it joins as a member of no stage, the episode runs to its end, and the arbiter drops
+    and counts its pulls of no tick."""
     run = subprocess.run([sys.executable, "launch.py", "--sim", "--listen", free_endpoint(),
                           "--out", str(tmp_path / "stuck"), "--quiet", "--stall", "5",
-                          "--without", "rerun_bridge", "--add", "tests.fixtures.stuck"],
+                          *SHORT, "--no-figure", "--add", "tests.fixtures.stuck"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert run.returncode == 1, run.stdout
-    assert "the lockstep stalled: no tick for 5 s after tick 0" in run.stdout + run.stderr
-    assert "arbiter: tick 0: waiting" in run.stdout + run.stderr
-    assert "stuck on pull/stuck (nothing yet)" in run.stdout + run.stderr
-    assert not (tmp_path / "stuck" / "summary.json").exists()
-    assert "dropped payload" in (tmp_path / "stuck" / "logs" / "arbiter.log").read_text()
+    assert run.returncode == 0, run.stdout
+    assert (tmp_path / "stuck" / "summary.json").exists()
+    arbiter = (tmp_path / "stuck" / "logs" / "arbiter.log").read_text()
+    assert "waiting" not in arbiter and "dropped payload" in arbiter
 
 
 def test_a_goal_of_no_tick_never_drives_the_lockstep(network, tmp_path):

@@ -9,6 +9,8 @@ from tendril.lockstep import (
     Arrival,
     Barrier,
     Join,
+    Member,
+    Membership,
     Outbox,
     Route,
     Source,
@@ -19,7 +21,9 @@ from tendril.lockstep import (
 )
 from tendril.messages import BendCmd, Pull, ResistMode, Sent, TickDone, decode, encode
 
-MEMBERS = {"bend": {"pull/bend"}, "reach": {"resist/mode", "bend/cmd"}}
+MEMBERS = {"bend": Member(frozenset({"pull/bend"})),
+           "reach": Member(frozenset({"resist/mode", "bend/cmd"}))}
+BEND = {"bend": Member(frozenset({"pull/bend"}))}
 
 
 def pull(tick: int, mm: float = 1.0) -> Pull:
@@ -88,7 +92,7 @@ def test_copies_are_held_once_and_a_member_that_sends_all_needs_no_tick_done():
     barrier = Barrier()
     first = Arrival(0, "pull/bend", pull(3), "bend", 0)
     assert barrier.hold(first, BEND_7, 0.0) and not barrier.hold(first, BEND_7, 0.0)
-    members = {"bend": {"pull/bend"}}
+    members = BEND
     tick, _, arrivals = barrier.next_ready(members)
     assert tick == 3 and arrivals == [first]
     assert barrier.next_ready(members) is None and barrier.done == 3
@@ -96,7 +100,7 @@ def test_copies_are_held_once_and_a_member_that_sends_all_needs_no_tick_done():
 
 def test_ticks_run_in_order_and_a_later_one_waits_for_the_earlier():
     barrier = Barrier()
-    members = {"bend": {"pull/bend"}}
+    members = BEND
     two = {"pull/bend": 2}
     barrier.hold(Arrival(0, "pull/bend", pull(5), "bend", 0), BEND_7, 0.0)
     barrier.hold(Arrival(0, "pull/bend", pull(4), "bend", 0), two, 0.0)  # one of two of tick 4
@@ -193,7 +197,7 @@ def test_a_stage_routes_each_message_by_its_tick_and_its_sender():
     assert stage.route(realtime, immediate=False, member=True) is Route.NO_TICK
     assert stage.route(realtime, immediate=True, member=False) is Route.NOW
     stage.barrier.hold(Arrival(1, "resist/mode", mode(4), "reach", 0), REACH_7, 0.0)
-    stage.barrier.next_ready({"reach": {"resist/mode"}})
+    stage.barrier.next_ready({"reach": Member(frozenset({"resist/mode"}))})
     assert stage.route(mode(4), immediate=False, member=True, again=True) is Route.AGAIN
     assert stage.route(mode(4), immediate=False, member=True) is Route.SEEN
     assert stage.route(mode(4), immediate=False, member=False) is Route.IN_TICK
@@ -207,7 +211,7 @@ def test_a_tick_beyond_the_window_is_far_and_a_member_joins_late_at_any_tick():
     assert stage.route(mode(5000), immediate=False, member=True) is Route.HOLD  # joins late
     assert stage.route(mode(999), immediate=False, member=False) is Route.HOLD
     stage.barrier.hold(Arrival(1, "resist/mode", mode(4), "reach", 0), REACH_7, 0.0)
-    stage.barrier.next_ready({"reach": {"resist/mode"}})
+    stage.barrier.next_ready({"reach": Member(frozenset({"resist/mode"}))})
     assert stage.route(mode(1004), immediate=False, member=False) is Route.HOLD
     assert stage.route(mode(1005), immediate=False, member=True) is Route.FAR
     far = TickDone(t=0.0, tick=2**62, sent=())
@@ -227,3 +231,45 @@ def test_the_drop_hook_leaves_out_one_sending_of_the_named_message(monkeypatch):
     assert [k for k, _, _ in stage.outbox.again(3, 10.0)] == ["pull/bend"]
     stage.outbox.add(4, "pull/bend", encode(pull(4)))
     assert len(stage.close(4, 0.08, encode)) == 1
+
+
+def test_a_member_is_waited_for_from_the_tick_it_joined_until_the_tick_it_leaves():
+    barrier = Barrier()
+    members = {**BEND, "wiggle": Member(frozenset({"pull/wiggle"}), since=5, until=7)}
+    for tick in range(3, 9):
+        barrier.hold(Arrival(0, "pull/bend", pull(tick), "bend", 0), BEND_7, 0.0)
+    assert [barrier.next_ready(members)[0] for _ in range(2)] == [3, 4]
+    assert barrier.next_ready(members) is None  # tick 5 waits for wiggle
+    assert barrier.missing(5, members) == ["wiggle on pull/wiggle (nothing yet)"]
+    for tick in (5, 6):
+        barrier.hold(Arrival(1, "pull/wiggle", pull(tick), "wiggle", 0),
+                     {"pull/wiggle": 1}, 0.0)
+    assert [barrier.next_ready(members)[0] for _ in range(4)] == [5, 6, 7, 8]
+
+
+def test_a_join_makes_a_member_only_of_the_stages_that_wait_for_one_of_its_keys():
+    arbiter = Membership("arbiter", {"pull/*"})
+    assert arbiter.join("wiggle", 120, ("pull/wiggle", "log/wiggle"))
+    assert arbiter.members() == {"wiggle": Member(frozenset({"pull/wiggle"}), 120)}
+    assert not arbiter.join("arbiter", 0, ("pull/arbiter",))  # never itself
+    sim = Membership("sim", {"motor/goal", "knowledge/record"})
+    assert not sim.join("wiggle", 120, ("pull/wiggle",)) and sim.members() == {}
+    arbiter.leaving("wiggle", 300)
+    assert arbiter.members()["wiggle"].until == 300
+    assert arbiter.absent == ["wiggle"]  # its agent token not (yet) live
+    arbiter.agent_token("wiggle", True)
+    assert arbiter.absent == []
+    arbiter.withdraw("wiggle")
+    assert arbiter.members() == {}
+
+
+def test_a_new_episode_keeps_the_live_members_from_its_tick_0():
+    stage = Membership("arbiter", {"pull/*"})
+    stage.join("wiggle", 120, ("pull/wiggle",))
+    stage.join("gone", 0, ("pull/gone",))
+    stage.join("left", 0, ("pull/left",))
+    stage.leaving("left", 40)
+    for agent in ("wiggle", "left"):
+        stage.agent_token(agent, True)
+    stage.renew()
+    assert stage.members() == {"wiggle": Member(frozenset({"pull/wiggle"}))}

@@ -1,0 +1,226 @@
+"""Agents that join a running episode and leave it (docs/protocol.md, Lockstep, 8), through
+a real router and real processes: the README's Wiggle, copied verbatim, started without
+`--wait-for` once the arm runs, takes part from the tick every stage agreed on; the same
+join tick gives the same goals, byte for byte, quiet and beside a CPU hog; stopped with
+Ctrl-C it leaves at a tick, and the episode goes on without it."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from agents.knowledge import load
+from tendril import bus, keys
+from tests.conftest import ROOT, cpu_hog, free_endpoint, wait_for
+from tests.test_lockstep import README_AGENT, SHORT, Goals
+
+pytestmark = pytest.mark.timeout(600)
+
+WIGGLE_PULL_MM = (1.0,) + (0.0,) * 8
+
+
+@pytest.fixture(scope="module")
+def network():
+    endpoint = free_endpoint()
+    router = bus.open_router(endpoint)
+    client = bus.open_session(endpoint, "client")
+    yield endpoint, client
+    client.close()
+    router.close()
+
+
+@pytest.fixture(scope="module")
+def mylab(tmp_path_factory) -> Path:
+    """A folder with the README's Wiggle as `mylab.wiggle`, copied verbatim."""
+    folder = tmp_path_factory.mktemp("lab")
+    (folder / "mylab").mkdir()
+    (folder / "mylab" / "__init__.py").write_text("")
+    code = README_AGENT.search((ROOT / "README.md").read_text()).group(1)
+    (folder / "mylab" / "wiggle.py").write_text(code)
+    return folder
+
+
+class Clock:
+    """The newest `clock` tick heard."""
+
+    def __init__(self, session) -> None:
+        self.tick = -1
+        self.changed = threading.Condition()
+        self.subscriber = session.declare_subscriber(
+            keys.CLOCK.on("arm0"), zenoh.handlers.Callback(self.keep, indirect=False))
+
+    def keep(self, sample) -> None:
+        with self.changed:
+            self.tick = max(self.tick, msgpack.unpackb(sample.payload.to_bytes())["tick"])
+            self.changed.notify_all()
+
+    def reaches(self, tick: int, timeout_s: float = 120.0) -> None:
+        with self.changed:
+            assert self.changed.wait_for(lambda: self.tick >= tick, timeout_s), self.tick
+
+    def close(self) -> None:
+        self.subscriber.undeclare()
+
+
+def arm(network, out: Path, *args: str) -> subprocess.Popen:
+    """The arm's launcher, without --wait-for: nobody but its own agents holds tick 0."""
+    endpoint, _ = network
+    return subprocess.Popen(
+        [sys.executable, "launch.py", "--sim", "--connect", endpoint, "--out", str(out),
+         "--timeout", "300", "--quiet", "--no-figure", *SHORT, *args], cwd=ROOT, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def wiggle(network, mylab: Path, run_dir: Path, *args: str) -> subprocess.Popen:
+    """The README's Wiggle alone, as `python -m mylab.wiggle --connect ...` runs it."""
+    endpoint, _ = network
+    return subprocess.Popen(
+        [sys.executable, "-m", "mylab.wiggle", "--connect", endpoint, "--run-dir",
+         str(run_dir), *args], cwd=mylab, text=True, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
+
+
+def ended(launcher: subprocess.Popen, out: Path) -> dict:
+    """The arm's summary once its launcher has exited 0."""
+    stdout = launcher.communicate(timeout=300)[0]
+    assert launcher.returncode == 0, stdout
+    return json.loads((out / "summary.json").read_text())
+
+
+def stopped(proc: subprocess.Popen) -> str:
+    with contextlib.suppress(ProcessLookupError):
+        proc.send_signal(signal.SIGTERM)
+    return proc.communicate(timeout=30)[0]
+
+
+def wiggle_ticks(out: Path) -> list[int]:
+    """The ticks whose goal took Wiggle's pull: record n holds the pulls of tick n-1."""
+    records = load(out / "knowledge.arm0.msgpack", logging.getLogger("test"))
+    ticks = []
+    for record in records:
+        pulls = dict(zip(record.pull_names, record.pull_mm, strict=True))
+        if "wiggle" in pulls:
+            assert pulls["wiggle"] == WIGGLE_PULL_MM, record.tick
+            ticks.append(record.tick - 1)
+    return ticks
+
+
+def join_tick(log: str) -> int:
+    found = re.search(r"joins the lockstep at tick (\d+)", log)
+    assert found, log
+    return int(found.group(1))
+
+
+def test_the_readme_wiggle_joins_a_running_episode_at_the_tick_every_stage_agreed(
+        network, mylab, tmp_path):
+    """Started once tick 50 has been handled, without --wait-for and without --join-at: it
+    asks every stage, joins some ticks ahead, and its pull is in every goal from then on;
+    the episode ends as usual (exit 0, a summary)."""
+    _, client = network
+    clock = Clock(client)
+    out = tmp_path / "arm"
+    launcher = arm(network, out, "--set", "controller.rotations=2")
+    try:
+        clock.reaches(50)
+        joiner = wiggle(network, mylab, tmp_path / "wiggle")
+        summary = ended(launcher, out)
+    finally:
+        clock.close()
+        launcher.kill()
+    log = stopped(joiner)
+    joined = join_tick(log)
+    assert 50 < joined < summary["ticks"] - 1, log
+    assert wiggle_ticks(out) == list(range(joined, summary["ticks"] - 1))
+    assert "waiting" not in (out / "logs" / "arbiter.log").read_text()
+
+
+def test_the_same_join_tick_gives_the_same_goals_quiet_and_beside_a_cpu_hog(
+        network, mylab, tmp_path):
+    """`--join-at 400`, asked while the arm runs its first ticks: the goals of the two
+    episodes are the same bytes, Wiggle's pull in those from tick 400 on only; an ask for a
+    tick the arm has handled already is refused, naming the stage and its tick."""
+    _, client = network
+    digests = []
+    for hog in (False, True):
+        out = tmp_path / f"hog-{hog}"
+        goals = Goals(client)
+        with cpu_hog() if hog else contextlib.nullcontext():
+            launcher = arm(network, out)
+            try:
+                joiner = wiggle(network, mylab, tmp_path / f"wiggle-{hog}", "--join-at", "400")
+                summary = ended(launcher, out)
+            finally:
+                launcher.kill()
+        log = stopped(joiner)
+        assert join_tick(log) == 400, log
+        assert wiggle_ticks(out) == list(range(400, summary["ticks"] - 1))
+        digests.append(goals.digest(summary["ticks"]))
+    assert digests[0] == digests[1]
+
+    clock = Clock(client)
+    out = tmp_path / "late"
+    launcher = arm(network, out)
+    try:
+        clock.reaches(100)
+        late = wiggle(network, mylab, tmp_path / "wiggle-late", "--join-at", "20")
+        log = late.communicate(timeout=60)[0]
+        summary = ended(launcher, out)
+    finally:
+        clock.close()
+        launcher.kill()
+    assert late.returncode == 2, log
+    assert re.search(r"cannot join the lockstep at tick 20 \(--join-at\): [a-z_, ]+ handled "
+                     r"tick \d+ already", log), log
+    assert wiggle_ticks(out) == [] and summary["ticks"] > 400
+
+
+def test_a_wiggle_stopped_with_ctrl_c_leaves_and_the_episode_goes_on_without_it(
+        network, mylab, tmp_path):
+    """The README's second launcher (`--only "" --add mylab.wiggle`), stopped with one
+    SIGINT, as Ctrl-C sends it, once Wiggle has taken part for 50 ticks: Wiggle says it
+    leaves from the tick after its newest, the arm's goals take its pull up to there and
+    never after, and the episode ends with exit 0."""
+    endpoint, client = network
+    clock = Clock(client)
+    out = tmp_path / "arm"
+    launcher = arm(network, out, "--set", "controller.rotations=2")
+    second = None
+    try:
+        clock.reaches(50)
+        second = subprocess.Popen(
+            [sys.executable, str(ROOT / "launch.py"), "--sim", "--connect", endpoint, "--only",
+             "", "--add", "mylab.wiggle", "--out", str(tmp_path / "second")], cwd=mylab,
+            text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
+        wiggle_log = tmp_path / "second" / "logs" / "wiggle.log"
+        joined = join_tick_when_logged(wiggle_log)
+        clock.reaches(joined + 50)
+        second.send_signal(signal.SIGINT)
+        assert second.wait(30) == 0, second.communicate()[0]
+        summary = ended(launcher, out)
+    finally:
+        clock.close()
+        launcher.kill()
+        if second is not None:
+            second.kill()
+    ticks = wiggle_ticks(out)
+    assert ticks == list(range(joined, ticks[-1] + 1)), ticks
+    assert joined + 50 <= ticks[-1] < summary["ticks"] - 100, (ticks[-1], summary["ticks"])
+
+
+def join_tick_when_logged(log: Path, timeout_s: float = 60.0) -> int:
+    wait_for(lambda: log.exists() and "joins the lockstep" in log.read_text(), timeout_s,
+             f"the join in {log}")
+    return join_tick(log.read_text())
