@@ -125,7 +125,12 @@ class Dispatch:
             self.agent.drop(key, str(e))
             return
         source = parse_source(attachment)
-        member = source is not None and source.agent in self.members()
+        members = self.members()
+        claimed = members.get(source.agent) if source is not None else None
+        if claimed is not None and not spec.immediate and key not in claimed.keys:
+            self._forged(key, source.agent)
+            return
+        member = claimed is not None
         route = self.stage.route(msg, immediate=spec.immediate, member=member,
                                  again=source is not None and source.again)
         if route is Route.HOLD:
@@ -145,6 +150,10 @@ class Dispatch:
             self.close(self.agent.tick)
         elif route is not Route.SEEN:
             self.agent.drop(key, f"tick {msg.tick} {route.value}")
+
+    def _forged(self, key: str, agent: str) -> None:
+        self.agent.drop(key, f"its source names {agent}, which sends nothing on it "
+                        f"(Lockstep, 4: a member is heard only on its own keys)")
 
     def _heard_done(self, agent: str, payload: bytes, attachment: bytes | None) -> None:
         if agent not in self.members():
@@ -184,6 +193,8 @@ class Dispatch:
     def run_ready_ticks(self) -> None:
         while not self.asking and (ready := self.stage.barrier.next_ready(self.members())):
             tick, t, arrivals = ready
+            for forged in self.stage.barrier.refused:
+                self._forged(forged.key, forged.source)
             self.journal.tick(tick, t, arrivals)
             self._run_tick(tick, t, arrivals)
 

@@ -182,6 +182,9 @@ class Barrier:
         self.done = -1
         """The newest tick handled."""
         self.ticks: dict[int, _Tick] = {}
+        self.refused: list[Arrival] = []
+        """The messages of the tick `next_ready` gave last whose source names a member that
+        does not send on their key (Lockstep, 4): not handled."""
 
     def _tick(self, tick: int, now: float) -> _Tick:
         held = self.ticks.get(tick)
@@ -193,7 +196,8 @@ class Barrier:
         """Keep a message of a tick still to come, with what its source says it sent of the
         tick; False if it is a copy already held."""
         held = self._tick(arrival.msg.tick, now)
-        ident = (arrival.source, arrival.seq) if arrival.source else ("", len(held.held))
+        ident = (arrival.source, arrival.key, arrival.seq) if arrival.source \
+            else ("", arrival.key, len(held.held))  # a forged source takes no other key's place
         if ident in held.held:
             return False
         held.held[ident] = arrival
@@ -210,9 +214,10 @@ class Barrier:
         held.counts[agent] = {s.key: s.count for s in done.sent}
 
     def next_ready(self, members: Members) -> tuple[int, float, list[Arrival]] | None:
-        """The oldest tick still to come, its time and its messages in handling order, if
-        every member has sent all of it; None while one has not. Its time is the newest `t`
-        of its messages and of the TickDones of the members that sent it none."""
+        """The oldest tick still to come, its time and its messages in handling order (but
+        those `refused`), if every member has sent all of it; None while one has not. Its
+        time is the newest `t` of its messages and of the TickDones of the members that sent
+        it none."""
         if not self.ticks:
             return None
         tick = min(self.ticks)
@@ -231,6 +236,9 @@ class Barrier:
                 if came.get((agent, key), 0) < counts.get(key, 0):
                     return None
         arrivals = sorted(held.held.values(), key=Arrival.order.fget)
+        self.refused = [a for a in arrivals if a.source in members
+                        and a.key not in members[a.source].keys]
+        arrivals = [a for a in arrivals if a not in self.refused]
         sources = {a.source for a in arrivals}
         t = max([a.msg.t for a in arrivals] +
                 [t for agent, t in held.said.items() if agent not in sources])

@@ -273,3 +273,14 @@ def test_a_new_episode_keeps_the_live_members_from_its_tick_0():
         stage.agent_token(agent, True)
     stage.renew()
     assert stage.members() == {"wiggle": Member(frozenset({"pull/wiggle"}))}
+
+
+def test_a_member_is_heard_only_on_its_own_keys():
+    """A message on pull/wiggle whose source names bend takes neither bend's place nor its
+    tick's: it is refused when the tick runs, and bend's real pull is handled."""
+    barrier = Barrier()
+    forged = Arrival(0, "pull/wiggle", pull(3, 9.0), "bend", 0)
+    real = Arrival(0, "pull/bend", pull(3), "bend", 0)
+    assert barrier.hold(forged, BEND_7, 0.0) and barrier.hold(real, BEND_7, 0.0)
+    tick, _, arrivals = barrier.next_ready(BEND)
+    assert tick == 3 and arrivals == [real] and barrier.refused == [forged]

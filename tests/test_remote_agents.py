@@ -1,8 +1,8 @@
-"""Agents that join a running episode and leave it (docs/protocol.md, Lockstep, 8), through
-a real router and real processes: the README's Wiggle, copied verbatim, started without
-`--wait-for` once the arm runs, takes part from the tick every stage agreed on; the same
-join tick gives the same goals, byte for byte, quiet and beside a CPU hog; stopped with
-Ctrl-C it leaves at a tick, and the episode goes on without it."""
+"""Remote agents through a real router and real processes (docs/protocol.md, Lockstep, 4
+and 8): the README's Wiggle, copied verbatim, started without `--wait-for` once the arm
+runs, takes part from the tick every stage agreed on; the same join tick gives the same
+goals, byte for byte, quiet and beside a CPU hog; stopped with Ctrl-C it leaves at a tick,
+and the episode goes on without it. A source forged on an agent's own key changes nothing."""
 
 from __future__ import annotations
 
@@ -23,6 +23,8 @@ import zenoh
 
 from agents.knowledge import load
 from tendril import bus, keys
+from tendril.lockstep import source_attachment
+from tendril.messages import Pull, encode
 from tests.conftest import ROOT, cpu_hog, free_endpoint, wait_for
 from tests.test_lockstep import README_AGENT, SHORT, Goals
 
@@ -224,3 +226,33 @@ def join_tick_when_logged(log: Path, timeout_s: float = 60.0) -> int:
     wait_for(lambda: log.exists() and "joins the lockstep" in log.read_text(), timeout_s,
              f"the join in {log}")
     return join_tick(log.read_text())
+
+
+def test_a_source_forged_on_a_remote_agents_own_key_changes_no_byte(network, tmp_path):
+    """While Wiggle (from tick 0) takes part, a stranger puts on Wiggle's own `pull/wiggle`
+    pulls of ticks 50-449 whose attachment names bend, as if bend had sent them there: a
+    stage hears a member only on its own keys, so each is dropped and counted, bend's real
+    pull takes its place, and the goals are those of the undisturbed episode."""
+    endpoint, client = network
+    digests = []
+    for forged in (False, True):
+        out = tmp_path / f"forged-{forged}"
+        goals = Goals(client)
+        launcher = arm(network, out, "--add", "tests.fixtures.wiggle")
+        try:
+            if forged:
+                clock = Clock(client)
+                clock.reaches(0)
+                clock.close()
+                for tick in range(50, 450):
+                    client.put(keys.pull("wiggle").on("arm0"),
+                               encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(9.0,) * 9)),
+                               attachment=source_attachment("bend", 0, {"pull/bend": 1}))
+            summary = ended(launcher, out)
+        finally:
+            launcher.kill()
+        digests.append(goals.digest(summary["ticks"]))
+        arbiter = (out / "logs" / "arbiter.log").read_text()
+        assert ("its source names bend, which sends nothing on it" in arbiter) == forged
+        assert "waiting" not in arbiter
+    assert digests[0] == digests[1]
