@@ -421,7 +421,8 @@ def holder(session: zenoh.Session, arm: str, name: str, attempts: int = 5) -> st
                 info = decode(AgentInfo, reply.ok.payload.to_bytes())
             except (AttributeError, BadPayload):
                 continue
-            return f"pid {info.pid} on host {info.host}"
+            if info.name == keys.agent_in(str(reply.ok.key_expr)) == name:
+                return f"pid {info.pid} on host {info.host}"
         time.sleep(0.5)
     return "its info does not answer"
 

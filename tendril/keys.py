@@ -113,6 +113,13 @@ def agent(name: str) -> str:
     return f"agents/{name}"
 
 
+def agent_in(key_expr: str) -> str:
+    """The agent an `agents/<name>/...` key (full or relative) names: who answered on it, a
+    reader's word for its identity, never the payload's alone (secure mode's access control
+    lets an agent answer only on its own)."""
+    return key_expr.split("agents/", 1)[1].split("/", 1)[0]
+
+
 def agent_info(name: str) -> Key:
     return Key(f"agents/{name}/info", m.AgentInfo)
 

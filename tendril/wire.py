@@ -191,7 +191,7 @@ class Wire:
                 answered = decode(JoinAnswer, reply.ok.payload.to_bytes())
             except (AttributeError, BadPayload):  # an error reply, or not an answer
                 continue
-            answers[str(reply.ok.key_expr).split("/agents/", 1)[1].split("/", 1)[0]] = answered
+            answers[keys.agent_in(str(reply.ok.key_expr))] = answered
         return answers
 
     def _answer_info(self, query: zenoh.Query) -> None:

@@ -233,7 +233,7 @@ def test_a_source_forged_on_a_remote_agents_own_key_changes_no_byte(network, tmp
     pulls of ticks 50-449 whose attachment names bend, as if bend had sent them there: a
     stage hears a member only on its own keys, so each is dropped and counted, bend's real
     pull takes its place, and the goals are those of the undisturbed episode."""
-    endpoint, client = network
+    _, client = network
     digests = []
     for forged in (False, True):
         out = tmp_path / f"forged-{forged}"

@@ -33,8 +33,9 @@ when no agent of that name is live (the live ones are listed).
 
 def list_agents(session: zenoh.Session, arm: str, timeout_s: float = 1.0,
                 priority: zenoh.Priority = zenoh.Priority.DEFAULT) -> list[AgentInfo]:
-    """Every live agent's info, by name; a live agent that does not answer gets pid -1.
-    The info query goes at `priority`."""
+    """Every live agent's info, by name; a live agent that does not answer gets pid -1. An
+    info is taken only from the key of the agent it names. The info query goes at
+    `priority`."""
     live = sorted(
         str(reply.ok.key_expr).rsplit("/", 1)[-1]
         for reply in session.liveliness().get(f"{keys.prefix(arm)}/{keys.AGENTS_ANY}",
@@ -49,7 +50,8 @@ def list_agents(session: zenoh.Session, arm: str, timeout_s: float = 1.0,
                 info = decode(AgentInfo, reply.ok.payload.to_bytes())
             except BadPayload:
                 continue
-            infos[info.name] = info
+            if info.name == keys.agent_in(str(reply.ok.key_expr)):  # else a forgery
+                infos[info.name] = info
     return [
         infos.get(name)
         or AgentInfo(name=name, pid=-1, host="?", publishes=(), subscribes=(), dropped_payloads=0)

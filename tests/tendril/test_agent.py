@@ -13,7 +13,7 @@ import zenoh
 from tendril import config, keys
 from tendril.__main__ import list_agents
 from tendril.agent import Agent, add_common_arguments
-from tendril.messages import BendCmd, Pull, decode, encode
+from tendril.messages import AgentInfo, BendCmd, Pull, decode, encode
 from tests.conftest import ROOT, wait_for
 
 FLOOD = 10_000
@@ -145,3 +145,23 @@ def test_a_misspelt_tunable_key_is_named_as_the_agent_is_made():
     add_common_arguments(parser)
     with pytest.raises(config.ConfigError, match=r"no config key 'controller\.restor_mm'"):
         Tuned(config.load(), parser.parse_args([]))
+
+
+def test_an_info_is_taken_from_the_key_of_the_agent_it_names(spawn, client):
+    """A stranger answering `agents/wiggle/info` with an AgentInfo naming the arbiter (pid
+    4242 on evil-host): `tendril agents` lists the arbiter with its own pid, every time."""
+    arbiter = spawn("agents.arbiter")
+    wait_for(lambda: (i := info_of(client, "arbiter")) and i.pid > 0, 30, "the arbiter's info")
+    forged = encode(AgentInfo(name="arbiter", pid=4242, host="evil-host", publishes=(),
+                              subscribes=(), dropped_payloads=0))
+    token = client.liveliness().declare_token(f"{keys.prefix('arm0')}/{keys.agent('wiggle')}")
+    fake = client.declare_queryable(keys.agent_info("wiggle").on("arm0"), lambda q: q.reply(
+        keys.agent_info("wiggle").on("arm0"), forged))
+    try:
+        for _ in range(5):
+            listed = {a.name: a for a in list_agents(client, "arm0")}
+            assert listed["arbiter"].pid == arbiter.pid and listed["arbiter"].host != "evil-host"
+            assert listed["wiggle"].pid == -1  # it answered as another: not taken
+    finally:
+        fake.undeclare()
+        token.undeclare()
