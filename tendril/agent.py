@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shlex
 import socket
 import sys
 import time
@@ -321,6 +322,7 @@ class Agent:
             dropped_payloads=sum(self.dropped.values()),
             zid=str(self.session.zid()),
             tunable=self.tunable,
+            command=command_line(),
         )
 
     # -- lifecycle -------------------------------------------------------------------
@@ -425,6 +427,14 @@ def holder(session: zenoh.Session, arm: str, name: str, attempts: int = 5) -> st
                 return f"pid {info.pid} on host {info.host}"
         time.sleep(0.5)
     return "its info does not answer"
+
+
+def command_line() -> str:
+    """This process's command as one would type it again: `python -m MODULE ARGS` (the
+    zygote's children too, whose `sys.argv` it sets so)."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    argv = ["python", "-m", spec.name, *sys.argv[1:]] if spec else sys.orig_argv
+    return shlex.join(argv)
 
 
 def one_line(text: str, limit: int) -> str:

@@ -307,8 +307,12 @@ class Dispatch:
 
     def take_join(self, ask: JoinAsk) -> JoinAnswer:
         """Another agent's ask to take part from tick `ask.from_tick`: taken, unless the
-        stage waits for one of its keys and has handled that tick already."""
+        stage waits for one of its keys and has handled that tick already. An ask taken back
+        (tick -1) is taken only for an agent whose token is not live: the joiner that could
+        not join, or a member lost that the launcher drops (--drop-lost)."""
         if ask.from_tick < 0:
+            if ask.agent in self.membership.agents:
+                return self._answer(False)
             self.membership.withdraw(ask.agent)
         elif ask.from_tick <= self.newest and self.membership.waits_for(ask.keys):
             return self._answer(False)

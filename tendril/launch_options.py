@@ -102,6 +102,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--stall", type=float, default=30.0, metavar="S",
                    help="lockstep: give up when no tick passes for S seconds, naming what the "
                    "stages wait for (default: %(default)s)")
+    p.add_argument("--drop-lost", action="store_true",
+                   help="lockstep: when a stall waits for an agent of another launcher or "
+                   "machine gone without a word, let the stages drop it and go on (summary.json "
+                   "says so in lost_members) instead of giving up")
     p.add_argument("--grace", type=float, default=2.0, metavar="S",
                    help="seconds between SIGTERM and SIGKILL on stop (default: %(default)s)")
     p.add_argument("--max-restarts", type=int, default=5,

@@ -49,6 +49,7 @@ from tendril.launch_options import (
     split_names,
 )
 from tendril.messages import Clock, EpisodeResult, Log, as_dict, decode
+from tendril.remotes import Remotes
 from tendril.zygote import FORKED, Zygote, die_with_parent
 
 COMPOSED = "composed"
@@ -261,6 +262,8 @@ class Launcher:
         """The newest lockstep tick, and when it came."""
         self.waiting: dict[str, str] = {}
         """Per agent, its newest warning that a tick waits for something."""
+        self.lost: list[dict[str, object]] = []
+        """The members dropped from the lockstep (--drop-lost): agent, and tick."""
         self.summarised = False
         self.disk_failure: DiskError | None = None
         """The first agent log that could not be written: it ends the run (`_supervise`)."""
@@ -321,6 +324,7 @@ class Launcher:
         # a peer, like the agents: it hears the episode's result over their direct links
         # also while the router is down (secure mode makes it a client of the router)
         session = self.session = bus.open_session(self.endpoint, "peer", sec)
+        self.remotes = Remotes(session, self.arm, self.names)
         where = (f"joined {self.args.connect}" if self.args.connect
                  else f"router on {self.listen}")
         how = f", secure as {sec.user} from {sec.dir}" if self.secure else ""
@@ -488,6 +492,7 @@ class Launcher:
         self.live_changes += 1
         if sample.kind == zenoh.SampleKind.PUT:
             self.live.add(name)
+            self.remotes.live(name)
         else:
             self.live.discard(name)
 
@@ -659,9 +664,20 @@ class Launcher:
         tick, since = self.clock
         if clock is None or clock.proc is None or now - since < self.args.stall:
             return
+        lost = self.remotes.lost(self.live, self.waiting.values())
+        if lost and self.args.drop_lost:
+            for name in lost:
+                took = self.remotes.drop(name)
+                self.lost.append({"agent": name, "tick": tick})
+                self.say(f"tendril: {name} dropped from the lockstep at tick {tick} "
+                         f"(--drop-lost), gone without a word; let go by "
+                         f"{', '.join(took) or 'no stage'}")
+            self.clock, self.waiting = (tick, now), {}
+            return
         waits = "; ".join(f"{agent}: {msg}" for agent, msg in sorted(self.waiting.items()))
+        resume = "".join(f"; {self.remotes.how_to_resume(name)}" for name in lost)
         raise LaunchError(f"the lockstep stalled: no tick for {self.args.stall:g} s after tick "
-                          f"{tick}; " + (waits or "no stage said what it waits for") +
+                          f"{tick}; " + (waits or "no stage said what it waits for") + resume +
                           f". See the agents' logs in {self.out / 'logs'}")
 
     def _check_result(self, result: EpisodeResult) -> None:
@@ -706,6 +722,8 @@ class Launcher:
         """summary.json in the episode's folder: the result and what it was a result of;
         with several episodes also a line of the run folder's episodes.jsonl."""
         summary = {**as_dict(result), **self._conditions()}
+        if self.lost:
+            summary["lost_members"] = self.lost
         write_atomic(self.out / "summary.json", json.dumps(summary, indent=2) + "\n")
         if self.several:
             try:

@@ -209,6 +209,8 @@ class AgentInfo(Message, kw_only=True):
     this agent (agents.reach takes `knowledge/best` only from the knowledge agent's)."""
     tunable: tuple[str, ...] = ()
     """The config keys (`controller.restore_mm`) it takes while it runs (`param/set`)."""
+    command: str = ""
+    """How it was started, as one would type it again: `python -m MODULE ARGS`."""
 
 
 class EpisodeBegin(Message, kw_only=True):

@@ -256,3 +256,52 @@ def test_a_source_forged_on_a_remote_agents_own_key_changes_no_byte(network, tmp
         assert ("its source names bend, which sends nothing on it" in arbiter) == forged
         assert "waiting" not in arbiter
     assert digests[0] == digests[1]
+
+
+@pytest.mark.parametrize("drop_lost", [False, True])
+def test_a_remote_agent_lost_without_a_word_is_named_or_dropped(network, mylab, tmp_path,
+                                                                drop_lost):
+    """The README's Wiggle, SIGKILLed 50 ticks after it joined and not resumed: the stages
+    wait for it, and after --stall the launcher ends the run naming the agent, its host and
+    the command that starts it again; with --drop-lost it has the stages let go of it, and
+    the episode ends with exit 0, its summary naming the member lost and the tick."""
+    _, client = network
+    clock = Clock(client)
+    out = tmp_path / "arm"
+    flags = ("--stall", "3", "--set", "controller.rotations=2",
+             *(("--drop-lost",) if drop_lost else ()))
+    launcher = arm(network, out, *flags)
+    try:
+        clock.reaches(50)
+        joiner = wiggle(network, mylab, tmp_path / "wiggle")
+        joined = join_tick_when_logged_of(joiner)
+        clock.reaches(joined + 50)
+        joiner.kill()
+        stdout = launcher.communicate(timeout=120)[0]
+    finally:
+        clock.close()
+        launcher.kill()
+    if not drop_lost:
+        assert launcher.returncode == 1, stdout
+        assert re.search(rf"the lockstep stalled: .*wiggle \(pid {joiner.pid} on host \S+\) is "
+                         r"gone without a word: start it again there with `python -m "
+                         r"mylab\.wiggle --connect \S+ --run-dir \S+ --resume`", stdout), stdout
+        assert not (out / "summary.json").exists()
+        return
+    assert launcher.returncode == 0, stdout
+    summary = json.loads((out / "summary.json").read_text())
+    ((lost,),) = [summary["lost_members"]]
+    assert lost["agent"] == "wiggle" and joined + 50 <= lost["tick"] < summary["ticks"], lost
+    assert f"wiggle dropped from the lockstep at tick {lost['tick']} (--drop-lost)" in stdout
+    ticks = wiggle_ticks(out)
+    assert ticks == list(range(joined, lost["tick"])), (ticks[-3:], lost)
+
+
+def join_tick_when_logged_of(proc: subprocess.Popen, timeout_s: float = 60.0) -> int:
+    """The join tick a running agent logs, read from its output as it comes."""
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    wait_for(lambda: any("joins the lockstep" in line for line in lines), timeout_s,
+             "the agent's join")
+    return join_tick("".join(lines))

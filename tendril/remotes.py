@@ -1,0 +1,77 @@
+"""The agents of other processes that a launcher's episode may wait for (docs/protocol.md,
+Lockstep, 4 and 8): what each said of itself once live (its info: pid, host, command), so
+that a stall names a member lost without a word, where it ran and how to start it again;
+and, with the launcher's `--drop-lost`, the lockstep let go of it.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+from collections.abc import Collection, Iterable
+
+import zenoh
+
+from tendril import keys
+from tendril.messages import AgentInfo, BadPayload, JoinAnswer, JoinAsk, decode, encode
+
+ASK_S = 2.0
+"""How long an info's or a drop's answers are waited for."""
+
+
+class Remotes:
+    """The other launchers' and machines' agents seen live on the arm."""
+
+    def __init__(self, session: zenoh.Session, arm: str, own: Collection[str]) -> None:
+        self.session = session
+        self.arm = arm
+        self.own = own
+        self.infos: dict[str, AgentInfo] = {}
+        self._lock = threading.Lock()
+
+    def live(self, name: str) -> None:
+        """Agent `name` is live: ask it who it is, unless it is the launcher's own."""
+        if name in self.own:
+            return
+
+        def keep(reply: zenoh.Reply) -> None:
+            try:
+                info = decode(AgentInfo, reply.ok.payload.to_bytes())
+            except (AttributeError, BadPayload):
+                return
+            if info.name == keys.agent_in(str(reply.ok.key_expr)) == name:
+                with self._lock:
+                    self.infos[name] = info
+
+        self.session.get(keys.agent_info(name).on(self.arm),
+                         zenoh.handlers.Callback(keep, indirect=False), timeout=ASK_S)
+
+    def lost(self, live: Collection[str], waiting: Iterable[str]) -> list[str]:
+        """The remote agents seen live, gone now, that a stage's waiting line names."""
+        said = " ".join(waiting)
+        with self._lock:
+            return sorted(n for n in self.infos
+                          if n not in live and re.search(rf"\b{re.escape(n)}\b", said))
+
+    def how_to_resume(self, name: str) -> str:
+        info = self.infos[name]
+        command = info.command + ("" if "--resume" in info.command.split() else " --resume")
+        return (f"{name} (pid {info.pid} on host {info.host}) is gone without a word: start it "
+                f"again there with `{command}`, or give --drop-lost to go on without it")
+
+    def drop(self, name: str) -> list[str]:
+        """Every stage asked to let go of `name` (its join taken back); those that did."""
+        ask = JoinAsk(agent=name, from_tick=-1, keys=())
+        took = []
+        for reply in self.session.get(f"{keys.prefix(self.arm)}/{keys.AGENT_JOIN_ANY.expr}",
+                                      payload=encode(ask), target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE,
+                                      timeout=ASK_S):
+            try:
+                if decode(JoinAnswer, reply.ok.payload.to_bytes()).taken:
+                    took.append(keys.agent_in(str(reply.ok.key_expr)))
+            except (AttributeError, BadPayload):
+                continue
+        with self._lock:
+            self.infos.pop(name, None)
+        return sorted(took)
