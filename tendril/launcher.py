@@ -262,6 +262,8 @@ class Launcher:
         """The newest lockstep tick, and when it came."""
         self.waiting: dict[str, str] = {}
         """Per agent, its newest warning that a tick waits for something."""
+        self.router_gone: float | None = None
+        """When the router this launcher joined (--connect) was found gone."""
         self.lost: list[dict[str, object]] = []
         """The members dropped from the lockstep (--drop-lost): agent, and tick."""
         self.summarised = False
@@ -645,6 +647,7 @@ class Launcher:
                 raise LaunchError(f"no episode result within {self.args.timeout:g} s; "
                                   f"see the agents' logs in {self.out / 'logs'}")
             self._check_stall(now)
+            self._check_router(now)
             time.sleep(POLL_S)
         self.say("tendril: stopping")
         return 0
@@ -679,6 +682,25 @@ class Launcher:
         raise LaunchError(f"the lockstep stalled: no tick for {self.args.stall:g} s after tick "
                           f"{tick}; " + (waits or "no stage said what it waits for") + resume +
                           f". See the agents' logs in {self.out / 'logs'}")
+
+    def _check_router(self, now: float) -> None:
+        """A launcher that joined another's router (--connect) says when it is gone, and
+        gives up when it is not back within --stall seconds (its launcher may come back,
+        resumed, meanwhile)."""
+        if not self.args.connect:
+            return
+        if self.session.info.routers_zid():
+            if self.router_gone is not None:
+                self.say(f"tendril: the router at {self.args.connect} is back")
+            self.router_gone = None
+        elif self.router_gone is None:
+            self.router_gone = now
+            self.say(f"tendril: the router at {self.args.connect} is gone; waiting "
+                     f"{self.args.stall:g} s for it to come back (its launcher resumed)")
+        elif now - self.router_gone > self.args.stall:
+            raise LaunchError(f"the router at {self.args.connect} has been gone for "
+                              f"{self.args.stall:g} s: is the arm's launcher still running "
+                              f"there? Start this one again once it is")
 
     def _check_result(self, result: EpisodeResult) -> None:
         """A lockstep episode that ran no tick has no result to report."""

@@ -305,3 +305,32 @@ def join_tick_when_logged_of(proc: subprocess.Popen, timeout_s: float = 60.0) ->
     wait_for(lambda: any("joins the lockstep" in line for line in lines), timeout_s,
              "the agent's join")
     return join_tick("".join(lines))
+
+
+def test_a_joining_launcher_whose_router_is_gone_says_so_and_exits(mylab, tmp_path):
+    """The arm's launcher, with its router, killed under a second launcher that joined it:
+    the second says the router is gone, waits --stall seconds for it, then exits 1 saying
+    what to check, its agent stopped."""
+    endpoint = free_endpoint()
+    first = subprocess.Popen(
+        [sys.executable, "launch.py", "--sim", "--listen", endpoint, "--out",
+         str(tmp_path / "arm"), "--quiet", "--no-figure", *SHORT, "--set",
+         "controller.rotations=50"], cwd=ROOT, text=True, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT)
+    second = subprocess.Popen(
+        [sys.executable, str(ROOT / "launch.py"), "--sim", "--connect", endpoint, "--only",
+         "", "--add", "mylab.wiggle", "--stall", "3", "--out", str(tmp_path / "second")],
+        cwd=mylab, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
+    try:
+        wait_for(lambda: (tmp_path / "second" / "logs" / "wiggle.log").exists() and "joins the "
+                 "lockstep" in (tmp_path / "second" / "logs" / "wiggle.log").read_text(), 60,
+                 "wiggle's join")
+        first.kill()
+        stdout = second.communicate(timeout=60)[0]
+    finally:
+        first.kill()
+        second.kill()
+    assert second.returncode == 1, stdout
+    assert f"the router at {endpoint} is gone; waiting 3 s" in stdout
+    assert f"the router at {endpoint} has been gone for 3 s" in stdout
