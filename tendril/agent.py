@@ -301,13 +301,14 @@ class Agent:
         self.exit_code = 1
         self.stop()
 
-    def drop(self, key: str, reason: str) -> None:
+    def drop(self, key: str, reason: str, count: int = 1) -> None:
         """Count a message on `key` that is not taken (malformed, or refused by a rule of
-        the agent's: the simulator's disturbance bounds) and log it in one short line: the
-        first LOG_FIRST_DROPS per key, then every LOG_DROPS_EVERY-th."""
-        self.dropped[key] += 1
+        the agent's: the simulator's disturbance bounds), or `count` of them, and log it in
+        one short line: the first LOG_FIRST_DROPS per key, then every LOG_DROPS_EVERY-th."""
+        before = self.dropped[key]
+        self.dropped[key] += count
         n = self.dropped[key]
-        if n <= LOG_FIRST_DROPS or n % LOG_DROPS_EVERY == 0:
+        if n <= LOG_FIRST_DROPS or n // LOG_DROPS_EVERY > before // LOG_DROPS_EVERY:
             self.log.warning("dropped payload #%d on %s: %s", n, one_line(key, 80),
                              one_line(reason, LOG_REASON_CHARS))
 

@@ -316,6 +316,11 @@ class Network:
     agent hears is about 1 kB (sim/truth with its 31 backbone points and one target; 3.5 kB
     with 64 targets); a log line with a traceback a few kB: 64 KiB leaves them 20 times
     that, and keeps a flood of large payloads from costing an agent time to unpack."""
+    inbox_per_key: int = 1000
+    """At most this many messages of one key (in secure mode, of one publisher) wait for an
+    agent; beyond, they are dropped and counted (docs/security.md): a flood leaves neither
+    memory behind nor the other keys' messages waiting. In lockstep a key has one or two
+    waiting."""
 
 
 @dataclass(frozen=True)
@@ -518,6 +523,7 @@ def _checked(cfg: Config, where: str) -> Config:
         "arbiter.lockstep_window": cfg.arbiter.lockstep_window,
         "arbiter.join_ahead_ticks": cfg.arbiter.join_ahead_ticks,
         "network.max_payload_bytes": cfg.network.max_payload_bytes,
+        "network.inbox_per_key": cfg.network.inbox_per_key,
         "mujoco.links_per_unit": cfg.mujoco.links_per_unit,
         "mujoco.timestep_s": cfg.mujoco.timestep_s,
         "mujoco.unit_mass_kg": cfg.mujoco.unit_mass_kg,

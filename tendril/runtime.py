@@ -212,6 +212,8 @@ class Runtime:
                 for handler in list(old.log.handlers):
                     old.log.removeHandler(handler)
             self._work = deque(w for w in self._work if w[0] not in retired)
+            for old in retired:
+                old.dispatch.wire.inbox.clear()  # what waited for it is let go
             self._routes.clear()
             fresh = []
             for old, cfg, begin, _ in asked.values():
@@ -257,6 +259,7 @@ class Runtime:
 def _look(agent: Agent, now: float) -> None:
     agent.dispatch.members()  # follows the TickDones of a member that just came
     agent.dispatch.warn_if_waiting(now)
+    agent.dispatch.wire.report_overflow()
 
 
 def serve(agents: Sequence[Agent], composed: bool = False) -> int:

@@ -49,6 +49,7 @@ class Wire:
         """The TickDone subscriber of each member followed."""
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list = []
+        self.inbox = Inbox(agent.cfg.network.inbox_per_key)
 
     def declare(self) -> None:
         """Everything but the agent token, which says the agent is live (`live`)."""
@@ -136,23 +137,37 @@ class Wire:
 
     def _input(self, slot: int, key: keys.Key) -> zenoh.handlers.Callback:
         """The callback of an input's subscriber: the sample to the dispatch of the agent
-        this wire serves (a new episode's, once it is made anew)."""
-        run = self.runtime.run
+        this wire serves (a new episode's, once it is made anew), unless its key's inbox is
+        full (`Inbox`)."""
+        run, inbox = self.runtime.run, self.inbox
         limit = self.agent.cfg.network.max_payload_bytes
         relative = None if "*" in key.expr else key.expr
         prefix_len = len(self.prefix) + 1
 
         def on_sample(sample: zenoh.Sample) -> None:
             heard = relative or str(sample.key_expr)[prefix_len:]
+            if not inbox.take(heard):
+                return
             agent = self.agent
             if (size := len(sample.payload)) > limit:
-                run(agent, agent.dispatch.receive, slot, heard, size, None)
+                run(agent, self._receive, slot, heard, size, None)
                 return
             attachment = sample.attachment
-            run(agent, agent.dispatch.receive, slot, heard, sample.payload.to_bytes(),
+            run(agent, self._receive, slot, heard, sample.payload.to_bytes(),
                 attachment.to_bytes() if attachment is not None else None)
 
         return _direct(on_sample)
+
+    def _receive(self, slot: int, key: str, payload: bytes | int, attachment: bytes | None
+                 ) -> None:
+        self.inbox.done(key)
+        self.agent.dispatch.receive(slot, key, payload, attachment)
+
+    def report_overflow(self) -> None:
+        """Count and log what full inboxes dropped since the last report."""
+        for key, n in self.inbox.overflowed().items():
+            self.agent.drop(key, f"{n} messages beyond network.inbox_per_key "
+                            f"({self.inbox.limit}) waiting on it: not read", count=n)
 
     def _agent_token(self, sample: zenoh.Sample) -> None:
         name, live = str(sample.key_expr).rsplit("/", 1)[1], sample.kind == zenoh.SampleKind.PUT
@@ -224,6 +239,7 @@ class Wire:
         the handler fails on is answered with the error."""
         def answer(query: zenoh.Query) -> None:
             def handle() -> None:
+                self.inbox.done(asked)
                 try:
                     getattr(self.agent, handler)(query)
                 except Exception as e:
@@ -232,8 +248,13 @@ class Wire:
                     if not isinstance(e, ValueError):
                         self.agent.log.warning("query %s not answered: %s", query.selector, e)
 
-            self.runtime.run(self.agent, handle)
+            if self.inbox.take(asked):
+                self.runtime.run(self.agent, handle)
+            else:
+                query.reply_err(f"busy: {self.inbox.limit} queries wait already")
+                query.drop()
 
+        asked = f"query:{handler}"
         return answer
 
 
@@ -247,3 +268,38 @@ def _direct(fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
     link delivered them (zenoh's default runs every subscriber on a thread of its own,
     which reorders messages of different keys, even from one sender)."""
     return zenoh.handlers.Callback(fn, indirect=False)
+
+
+class Inbox:
+    """How many messages of each key wait for the agent, at most `limit` each (config
+    network.inbox_per_key); one beyond is not taken, and counted (`overflowed`). Taken on
+    Zenoh's threads, done under the process's lock."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._waiting: dict[str, int] = {}
+        self._over: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def take(self, key: str) -> bool:
+        with self._lock:
+            if (n := self._waiting.get(key, 0)) >= self.limit:
+                self._over[key] = self._over.get(key, 0) + 1
+                return False
+            self._waiting[key] = n + 1
+            return True
+
+    def done(self, key: str) -> None:
+        with self._lock:
+            if (n := self._waiting.pop(key, 0) - 1) > 0:
+                self._waiting[key] = n
+
+    def clear(self) -> None:
+        with self._lock:
+            self._waiting.clear()
+
+    def overflowed(self) -> dict[str, int]:
+        """Per key, how many were not taken since the last call."""
+        with self._lock:
+            over, self._over = self._over, {}
+            return over

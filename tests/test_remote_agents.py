@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -31,6 +32,7 @@ from tests.test_lockstep import README_AGENT, SHORT, Goals
 pytestmark = pytest.mark.timeout(600)
 
 WIGGLE_PULL_MM = (1.0,) + (0.0,) * 8
+BLOCK = zenoh.CongestionControl.BLOCK
 
 
 @pytest.fixture(scope="module")
@@ -334,3 +336,65 @@ def test_a_joining_launcher_whose_router_is_gone_says_so_and_exits(mylab, tmp_pa
     assert second.returncode == 1, stdout
     assert f"the router at {endpoint} is gone; waiting 3 s" in stdout
     assert f"the router at {endpoint} has been gone for 3 s" in stdout
+
+
+FLOOD_S = 3.0
+
+
+def rss_mb(pid: int) -> float:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(re.search(r"VmRSS:\s+(\d+) kB", status).group(1)) / 1024
+
+
+def test_a_flood_on_a_remote_agents_own_key_leaves_no_memory_behind_nor_a_byte_changed(
+        network, tmp_path):
+    """While Wiggle takes part, a stranger puts valid pulls of no tick on `pull/wiggle` as
+    fast as one session can for 3 s (each delivered: congestion control BLOCK): every stage
+    drops and counts them, and the goals are those of the undisturbed episode; the arbiter
+    and the knowledge agent end within 20% of their memory before the flood. (Their inbox's
+    bound is shown on a slow agent: tests/tendril/test_agent.py.)"""
+    _, client = network
+    digests = []
+    for flood in (False, True):
+        out = tmp_path / f"flood-{flood}"
+        goals = Goals(client)
+        clock = Clock(client)
+        launcher = arm(network, out, "--add", "tests.fixtures.wiggle", "--set",
+                       "controller.rotations=2")
+        try:
+            if flood:
+                clock.reaches(50)
+                pids = started_pids(out, ("arbiter", "knowledge"))
+                assert len(pids) == 2, pids
+                before = {name: rss_mb(pid) for name, pid in pids.items()}
+                pull = encode(Pull(pull_mm=(2.0,) * 9))
+                publisher = client.declare_publisher(keys.pull("wiggle").on("arm0"),
+                                                     congestion_control=BLOCK)
+                end, sent = time.monotonic() + FLOOD_S, 0
+                while time.monotonic() < end:
+                    for _ in range(1000):
+                        publisher.put(pull)
+                    sent += 1000
+                publisher.undeclare()
+                clock.reaches(clock.tick + 20)
+                after = {name: rss_mb(pid) for name, pid in pids.items()}
+            summary = ended(launcher, out)
+        finally:
+            clock.close()
+            launcher.kill()
+        digests.append(goals.digest(summary["ticks"]))
+    assert digests[0] == digests[1]
+    for name in ("arbiter", "knowledge"):
+        assert after[name] <= 1.2 * before[name], (name, before, after, sent)
+    assert "drives no stage" in (out / "logs" / "arbiter.log").read_text()
+
+
+def started_pids(out: Path, names: tuple[str, ...]) -> dict[str, int]:
+    """The pids of the agents `names` of the launcher writing to `out`, from their logs."""
+    found = {}
+    for name in names:
+        log = out / "logs" / f"{name}.log"
+        if log.exists() and (m := re.search(rf"{name} live on \S+ \(pid (\d+)\)",
+                                             log.read_text())):
+            found[name] = int(m.group(1))
+    return found

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -17,6 +18,13 @@ from tendril.messages import AgentInfo, BendCmd, Pull, decode, encode
 from tests.conftest import ROOT, wait_for
 
 FLOOD = 10_000
+SLOW_CONFIG = ROOT / "tests" / "fixtures" / "inbox_100.toml"
+
+
+def rss_mb(pid: int) -> float:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(next(line for line in status.splitlines() if line.startswith("VmRSS:"))
+               .split()[1]) / 1024
 
 
 def malformed(i: int) -> bytes:
@@ -165,3 +173,23 @@ def test_an_info_is_taken_from_the_key_of_the_agent_it_names(spawn, client):
     finally:
         fake.undeclare()
         token.undeclare()
+
+
+def test_a_flood_waits_for_an_agent_only_up_to_its_inbox_and_leaves_no_memory_behind(
+        spawn, client):
+    """100,000 valid bend commands put at once on an agent that takes 2 ms over each: at
+    most network.inbox_per_key (100 here) wait for it, the rest are dropped and counted,
+    its memory stays within 20% of what it was, and it still answers its info."""
+    agent = spawn("tests.fixtures.slow", "--config", str(SLOW_CONFIG))
+    before = wait_for(lambda: (i := info_of(client, "slow")) and i, 15, "the slow agent")
+    rss = rss_mb(agent.pid)
+    cmd = encode(BendCmd(direction_rad=0.0, amplitude_mm=1.0, source="flood"))
+    publisher = client.declare_publisher(keys.BEND_CMD.on("arm0"),
+                                         congestion_control=zenoh.CongestionControl.BLOCK)
+    for _ in range(100_000):
+        publisher.put(cmd)
+    after = wait_for(lambda: (i := info_of(client, "slow")) and i.dropped_payloads > 90_000
+                     and i, 60, "the flood's drops counted")
+    assert before.dropped_payloads == 0 and after.dropped_payloads <= 100_000
+    assert rss_mb(agent.pid) <= 1.2 * rss, (rss, rss_mb(agent.pid))
+    assert agent.poll() is None
