@@ -8,7 +8,8 @@ zenoh-python's, the realtime chain against a raw chain of the same processes, lo
 ticks per second against the raw zenoh-python replay of the same processes and messages
 per tick (benchmarks/traffic.py, recorded from the default episode and replayed in turns
 with it) and against the same agents composed in one process, with and without the Rerun
-bridge and with 1, 4 and 8 extra user agents; the kinematics, one pull vector against a
+bridge and with 1, 4 and 8 extra user agents, and with one behind a link delayed 0, 1, 5
+and 20 ms each way (benchmarks/delay_proxy.py); the kinematics, one pull vector against a
 batch; the experiments' trials per minute of the default trial; memory per agent; the time
 from the launcher's start to tick 0; the ticks' rate with each of a stranger's attacks on
 against off (benchmarks/defence.py). Each row says its target and by how much it is
@@ -35,6 +36,7 @@ import numpy as np
 
 from benchmarks import defence, lockstep, network, traffic
 from benchmarks.bench_experiments import protocol, trials_per_minute
+from benchmarks.delay_proxy import DelayProxy, parse_endpoint
 from tendril import bus, config, kinematics
 from tendril.messages import MOTORS, MotorState, as_dict, decode, encode
 
@@ -235,6 +237,32 @@ def table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+DELAYS_MS = (0.0, 1.0, 5.0, 20.0)
+
+
+def remote_rows(endpoint: str, say: Callable[[str], None]) -> list[Row]:
+    """The default episode with one user agent behind a link delayed D ms each way
+    (benchmarks/delay_proxy.py), which every tick waits for: against the rate the delay
+    dictates, one round trip a tick added to the tick of the undelayed link."""
+    rates = {}
+    for delay_ms in DELAYS_MS:
+        say(f"lockstep episode, one remote agent {delay_ms:g} ms away each way")
+        proxy = DelayProxy(parse_endpoint(endpoint), delay_ms / 1000.0)
+        try:
+            rates[delay_ms] = lockstep.episode(endpoint, "--without", "rerun_bridge",
+                                               extra_agents=1,
+                                               extra_via=proxy.endpoint).ticks_per_s
+        finally:
+            proxy.close()
+    rows = []
+    for delay_ms, per_s in rates.items():
+        dictated = 1.0 / (1.0 / rates[0.0] + 2 * delay_ms / 1000.0)
+        rows.append(Row(f"lockstep ticks/s, a remote agent {delay_ms:g} ms one-way away",
+                        per_s, "ticks/s", f"dictated by the delay: {dictated:.0f}/s",
+                        per_s / dictated))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=1,
@@ -257,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rows = hops(endpoint, args.hops, say)
         rows += episodes(endpoint, args.runs, say)
+        rows += remote_rows(endpoint, say)
         if not args.skip_defence:
             rows += defence_rows(endpoint, say)
     finally:

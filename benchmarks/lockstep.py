@@ -50,8 +50,11 @@ class Episode:
         return self.ticks / self.wall_s
 
 
-def episode(endpoint: str, *flags: str, extra_agents: int = 0) -> Episode:
-    """One episode on the router at `endpoint`, with these launch.py flags."""
+def episode(endpoint: str, *flags: str, extra_agents: int = 0, extra_via: str | None = None
+            ) -> Episode:
+    """One episode on the router at `endpoint`, with these launch.py flags, and
+    `extra_agents` user agents joined from outside the launcher (as clients of `extra_via`,
+    a delay proxy to the router, if given)."""
     clock = _FirstTick(endpoint)
     extras = [f"extra{i}" for i in range(extra_agents)]
     wait_for = ["--wait-for", ",".join(extras)] if extras else []
@@ -64,7 +67,8 @@ def episode(endpoint: str, *flags: str, extra_agents: int = 0) -> Episode:
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         helpers = [subprocess.Popen(
             [sys.executable, "-m", "benchmarks.extra_agent", "--name", name, "--connect",
-             endpoint, "--run-dir", folder, "--log-level", "WARNING"], cwd=ROOT,
+             extra_via or endpoint, *(("--mode", "client") if extra_via else ()), "--run-dir",
+             folder, "--log-level", "WARNING"], cwd=ROOT,
             stdout=subprocess.DEVNULL) for name in extras]
         memory = _Memory(launcher.pid)
         clock.then, clock.ended = memory.mark, memory.mark_end

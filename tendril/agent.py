@@ -187,9 +187,11 @@ class Declarations:
     tick), nor a timer's."""
 
     @classmethod
-    def of(cls, agent: type[Agent], cfg: config.Config) -> Declarations:
+    def of(cls, agent: Agent, cfg: config.Config) -> Declarations:
+        """An agent's, from its class's marks and its `publishes` (which an instance may
+        set before `Agent.__init__`: a key named after `--name`)."""
         d = cls()
-        for attr, mark, value in _marked(agent, "_tendril_input", "_tendril_tick",
+        for attr, mark, value in _marked(type(agent), "_tendril_input", "_tendril_tick",
                                          "_tendril_timer", "_tendril_answer"):
             if mark == "_tendril_input":
                 key, out, immediate = value
@@ -238,7 +240,7 @@ class Agent:
         self.log = logging.getLogger(self.name)
         self.dropped: Counter[str] = Counter()
         self.handler_errors = 0
-        self.declared = Declarations.of(type(self), cfg)
+        self.declared = Declarations.of(self, cfg)
         self.tick = -1
         """The tick being handled; -1 outside lockstep."""
         self.session: zenoh.Session | None = None

@@ -23,6 +23,7 @@ import pytest
 import zenoh
 
 from agents.knowledge import load
+from benchmarks.delay_proxy import DelayProxy, parse_endpoint
 from tendril import bus, keys
 from tendril.lockstep import source_attachment
 from tendril.messages import Pull, encode
@@ -87,11 +88,13 @@ def arm(network, out: Path, *args: str) -> subprocess.Popen:
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
-def wiggle(network, mylab: Path, run_dir: Path, *args: str) -> subprocess.Popen:
-    """The README's Wiggle alone, as `python -m mylab.wiggle --connect ...` runs it."""
+def wiggle(network, mylab: Path, run_dir: Path, *args: str, connect: str | None = None
+           ) -> subprocess.Popen:
+    """The README's Wiggle alone, as `python -m mylab.wiggle --connect ...` runs it (to the
+    network's router, or to `connect`)."""
     endpoint, _ = network
     return subprocess.Popen(
-        [sys.executable, "-m", "mylab.wiggle", "--connect", endpoint, "--run-dir",
+        [sys.executable, "-m", "mylab.wiggle", "--connect", connect or endpoint, "--run-dir",
          str(run_dir), *args], cwd=mylab, text=True, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
 
@@ -398,3 +401,29 @@ def started_pids(out: Path, names: tuple[str, ...]) -> dict[str, int]:
                                              log.read_text())):
             found[name] = int(m.group(1))
     return found
+
+
+def test_a_remote_agent_behind_a_slow_link_changes_no_byte(network, mylab, tmp_path):
+    """The README's Wiggle as a client whose link to the router is delayed 5 ms each way
+    (benchmarks/delay_proxy.py), held for from tick 0 (--wait-for): the episode is slower
+    by what the delay dictates, and its goals are those of Wiggle on the loopback."""
+    endpoint, client = network
+    digests = []
+    for delay_ms in (0.0, 5.0):
+        proxy = DelayProxy(parse_endpoint(endpoint), delay_ms / 1000.0)
+        out = tmp_path / f"delay-{delay_ms:g}"
+        goals = Goals(client)
+        joiner = wiggle(network, mylab, tmp_path / f"wiggle-{delay_ms:g}", "--mode", "client",
+                        connect=proxy.endpoint)
+        launcher = arm(network, out, "--wait-for", "wiggle")
+        try:
+            summary = ended(launcher, out)
+        finally:
+            launcher.kill()
+            stopped(joiner)
+            proxy.close()
+        assert wiggle_ticks(out) == list(range(summary["ticks"] - 1))
+        if delay_ms:  # a tick waits for a round trip to Wiggle: load only makes it slower
+            assert summary["ticks"] / summary["wall_s"] <= 1000.0 / (2 * delay_ms), summary
+        digests.append(goals.digest(summary["ticks"]))
+    assert digests[0] == digests[1]
