@@ -51,7 +51,7 @@ import msgspec
 
 from tendril import keys
 from tendril.config import Arbiter
-from tendril.messages import Message, Sent, TickDone
+from tendril.messages import JoinAnswer, Message, Sent, TickDone
 
 SOURCE_SEP = "#"
 AGAIN = b"#again"
@@ -469,6 +469,53 @@ class Membership:
         to be live."""
         with self._lock:
             return sorted(a for a in self._joined if a not in self.agents)
+
+
+class Joining:
+    """An agent's asks to join the lockstep (docs/protocol.md, Lockstep, 8), as a rule: from
+    each ask's answers, whether the tick asked is agreed, else the tick to ask next."""
+
+    def __init__(self, wanted: int | None, ahead: int) -> None:
+        self.wanted = wanted
+        """--join-at: that tick or none."""
+        self.ahead = ahead
+        self.tick = wanted or 0
+        """The tick to ask for."""
+        self.agreed = False
+        self.refused = False
+        self.why = ""
+        """What stood in the way of the last ask."""
+
+    def heard(self, answers: Mapping[str, JoinAnswer], live: Collection[str],
+              here: Collection[str]) -> bool:
+        """The answers of an ask, by agent: agreed once every `live` agent and every member
+        one names (but those `here`, of the asker's process) has taken it. A stage that
+        refused names its newest tick, and the next ask is `ahead` after the newest any
+        answer names, unless the tick was `wanted` (then asking again cannot help)."""
+        refused = sorted(n for n, a in answers.items() if not a.taken)
+        named = {m for a in answers.values() for m in a.members}
+        unheard = sorted((set(live) | named) - set(answers) - set(here))
+        self.refused = bool(refused)
+        if refused:
+            newest = max(answers[n].newest for n in refused)
+            self.why = f"{', '.join(refused)} handled tick {newest} already"
+            if self.wanted is None:
+                self.tick = max(a.newest for a in answers.values()) + self.ahead
+        elif unheard:
+            self.why = f"{', '.join(unheard)} did not answer (stalled, or being resumed?)"
+        self.agreed = not refused and not unheard
+        return self.agreed
+
+    @property
+    def hopeless(self) -> bool:
+        return self.refused and self.wanted is not None
+
+    def failure(self, agent: str, asks: int) -> str:
+        if self.hopeless:
+            return (f"{agent} cannot join the lockstep at tick {self.wanted} (--join-at): "
+                    f"{self.why}; give a later tick, or no --join-at to join at the next one "
+                    f"it can")
+        return f"{agent} could not join the lockstep in {asks} asks: {self.why}"
 
 
 def matches(expr: str, key: str) -> bool:

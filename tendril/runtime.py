@@ -41,6 +41,7 @@ from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, Agent, Fatal, NameTaken, Tim
 from tendril.dispatch import TICK_DONE
 from tendril.files import DiskError
 from tendril.journal import JournalError
+from tendril.lockstep import Joining
 from tendril.messages import BadPayload, EpisodeBegin, JoinAsk, Log, decode, encode
 from tendril.wire import Wire
 
@@ -333,53 +334,33 @@ def _start(agent: Agent, first: bool = True, colocated: Sequence[Agent] = ()) ->
 
 def _join(agent: Agent, colocated: Sequence[Agent]) -> None:
     """Take part in the lockstep (docs/protocol.md, Lockstep, 8): ask every agent of the
-    other processes to wait for this one from a tick (0, or --join-at) until every live one
-    and every member one names has taken it; one that has handled that tick already says
-    its newest, and the ask goes again for `arbiter.join_ahead_ticks` ticks after the
-    newest. Then wait for those that answered, from their own joins, and introduce this
-    agent and those of its process to each other (they start together). Fatal, with the
-    ask taken back, when it cannot."""
-    dispatch, wanted = agent.dispatch, agent.args.join_at
+    other processes to wait for this one from a tick until it is agreed (`Joining`); then
+    wait for those that answered, from their own joins, and introduce this agent and those
+    of its process to each other (they start together). Fatal, with the ask taken back,
+    when it cannot."""
+    dispatch = agent.dispatch
     published = tuple(sorted(dispatch.stage.outbox.outputs))
     if not published and not dispatch.membership.waited:
         return
     here = {agent.name, *(a.name for a in colocated)}
-    tick, why = wanted or 0, ""
+    joining = Joining(agent.args.join_at, agent.cfg.arbiter.join_ahead_ticks)
     for _ in range(JOIN_ASKS):
         answers = dispatch.wire.ask_join(
-            JoinAsk(agent=agent.name, from_tick=tick, keys=published), JOIN_TIMEOUT_S)
-        refused = sorted(n for n, a in answers.items() if not a.taken)
-        named = {m for a in answers.values() for m in a.members}
-        unheard = sorted((dispatch.membership.agents | named) - set(answers) - here)
-        if refused:
-            why = f"{', '.join(refused)} handled tick " \
-                  f"{max(answers[n].newest for n in refused)} already"
-            if wanted is not None:
-                break
-            tick = max(a.newest for a in answers.values()) + agent.cfg.arbiter.join_ahead_ticks
-        elif unheard:
-            why = f"{', '.join(unheard)} did not answer in {JOIN_TIMEOUT_S:g} s (stalled, or " \
-                  f"being resumed?)"
-        else:
+            JoinAsk(agent=agent.name, from_tick=joining.tick, keys=published), JOIN_TIMEOUT_S)
+        if joining.heard(answers, dispatch.membership.agents, here) or joining.hopeless:
             break
-    else:
-        wanted = None
-    if refused or unheard:
+    if not joining.agreed:
         dispatch.wire.ask_join(JoinAsk(agent=agent.name, from_tick=-1, keys=published),
                                JOIN_TIMEOUT_S)
-        if wanted is not None:
-            raise Fatal(f"{agent.name} cannot join the lockstep at tick {wanted} (--join-at): "
-                        f"{why}; give a later tick, or no --join-at to join at the next one "
-                        f"it can")
-        raise Fatal(f"{agent.name} could not join the lockstep in {JOIN_ASKS} asks: {why}")
+        raise Fatal(joining.failure(agent.name, JOIN_ASKS))
     for name, answer in answers.items():
         dispatch.membership.join(name, answer.since, answer.keys)
     for peer in colocated:
-        peer.dispatch.membership.join(agent.name, tick, published)
+        peer.dispatch.membership.join(agent.name, joining.tick, published)
         dispatch.membership.join(peer.name, peer.dispatch.joined_at,
                                  peer.dispatch.stage.outbox.outputs)
-    dispatch.join_at(tick)
-    agent.log.info("joins the lockstep at tick %d", tick)
+    dispatch.join_at(joining.tick)
+    agent.log.info("joins the lockstep at tick %d", joining.tick)
 
 
 def _finish(agent: Agent) -> None:

@@ -9,6 +9,7 @@ from tendril.lockstep import (
     Arrival,
     Barrier,
     Join,
+    Joining,
     Member,
     Membership,
     Outbox,
@@ -19,7 +20,16 @@ from tendril.lockstep import (
     publisher,
     source_attachment,
 )
-from tendril.messages import BendCmd, Pull, ResistMode, Sent, TickDone, decode, encode
+from tendril.messages import (
+    BendCmd,
+    JoinAnswer,
+    Pull,
+    ResistMode,
+    Sent,
+    TickDone,
+    decode,
+    encode,
+)
 
 MEMBERS = {"bend": Member(frozenset({"pull/bend"})),
            "reach": Member(frozenset({"resist/mode", "bend/cmd"}))}
@@ -284,3 +294,29 @@ def test_a_member_is_heard_only_on_its_own_keys():
     assert barrier.hold(forged, BEND_7, 0.0) and barrier.hold(real, BEND_7, 0.0)
     tick, _, arrivals = barrier.next_ready(BEND)
     assert tick == 3 and arrivals == [real] and barrier.refused == [forged]
+
+
+def answer(taken: bool = True, newest: int = -1, members: tuple[str, ...] = ()) -> JoinAnswer:
+    return JoinAnswer(taken=taken, newest=newest, since=0, keys=(), members=members)
+
+
+def test_a_join_is_asked_again_ahead_of_the_newest_tick_until_every_stage_takes_it():
+    joining = Joining(None, 20)
+    assert joining.tick == 0
+    assert not joining.heard({"arbiter": answer(False, 91), "bend": answer(True, 93)},
+                             {"arbiter", "bend"}, {"wiggle"})
+    assert joining.tick == 113 and "arbiter handled tick 91 already" in joining.why
+    assert not joining.heard({"arbiter": answer(newest=95)}, {"arbiter", "bend"}, {"wiggle"})
+    assert "bend did not answer" in joining.why and joining.tick == 113
+    assert not joining.heard({"arbiter": answer(members=("knowledge", "wiggle2"))},
+                             {"arbiter"}, {"wiggle", "wiggle2"})
+    assert "knowledge did not answer" in joining.why  # a member being resumed
+    assert joining.heard({"arbiter": answer(), "bend": answer()}, {"arbiter", "bend"}, ())
+
+
+def test_a_join_at_a_tick_handled_already_is_hopeless():
+    joining = Joining(20, 20)
+    assert not joining.heard({"arbiter": answer(False, 100)}, {"arbiter"}, ())
+    assert joining.hopeless and joining.tick == 20
+    assert joining.failure("wiggle", 5).startswith(
+        "wiggle cannot join the lockstep at tick 20 (--join-at): arbiter handled tick 100")
