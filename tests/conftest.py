@@ -165,6 +165,18 @@ def alive(pid: int) -> bool:
     return not (status.exists() and "\nState:\tZ" in status.read_text())
 
 
+@pytest.fixture(scope="module")
+def network():
+    """One real router and a client session on it, shared by a module's episodes:
+    (endpoint, session)."""
+    endpoint = free_endpoint()
+    router = bus.open_router(endpoint)
+    client = bus.open_session(endpoint, "client")
+    yield endpoint, client
+    client.close()
+    router.close()
+
+
 @pytest.fixture
 def router() -> Iterator[str]:
     """A real Zenoh router on a free loopback port; yields its endpoint."""

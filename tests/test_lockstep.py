@@ -30,17 +30,6 @@ SHORT = ("--seed", "5", "--set", "controller.rotations=1", "--without", "rerun_b
 EXPLORED = 300
 
 
-@pytest.fixture(scope="module")
-def network():
-    """One real router and a client session on it, shared by the module's episodes."""
-    endpoint = free_endpoint()
-    router = bus.open_router(endpoint)
-    client = bus.open_session(endpoint, "client")
-    yield endpoint, client
-    client.close()
-    router.close()
-
-
 class Goals:
     """Every `motor/goal` payload heard, per tick."""
 

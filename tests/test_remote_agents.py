@@ -24,7 +24,7 @@ import zenoh
 
 from agents.knowledge import load
 from benchmarks.delay_proxy import DelayProxy, parse_endpoint
-from tendril import bus, keys
+from tendril import keys
 from tendril.lockstep import source_attachment
 from tendril.messages import Pull, encode
 from tests.conftest import ROOT, cpu_hog, free_endpoint, wait_for
@@ -36,14 +36,18 @@ WIGGLE_PULL_MM = (1.0,) + (0.0,) * 8
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
-@pytest.fixture(scope="module")
-def network():
-    endpoint = free_endpoint()
-    router = bus.open_router(endpoint)
-    client = bus.open_session(endpoint, "client")
-    yield endpoint, client
-    client.close()
-    router.close()
+STARTED: list[subprocess.Popen] = []
+"""Every Wiggle and second launcher a test starts: none outlives its test."""
+
+
+@pytest.fixture(autouse=True)
+def reaped():
+    yield
+    while STARTED:
+        proc = STARTED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
 
 
 @pytest.fixture(scope="module")
@@ -93,10 +97,18 @@ def wiggle(network, mylab: Path, run_dir: Path, *args: str, connect: str | None 
     """The README's Wiggle alone, as `python -m mylab.wiggle --connect ...` runs it (to the
     network's router, or to `connect`)."""
     endpoint, _ = network
-    return subprocess.Popen(
+    return second_machine(
         [sys.executable, "-m", "mylab.wiggle", "--connect", connect or endpoint, "--run-dir",
-         str(run_dir), *args], cwd=mylab, text=True, stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
+         str(run_dir), *args], mylab)
+
+
+def second_machine(argv: list[str], mylab: Path) -> subprocess.Popen:
+    """`argv` run as on the second machine: in the lab's folder, its output read by the test."""
+    proc = subprocess.Popen(argv, cwd=mylab, text=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT,
+                            env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
+    STARTED.append(proc)
+    return proc
 
 
 def ended(launcher: subprocess.Popen, out: Path) -> dict:
@@ -206,11 +218,9 @@ def test_a_wiggle_stopped_with_ctrl_c_leaves_and_the_episode_goes_on_without_it(
     second = None
     try:
         clock.reaches(50)
-        second = subprocess.Popen(
+        second = second_machine(
             [sys.executable, str(ROOT / "launch.py"), "--sim", "--connect", endpoint, "--only",
-             "", "--add", "mylab.wiggle", "--out", str(tmp_path / "second")], cwd=mylab,
-            text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
+             "", "--add", "mylab.wiggle", "--out", str(tmp_path / "second")], mylab)
         wiggle_log = tmp_path / "second" / "logs" / "wiggle.log"
         joined = join_tick_when_logged(wiggle_log)
         clock.reaches(joined + 50)
@@ -322,11 +332,9 @@ def test_a_joining_launcher_whose_router_is_gone_says_so_and_exits(mylab, tmp_pa
          str(tmp_path / "arm"), "--quiet", "--no-figure", *SHORT, "--set",
          "controller.rotations=50"], cwd=ROOT, text=True, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT)
-    second = subprocess.Popen(
+    second = second_machine(
         [sys.executable, str(ROOT / "launch.py"), "--sim", "--connect", endpoint, "--only",
-         "", "--add", "mylab.wiggle", "--stall", "3", "--out", str(tmp_path / "second")],
-        cwd=mylab, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        env={**os.environ, "PYTHONPATH": f"{mylab}:{ROOT}"})
+         "", "--add", "mylab.wiggle", "--stall", "3", "--out", str(tmp_path / "second")], mylab)
     try:
         wait_for(lambda: (tmp_path / "second" / "logs" / "wiggle.log").exists() and "joins the "
                  "lockstep" in (tmp_path / "second" / "logs" / "wiggle.log").read_text(), 60,
