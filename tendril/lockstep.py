@@ -488,8 +488,9 @@ class Joining:
 
     def heard(self, answers: Mapping[str, JoinAnswer], live: Collection[str],
               here: Collection[str]) -> bool:
-        """The answers of an ask, by agent: agreed once every `live` agent and every member
-        one names (but those `here`, of the asker's process) has taken it. A stage that
+        """The answers of an ask, by agent: agreed once every `live` agent (those that may
+        not have answered in time) and every member an answer names (but those `here`, of
+        the asker's process) has taken it. A stage that
         refused names its newest tick, and the next ask is `ahead` after the newest any
         answer names, unless the tick was `wanted` (then asking again cannot help)."""
         refused = sorted(n for n, a in answers.items() if not a.taken)

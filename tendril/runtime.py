@@ -345,9 +345,10 @@ def _join(agent: Agent, colocated: Sequence[Agent]) -> None:
     here = {agent.name, *(a.name for a in colocated)}
     joining = Joining(agent.args.join_at, agent.cfg.arbiter.join_ahead_ticks)
     for _ in range(JOIN_ASKS):
-        answers = dispatch.wire.ask_join(
+        answers, complete = dispatch.wire.ask_join(
             JoinAsk(agent=agent.name, from_tick=joining.tick, keys=published), JOIN_TIMEOUT_S)
-        if joining.heard(answers, dispatch.membership.agents, here) or joining.hopeless:
+        live = () if complete else dispatch.membership.agents  # else one may be slow
+        if joining.heard(answers, live, here) or joining.hopeless:
             break
     if not joining.agreed:
         dispatch.wire.ask_join(JoinAsk(agent=agent.name, from_tick=-1, keys=published),

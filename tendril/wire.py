@@ -30,6 +30,8 @@ if TYPE_CHECKING:
 
 JOIN_INTRODUCTION_S = 2.0
 """How long an agent waits for a new agent's answer with its join."""
+JOIN_SLACK_S = 0.1
+"""A join's get that ends this close to its time-out is taken to have timed out."""
 
 
 class Wire:
@@ -194,10 +196,13 @@ class Wire:
                          zenoh.handlers.Callback(on_reply, indirect=False),
                          timeout=JOIN_INTRODUCTION_S)
 
-    def ask_join(self, ask: JoinAsk, timeout_s: float) -> dict[str, JoinAnswer]:
+    def ask_join(self, ask: JoinAsk, timeout_s: float) -> tuple[dict[str, JoinAnswer], bool]:
         """The answers of the other processes' agents to `ask` (Lockstep, 8), by the agent
-        each answered as: the key it answered on names it."""
+        each answered as (the key it answered on names it), and whether every agent with a
+        join queryable answered (the get ended before its time-out): then a live token
+        without an answer is no stage's."""
         answers = {}
+        end = time.monotonic() + timeout_s
         for reply in self.session.get(
                 f"{self.prefix}/{keys.AGENT_JOIN_ANY.expr}", payload=encode(ask),
                 target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
@@ -207,7 +212,7 @@ class Wire:
             except (AttributeError, BadPayload):  # an error reply, or not an answer
                 continue
             answers[keys.agent_in(str(reply.ok.key_expr))] = answered
-        return answers
+        return answers, time.monotonic() < end - JOIN_SLACK_S
 
     def _answer_info(self, query: zenoh.Query) -> None:
         query.reply(keys.agent_info(self.agent.name).on(self.agent.arm),

@@ -16,10 +16,13 @@ import zenoh
 
 from tendril import bus, keys, security
 from tendril.agent import Agent, _marked
+from tendril.cli.agents import list_agents
 from tendril.config import Security
 from tendril.launch_options import MODULES
-from tendril.messages import EpisodeResult, Estop, MotorGoal, Pull, encode
+from tendril.lockstep import source_attachment
+from tendril.messages import AgentInfo, EpisodeResult, Estop, MotorGoal, Pull, encode
 from tests.conftest import ROOT, Heard, free_endpoint, wait_for
+from tests.test_lockstep import Goals
 
 ROUTER_HOST = "labpc"
 FORGED = 1000
@@ -255,3 +258,66 @@ def test_a_secure_lockstep_episode_takes_the_remote_behaviour_and_ignores_its_fo
     assert len(pulls) >= summary["ticks"] - 1 and all(p.pull_mm[0] == 1.0 for p in pulls())
     assert goals() and not [g for g in goals() if MARK in g.pull_mm]
     assert "estop" not in (out / "logs" / "arbiter.log").read_text().lower()
+
+
+def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> tuple[str, str]:
+    """(digest of the goals, the launcher's output) of a secure one-rotation episode with
+    `wiggle` added; the goals heard by an operator session that holds tick 0 (--wait-for)."""
+    config = tmp_path / f"{name}.toml"
+    config.write_text(f'[security]\nenabled = true\ndir = "{lab / ROUTER_HOST}"\n')
+    endpoint = free_endpoint().replace("tcp/", "tls/")
+    out = tmp_path / name
+    launcher = subprocess.Popen(
+        [sys.executable, "launch.py", "--sim", "--secure", "--config", str(config), "--listen",
+         endpoint, "--out", str(out), "--timeout", "120", "--quiet", "--no-figure",
+         "--without", "rerun_bridge", "--add", "tests.fixtures.wiggle", "--wait-for",
+         "operator", "--set", "controller.rotations=1"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(launcher.stdout), daemon=True).start()
+    try:
+        wait_for(lambda: any("started wiggle" in line for line in lines), 60, "wiggle's start")
+        observer = bus.open_session(endpoint, "client", on(lab / ROUTER_HOST), "operator")
+        goals = Goals(observer)
+        held = observer.liveliness().declare_token(f"{keys.prefix('arm0')}/"
+                                                   f"{keys.agent('operator')}")
+        if forge_as_wiggle:
+            wiggle = bus.open_session(endpoint, "client", on(lab / "wigglebox"), "wiggle")
+            info = encode(AgentInfo(name="arbiter", pid=4242, host="evil-host", publishes=(),
+                                    subscribes=(), dropped_payloads=0))
+            wiggle.declare_queryable(keys.agent_info("wiggle").on("arm0"), lambda q: q.reply(
+                keys.agent_info("wiggle").on("arm0"), info))
+            for tick in range(20, 420):  # as if bend had sent them, on wiggle's own key
+                wiggle.put(keys.pull("wiggle").on("arm0"),
+                           encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(MARK,) * 9)),
+                           attachment=source_attachment("bend", 0, {"pull/bend": 1}),
+                           congestion_control=BLOCK)
+            arbiter = wait_for(lambda: next((a for a in list_agents(observer, "arm0")
+                                             if a.name == "arbiter" and a.pid > 0), None),
+                               30, "the arbiter listed")
+            assert arbiter.pid != 4242 and arbiter.host != "evil-host", arbiter
+        code = launcher.wait(150)
+        summary = json.loads((out / "summary.json").read_text())
+        digest = goals.digest(summary["ticks"])
+        held.undeclare()
+        if forge_as_wiggle:
+            wiggle.close()
+        observer.close()
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert code == 0, "".join(lines)
+    return digest, (out / "logs" / "arbiter.log").read_text()
+
+
+@pytest.mark.timeout(300)
+def test_a_remote_behaviours_forgeries_with_its_own_credentials_change_no_byte(lab, tmp_path):
+    """With wiggle's own credentials a session puts, on wiggle's own `pull/wiggle`, pulls
+    whose attachment names bend (the ACL lets it: the key is its own), and answers its own
+    `agents/wiggle/info` with an AgentInfo naming the arbiter: the stages hear bend only on
+    bend's keys and drop the forgeries, counted; `tendril agents` lists the arbiter as it
+    is; and the goals are those of the undisturbed secure episode, byte for byte."""
+    clean, _ = secure_episode(lab, tmp_path, "clean", forge_as_wiggle=False)
+    forged, arbiter_log = secure_episode(lab, tmp_path, "forged", forge_as_wiggle=True)
+    assert "its source names bend, which sends nothing on it" in arbiter_log
+    assert forged == clean
