@@ -435,3 +435,40 @@ def test_a_remote_agent_behind_a_slow_link_changes_no_byte(network, mylab, tmp_p
             assert summary["ticks"] / summary["wall_s"] <= 1000.0 / (2 * delay_ms), summary
         digests.append(goals.digest(summary["ticks"]))
     assert digests[0] == digests[1]
+
+
+def threads(pid: int) -> int:
+    return len(list(Path(f"/proc/{pid}/task").iterdir()))
+
+
+def test_300_queries_at_once_leave_the_knowledge_agent_its_threads_and_the_goals_their_bytes(
+        network, tmp_path):
+    """While the arm runs, 300 `knowledge/best` queries of a tick far ahead come at once:
+    the knowledge agent keeps at most 64 waiting (the rest answered "busy") on no thread of
+    their own, and the goals are those of the undisturbed episode."""
+    _, client = network
+    digests: list[str] = []
+    replies: list[zenoh.Reply] = []
+    for asked in (False, True):
+        out = tmp_path / f"queries-{asked}"
+        goals, clock = Goals(client), Clock(client)
+        launcher = arm(network, out, "--set", "controller.rotations=2")
+        try:
+            if asked:
+                clock.reaches(50)
+                pid = started_pids(out, ("knowledge",))["knowledge"]
+                before = threads(pid)
+                for _ in range(300):
+                    client.get(f"{keys.KNOWLEDGE_BEST.on('arm0')}?until=100000",
+                               zenoh.handlers.Callback(replies.append, indirect=False),
+                               timeout=30.0)
+                wait_for(lambda: len(replies) >= 236, 30, "the busy answers")
+                during = threads(pid)
+            summary = ended(launcher, out)
+        finally:
+            clock.close()
+            launcher.kill()
+        digests.append(goals.digest(summary["ticks"]))
+    assert digests[0] == digests[1]
+    busy = [r for r in replies if r.err is not None and "busy" in r.err.payload.to_string()]
+    assert len(busy) >= 236 and during <= before + 2, (len(busy), before, during)
