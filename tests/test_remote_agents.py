@@ -452,7 +452,7 @@ def test_300_queries_at_once_leave_the_knowledge_agent_its_threads_and_the_goals
     for asked in (False, True):
         out = tmp_path / f"queries-{asked}"
         goals, clock = Goals(client), Clock(client)
-        launcher = arm(network, out, "--set", "controller.rotations=2")
+        launcher = arm(network, out)
         try:
             if asked:
                 clock.reaches(50)
