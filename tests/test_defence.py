@@ -11,7 +11,7 @@ import pytest
 
 from benchmarks.defence import ATTACKS, on_and_off
 from tests.conftest import cpu_hog
-from tests.test_lockstep import SHORT, episode, network  # noqa: F401 (its router)
+from tests.test_lockstep import SHORT, episode
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -21,7 +21,7 @@ CLEAN: list[tuple[dict, str]] = []
 
 @pytest.mark.parametrize("attack", ATTACKS)
 def test_a_strangers_message_during_an_episode_leaves_it_the_same(
-        network, tmp_path, attack):  # noqa: F811
+        network, tmp_path, attack):
     """The episode beside the attack and a CPU hog is the clean, quiet one byte for byte, and
     the attack is said in the log of the agent it reached, in lines of readable length."""
     if not CLEAN:
