@@ -490,9 +490,9 @@ class Joining:
               here: Collection[str]) -> bool:
         """The answers of an ask, by agent: agreed once every `live` agent (those that may
         not have answered in time) and every member an answer names (but those `here`, of
-        the asker's process) has taken it. A stage that
-        refused names its newest tick, and the next ask is `ahead` after the newest any
-        answer names, unless the tick was `wanted` (then asking again cannot help)."""
+        the asker's process) has taken it. A stage that refused names its newest tick, and
+        the next ask is `ahead` after the newest any answer names, unless the tick was
+        `wanted` (then asking again cannot help)."""
         refused = sorted(n for n, a in answers.items() if not a.taken)
         named = {m for a in answers.values() for m in a.members}
         unheard = sorted((set(live) | named) - set(answers) - set(here))

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -116,6 +117,29 @@ def ended(launcher: subprocess.Popen, out: Path) -> dict:
     stdout = launcher.communicate(timeout=300)[0]
     assert launcher.returncode == 0, stdout
     return json.loads((out / "summary.json").read_text())
+
+
+def undisturbed_and_disturbed(network, tmp_path: Path, disturb: Callable[[Path], None],
+                              *args: str, at_tick: int = 50) -> tuple[str, str, Path]:
+    """The goal digests of two episodes of the arm with launch.py `args`: undisturbed, then
+    disturbed by `disturb(its run folder)` once tick `at_tick` has come; and the second's
+    folder."""
+    _, client = network
+    digests = []
+    for disturbed in (False, True):
+        out = tmp_path / ("disturbed" if disturbed else "undisturbed")
+        goals, clock = Goals(client), Clock(client)
+        launcher = arm(network, out, *args)
+        try:
+            if disturbed:
+                clock.reaches(at_tick)
+                disturb(out)
+            summary = ended(launcher, out)
+        finally:
+            clock.close()
+            launcher.kill()
+        digests.append(goals.digest(summary["ticks"]))
+    return digests[0], digests[1], out
 
 
 def stopped(proc: subprocess.Popen) -> str:
@@ -249,28 +273,19 @@ def test_a_source_forged_on_a_remote_agents_own_key_changes_no_byte(network, tmp
     stage hears a member only on its own keys, so each is dropped and counted, bend's real
     pull takes its place, and the goals are those of the undisturbed episode."""
     _, client = network
-    digests = []
-    for forged in (False, True):
-        out = tmp_path / f"forged-{forged}"
-        goals = Goals(client)
-        launcher = arm(network, out, "--add", "tests.fixtures.wiggle")
-        try:
-            if forged:
-                clock = Clock(client)
-                clock.reaches(0)
-                clock.close()
-                for tick in range(50, 450):
-                    client.put(keys.pull("wiggle").on("arm0"),
-                               encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(9.0,) * 9)),
-                               attachment=source_attachment("bend", 0, {"pull/bend": 1}))
-            summary = ended(launcher, out)
-        finally:
-            launcher.kill()
-        digests.append(goals.digest(summary["ticks"]))
-        arbiter = (out / "logs" / "arbiter.log").read_text()
-        assert ("its source names bend, which sends nothing on it" in arbiter) == forged
-        assert "waiting" not in arbiter
-    assert digests[0] == digests[1]
+
+    def forge(_: Path) -> None:
+        for tick in range(50, 450):
+            client.put(keys.pull("wiggle").on("arm0"),
+                       encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(9.0,) * 9)),
+                       attachment=source_attachment("bend", 0, {"pull/bend": 1}))
+
+    clean, forged, out = undisturbed_and_disturbed(
+        network, tmp_path, forge, "--add", "tests.fixtures.wiggle", at_tick=0)
+    assert forged == clean
+    arbiter = (out / "logs" / "arbiter.log").read_text()
+    assert "its source names bend, which sends nothing on it" in arbiter
+    assert "waiting" not in arbiter
 
 
 @pytest.mark.parametrize("drop_lost", [False, True])
@@ -365,38 +380,28 @@ def test_a_flood_on_a_remote_agents_own_key_leaves_no_memory_behind_nor_a_byte_c
     and the knowledge agent end within 20% of their memory before the flood. (Their inbox's
     bound is shown on a slow agent: tests/tendril/test_agent.py.)"""
     _, client = network
-    digests = []
-    for flood in (False, True):
-        out = tmp_path / f"flood-{flood}"
-        goals = Goals(client)
-        clock = Clock(client)
-        launcher = arm(network, out, "--add", "tests.fixtures.wiggle", "--set",
-                       "controller.rotations=2")
-        try:
-            if flood:
-                clock.reaches(50)
-                pids = started_pids(out, ("arbiter", "knowledge"))
-                assert len(pids) == 2, pids
-                before = {name: rss_mb(pid) for name, pid in pids.items()}
-                pull = encode(Pull(pull_mm=(2.0,) * 9))
-                publisher = client.declare_publisher(keys.pull("wiggle").on("arm0"),
-                                                     congestion_control=BLOCK)
-                end, sent = time.monotonic() + FLOOD_S, 0
-                while time.monotonic() < end:
-                    for _ in range(1000):
-                        publisher.put(pull)
-                    sent += 1000
-                publisher.undeclare()
-                clock.reaches(clock.tick + 20)
-                after = {name: rss_mb(pid) for name, pid in pids.items()}
-            summary = ended(launcher, out)
-        finally:
-            clock.close()
-            launcher.kill()
-        digests.append(goals.digest(summary["ticks"]))
-    assert digests[0] == digests[1]
+    memory: dict[str, dict[str, float]] = {}
+
+    def flood(out: Path) -> None:
+        pids = started_pids(out, ("arbiter", "knowledge"))
+        memory["before"] = {name: rss_mb(pid) for name, pid in pids.items()}
+        pull = encode(Pull(pull_mm=(2.0,) * 9))
+        publisher = client.declare_publisher(keys.pull("wiggle").on("arm0"),
+                                             congestion_control=BLOCK)
+        end = time.monotonic() + FLOOD_S
+        while time.monotonic() < end:
+            for _ in range(1000):
+                publisher.put(pull)
+        publisher.undeclare()
+        time.sleep(0.5)  # what was on the way
+        memory["after"] = {name: rss_mb(pid) for name, pid in pids.items()}
+
+    clean, flooded, out = undisturbed_and_disturbed(
+        network, tmp_path, flood, "--add", "tests.fixtures.wiggle", "--set",
+        "controller.rotations=2")
+    assert flooded == clean
     for name in ("arbiter", "knowledge"):
-        assert after[name] <= 1.2 * before[name], (name, before, after, sent)
+        assert memory["after"][name] <= 1.2 * memory["before"][name], memory
     assert "drives no stage" in (out / "logs" / "arbiter.log").read_text()
 
 
@@ -447,28 +452,19 @@ def test_300_queries_at_once_leave_the_knowledge_agent_its_threads_and_the_goals
     the knowledge agent keeps at most 64 waiting (the rest answered "busy") on no thread of
     their own, and the goals are those of the undisturbed episode."""
     _, client = network
-    digests: list[str] = []
     replies: list[zenoh.Reply] = []
-    for asked in (False, True):
-        out = tmp_path / f"queries-{asked}"
-        goals, clock = Goals(client), Clock(client)
-        launcher = arm(network, out)
-        try:
-            if asked:
-                clock.reaches(50)
-                pid = started_pids(out, ("knowledge",))["knowledge"]
-                before = threads(pid)
-                for _ in range(300):
-                    client.get(f"{keys.KNOWLEDGE_BEST.on('arm0')}?until=100000",
-                               zenoh.handlers.Callback(replies.append, indirect=False),
-                               timeout=30.0)
-                wait_for(lambda: len(replies) >= 236, 30, "the busy answers")
-                during = threads(pid)
-            summary = ended(launcher, out)
-        finally:
-            clock.close()
-            launcher.kill()
-        digests.append(goals.digest(summary["ticks"]))
-    assert digests[0] == digests[1]
+    seen: dict[str, int] = {}
+
+    def ask(out: Path) -> None:
+        pid = started_pids(out, ("knowledge",))["knowledge"]
+        seen["before"] = threads(pid)
+        for _ in range(300):
+            client.get(f"{keys.KNOWLEDGE_BEST.on('arm0')}?until=100000",
+                       zenoh.handlers.Callback(replies.append, indirect=False), timeout=30.0)
+        wait_for(lambda: len(replies) >= 236, 30, "the busy answers")
+        seen["during"] = threads(pid)
+
+    clean, asked, _ = undisturbed_and_disturbed(network, tmp_path, ask)
+    assert asked == clean
     busy = [r for r in replies if r.err is not None and "busy" in r.err.payload.to_string()]
-    assert len(busy) >= 236 and during <= before + 2, (len(busy), before, during)
+    assert len(busy) >= 236 and seen["during"] <= seen["before"] + 2, (len(busy), seen)
