@@ -13,7 +13,8 @@ from collections.abc import Collection, Iterable
 import zenoh
 
 from tendril import keys
-from tendril.messages import AgentInfo, BadPayload, JoinAnswer, JoinAsk, decode, encode
+from tendril.messages import AgentInfo, BadPayload, JoinAsk, decode
+from tendril.wire import ask_join
 
 ASK_S = 2.0
 """How long an info's or a drop's answers are waited for."""
@@ -61,17 +62,8 @@ class Remotes:
 
     def drop(self, name: str) -> list[str]:
         """Every stage asked to let go of `name` (its join taken back); those that did."""
-        ask = JoinAsk(agent=name, from_tick=-1, keys=())
-        took = []
-        for reply in self.session.get(f"{keys.prefix(self.arm)}/{keys.AGENT_JOIN_ANY.expr}",
-                                      payload=encode(ask), target=zenoh.QueryTarget.ALL,
-                                      consolidation=zenoh.ConsolidationMode.NONE,
-                                      timeout=ASK_S):
-            try:
-                if decode(JoinAnswer, reply.ok.payload.to_bytes()).taken:
-                    took.append(keys.agent_in(str(reply.ok.key_expr)))
-            except (AttributeError, BadPayload):
-                continue
+        answers, _ = ask_join(self.session, self.arm, JoinAsk(agent=name, from_tick=-1, keys=()),
+                              ASK_S)
         with self._lock:
             self.infos.pop(name, None)
-        return sorted(took)
+        return sorted(n for n, answer in answers.items() if answer.taken)

@@ -43,7 +43,7 @@ from tendril.files import DiskError
 from tendril.journal import JournalError
 from tendril.lockstep import Joining
 from tendril.messages import BadPayload, EpisodeBegin, JoinAsk, Log, decode, encode
-from tendril.wire import Wire
+from tendril.wire import Wire, ask_join
 
 LOOK_EVERY_S = 0.02
 """How often the main thread looks for new members and for ticks waited on too long, and
@@ -345,14 +345,15 @@ def _join(agent: Agent, colocated: Sequence[Agent]) -> None:
     here = {agent.name, *(a.name for a in colocated)}
     joining = Joining(agent.args.join_at, agent.cfg.arbiter.join_ahead_ticks)
     for _ in range(JOIN_ASKS):
-        answers, complete = dispatch.wire.ask_join(
-            JoinAsk(agent=agent.name, from_tick=joining.tick, keys=published), JOIN_TIMEOUT_S)
+        answers, complete = ask_join(
+            agent.session, agent.arm, JoinAsk(agent=agent.name, from_tick=joining.tick,
+                                              keys=published), JOIN_TIMEOUT_S)
         live = () if complete else dispatch.membership.agents  # else one may be slow
         if joining.heard(answers, live, here) or joining.hopeless:
             break
     if not joining.agreed:
-        dispatch.wire.ask_join(JoinAsk(agent=agent.name, from_tick=-1, keys=published),
-                               JOIN_TIMEOUT_S)
+        ask_join(agent.session, agent.arm,
+                 JoinAsk(agent=agent.name, from_tick=-1, keys=published), JOIN_TIMEOUT_S)
         raise Fatal(joining.failure(agent.name, JOIN_ASKS))
     for name, answer in answers.items():
         dispatch.membership.join(name, answer.since, answer.keys)

@@ -196,24 +196,6 @@ class Wire:
                          zenoh.handlers.Callback(on_reply, indirect=False),
                          timeout=JOIN_INTRODUCTION_S)
 
-    def ask_join(self, ask: JoinAsk, timeout_s: float) -> tuple[dict[str, JoinAnswer], bool]:
-        """The answers of the other processes' agents to `ask` (Lockstep, 8), by the agent
-        each answered as (the key it answered on names it), and whether every agent with a
-        join queryable answered (the get ended before its time-out): then a live token
-        without an answer is no stage's."""
-        answers = {}
-        end = time.monotonic() + timeout_s
-        for reply in self.session.get(
-                f"{self.prefix}/{keys.AGENT_JOIN_ANY.expr}", payload=encode(ask),
-                target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                allowed_destination=zenoh.Locality.REMOTE, timeout=timeout_s):
-            try:
-                answered = decode(JoinAnswer, reply.ok.payload.to_bytes())
-            except (AttributeError, BadPayload):  # an error reply, or not an answer
-                continue
-            answers[keys.agent_in(str(reply.ok.key_expr))] = answered
-        return answers, time.monotonic() < end - JOIN_SLACK_S
-
     def _answer_info(self, query: zenoh.Query) -> None:
         query.reply(keys.agent_info(self.agent.name).on(self.agent.arm),
                     encode(self.agent.info()))
@@ -261,6 +243,26 @@ class Wire:
 
         asked = f"query:{handler}"
         return answer
+
+
+def ask_join(session: zenoh.Session, arm: str, ask: JoinAsk, timeout_s: float
+             ) -> tuple[dict[str, JoinAnswer], bool]:
+    """The answers of the other processes' agents to `ask` (Lockstep, 8), by the agent
+    each answered as (the key it answered on names it), and whether every agent with a
+    join queryable answered (the get ended before its time-out): then a live token
+    without an answer is no stage's."""
+    answers = {}
+    end = time.monotonic() + timeout_s
+    for reply in session.get(
+            f"{keys.prefix(arm)}/{keys.AGENT_JOIN_ANY.expr}", payload=encode(ask),
+            target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+            allowed_destination=zenoh.Locality.REMOTE, timeout=timeout_s):
+        try:
+            answered = decode(JoinAnswer, reply.ok.payload.to_bytes())
+        except (AttributeError, BadPayload):  # an error reply, or not an answer
+            continue
+        answers[keys.agent_in(str(reply.ok.key_expr))] = answered
+    return answers, time.monotonic() < end - JOIN_SLACK_S
 
 
 def _members(wire: Wire) -> None:
