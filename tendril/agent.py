@@ -422,14 +422,21 @@ def holder(session: zenoh.Session, arm: str, name: str, attempts: int = 5) -> st
                                  target=zenoh.QueryTarget.ALL):  # not only the nearest
             if reply.replier_id is not None and str(reply.replier_id.zid) == me:
                 continue
-            try:
-                info = decode(AgentInfo, reply.ok.payload.to_bytes())
-            except (AttributeError, BadPayload):
-                continue
-            if info.name == keys.agent_in(str(reply.ok.key_expr)) == name:
+            if (info := info_in(reply)) is not None and info.name == name:
                 return f"pid {info.pid} on host {info.host}"
         time.sleep(0.5)
     return "its info does not answer"
+
+
+def info_in(reply: zenoh.Reply) -> AgentInfo | None:
+    """The AgentInfo of a reply, if it holds one naming the agent of the key it answered on:
+    an agent's identity is never taken from the payload alone (secure mode's access control
+    lets it answer only on its own key)."""
+    try:
+        info = decode(AgentInfo, reply.ok.payload.to_bytes())
+    except (AttributeError, BadPayload):  # an error reply, or no info
+        return None
+    return info if info.name == keys.agent_in(str(reply.ok.key_expr)) else None
 
 
 def command_line() -> str:

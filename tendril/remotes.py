@@ -13,7 +13,8 @@ from collections.abc import Collection, Iterable
 import zenoh
 
 from tendril import keys
-from tendril.messages import AgentInfo, BadPayload, JoinAsk, decode
+from tendril.agent import info_in
+from tendril.messages import AgentInfo, JoinAsk
 from tendril.wire import ask_join
 
 ASK_S = 2.0
@@ -36,11 +37,7 @@ class Remotes:
             return
 
         def keep(reply: zenoh.Reply) -> None:
-            try:
-                info = decode(AgentInfo, reply.ok.payload.to_bytes())
-            except (AttributeError, BadPayload):
-                return
-            if info.name == keys.agent_in(str(reply.ok.key_expr)) == name:
+            if (info := info_in(reply)) is not None and info.name == name:
                 with self._lock:
                     self.infos[name] = info
 

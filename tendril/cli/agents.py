@@ -10,8 +10,9 @@ import msgspec
 import zenoh
 
 from tendril import keys
+from tendril.agent import info_in
 from tendril.cli import HELP_FORMAT
-from tendril.messages import AgentInfo, BadPayload, Message, as_dict, decode
+from tendril.messages import AgentInfo, Message, as_dict
 
 AGENTS_HELP = """\
 List the live agents (those holding their liveliness token) with their info: pid,
@@ -45,13 +46,8 @@ def list_agents(session: zenoh.Session, arm: str, timeout_s: float = 1.0,
     infos = {}
     for reply in session.get(keys.AGENT_INFO_ANY.on(arm), timeout=timeout_s,
                              priority=priority):
-        if reply.ok is not None:
-            try:
-                info = decode(AgentInfo, reply.ok.payload.to_bytes())
-            except BadPayload:
-                continue
-            if info.name == keys.agent_in(str(reply.ok.key_expr)):  # else a forgery
-                infos[info.name] = info
+        if (info := info_in(reply)) is not None:
+            infos[info.name] = info
     return [
         infos.get(name)
         or AgentInfo(name=name, pid=-1, host="?", publishes=(), subscribes=(), dropped_payloads=0)
