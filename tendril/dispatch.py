@@ -325,6 +325,11 @@ class Dispatch:
         return self._answer(True)
 
     @property
+    def published(self) -> tuple[str, ...]:
+        """The keys this agent sends on in its ticks, sorted: what its join names."""
+        return tuple(sorted(self.stage.outbox.outputs))
+
+    @property
     def newest(self) -> int:
         """The newest tick handled; -1 before the first (the tick it joined at)."""
         done = self.stage.barrier.done
@@ -332,7 +337,7 @@ class Dispatch:
 
     def _answer(self, taken: bool) -> JoinAnswer:
         return JoinAnswer(t=self.agent.now(), taken=taken, newest=self.newest,
-                          since=self.joined_at, keys=tuple(sorted(self.stage.outbox.outputs)),
+                          since=self.joined_at, keys=self.published,
                           members=tuple(sorted(self.membership.members())))
 
     def join_at(self, tick: int) -> None:

@@ -136,8 +136,9 @@ def agent_join(name: str) -> Key:
 
 
 def publisher_token(agent_name: str, key: Key) -> str:
-    """The liveliness token an agent holds for each key it publishes; the arbiter and
-    the lockstep join read these to know who is live on a key (DESIGN section 5)."""
+    """The liveliness token an agent holds for each key it publishes: who is live on a key,
+    for the tools (`tendril hz`); the lockstep's members are its joins (docs/protocol.md,
+    Lockstep, 8)."""
     return f"agents/{agent_name}/pub/{key.expr}"
 
 

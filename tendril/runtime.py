@@ -339,7 +339,7 @@ def _join(agent: Agent, colocated: Sequence[Agent]) -> None:
     of its process to each other (they start together). Fatal, with the ask taken back,
     when it cannot."""
     dispatch = agent.dispatch
-    published = tuple(sorted(dispatch.stage.outbox.outputs))
+    published = dispatch.published
     if not published and not dispatch.membership.waited:
         return
     here = {agent.name, *(a.name for a in colocated)}
@@ -359,8 +359,7 @@ def _join(agent: Agent, colocated: Sequence[Agent]) -> None:
         dispatch.membership.join(name, answer.since, answer.keys)
     for peer in colocated:
         peer.dispatch.membership.join(agent.name, joining.tick, published)
-        dispatch.membership.join(peer.name, peer.dispatch.joined_at,
-                                 peer.dispatch.stage.outbox.outputs)
+        dispatch.membership.join(peer.name, peer.dispatch.joined_at, peer.dispatch.published)
     dispatch.join_at(joining.tick)
     agent.log.info("joins the lockstep at tick %d", joining.tick)
 
