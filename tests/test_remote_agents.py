@@ -28,7 +28,7 @@ from benchmarks.delay_proxy import DelayProxy, parse_endpoint
 from tendril import keys
 from tendril.lockstep import source_attachment
 from tendril.messages import Pull, encode
-from tests.conftest import ROOT, cpu_hog, free_endpoint, wait_for
+from tests.conftest import ROOT, cpu_hog, free_endpoint, rss_mb, wait_for
 from tests.test_lockstep import README_AGENT, SHORT, Goals
 
 pytestmark = pytest.mark.timeout(600)
@@ -365,11 +365,6 @@ def test_a_joining_launcher_whose_router_is_gone_says_so_and_exits(mylab, tmp_pa
 
 
 FLOOD_S = 3.0
-
-
-def rss_mb(pid: int) -> float:
-    status = Path(f"/proc/{pid}/status").read_text()
-    return int(re.search(r"VmRSS:\s+(\d+) kB", status).group(1)) / 1024
 
 
 def test_a_flood_on_a_remote_agents_own_key_leaves_no_memory_behind_nor_a_byte_changed(

@@ -5,7 +5,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import msgpack
 import pytest
@@ -15,16 +14,12 @@ from tendril import config, keys
 from tendril.__main__ import list_agents
 from tendril.agent import Agent, add_common_arguments
 from tendril.messages import AgentInfo, BendCmd, Pull, decode, encode
-from tests.conftest import ROOT, wait_for
+from tests.conftest import ROOT, rss_mb, wait_for
 
 FLOOD = 10_000
 SLOW_CONFIG = ROOT / "tests" / "fixtures" / "inbox_100.toml"
 
 
-def rss_mb(pid: int) -> float:
-    status = Path(f"/proc/{pid}/status").read_text()
-    return int(next(line for line in status.splitlines() if line.startswith("VmRSS:"))
-               .split()[1]) / 1024
 
 
 def malformed(i: int) -> bytes:
