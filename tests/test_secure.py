@@ -21,7 +21,7 @@ from tendril.config import Security
 from tendril.launch_options import MODULES
 from tendril.lockstep import source_attachment
 from tendril.messages import AgentInfo, EpisodeResult, Estop, MotorGoal, Pull, encode
-from tests.conftest import ROOT, Heard, free_endpoint, wait_for
+from tests.conftest import ROOT, Heard, cpu_hog, free_endpoint, wait_for
 from tests.test_lockstep import Goals
 
 ROUTER_HOST = "labpc"
@@ -260,9 +260,10 @@ def test_a_secure_lockstep_episode_takes_the_remote_behaviour_and_ignores_its_fo
     assert "estop" not in (out / "logs" / "arbiter.log").read_text().lower()
 
 
-def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> tuple[str, str]:
-    """(digest of the goals, the launcher's output) of a secure one-rotation episode with
-    `wiggle` added; the goals heard by an operator session that holds tick 0 (--wait-for)."""
+def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> str:
+    """The digest of the goals of a secure one-rotation episode with `wiggle` added, heard
+    by an operator session that holds tick 0 (--wait-for); forging as wiggle until the
+    arbiter says it dropped a forgery."""
     config = tmp_path / f"{name}.toml"
     config.write_text(f'[security]\nenabled = true\ndir = "{lab / ROUTER_HOST}"\n')
     endpoint = free_endpoint().replace("tcp/", "tls/")
@@ -287,11 +288,21 @@ def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> tuple[str
                                     subscribes=(), dropped_payloads=0))
             wiggle.declare_queryable(keys.agent_info("wiggle").on("arm0"), lambda q: q.reply(
                 keys.agent_info("wiggle").on("arm0"), info))
-            for tick in range(20, 420):  # as if bend had sent them, on wiggle's own key
-                wiggle.put(keys.pull("wiggle").on("arm0"),
-                           encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(MARK,) * 9)),
-                           attachment=source_attachment("bend", 0, {"pull/bend": 1}),
-                           congestion_control=BLOCK)
+            arbiter_log = out / "logs" / "arbiter.log"
+
+            def forged_and_dropped() -> bool:
+                """Forge once more; whether the arbiter has said it dropped a forgery (it
+                hears them only once it is live and has heard bend join)."""
+                for tick in range(20, 420):  # as if bend had sent them, on wiggle's own key
+                    wiggle.put(keys.pull("wiggle").on("arm0"),
+                               encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(MARK,) * 9)),
+                               attachment=source_attachment("bend", 0, {"pull/bend": 1}),
+                               congestion_control=BLOCK)
+                time.sleep(0.2)
+                return "its source names bend, which sends nothing on it" in \
+                    arbiter_log.read_text()
+
+            wait_for(forged_and_dropped, 60, "the arbiter dropping a forgery")
             arbiter = wait_for(lambda: next((a for a in list_agents(observer, "arm0")
                                              if a.name == "arbiter" and a.pid > 0), None),
                                30, "the arbiter listed")
@@ -307,7 +318,7 @@ def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> tuple[str
         if launcher.poll() is None:
             launcher.kill()
     assert code == 0, "".join(lines)
-    return digest, (out / "logs" / "arbiter.log").read_text()
+    return digest
 
 
 @pytest.mark.timeout(300)
@@ -316,8 +327,9 @@ def test_a_remote_behaviours_forgeries_with_its_own_credentials_change_no_byte(l
     whose attachment names bend (the ACL lets it: the key is its own), and answers its own
     `agents/wiggle/info` with an AgentInfo naming the arbiter: the stages hear bend only on
     bend's keys and drop the forgeries, counted; `tendril agents` lists the arbiter as it
-    is; and the goals are those of the undisturbed secure episode, byte for byte."""
-    clean, _ = secure_episode(lab, tmp_path, "clean", forge_as_wiggle=False)
-    forged, arbiter_log = secure_episode(lab, tmp_path, "forged", forge_as_wiggle=True)
-    assert "its source names bend, which sends nothing on it" in arbiter_log
+    is; and the goals, beside the CPU hog, are those of the undisturbed secure episode, byte
+    for byte."""
+    clean = secure_episode(lab, tmp_path, "clean", forge_as_wiggle=False)
+    with cpu_hog():
+        forged = secure_episode(lab, tmp_path, "forged", forge_as_wiggle=True)
     assert forged == clean
