@@ -12,7 +12,8 @@ bridge and with 1, 4 and 8 extra user agents, and with one behind a link delayed
 and 20 ms each way (benchmarks/delay_proxy.py); the kinematics, one pull vector against a
 batch; the experiments' trials per minute of the default trial; memory per agent; the time
 from the launcher's start to tick 0; the ticks' rate with each of a stranger's attacks on
-against off (benchmarks/defence.py). Each row says its target and by how much it is
+against off (benchmarks/defence.py), and in secure mode with an admitted identity's flood
+on against off (benchmarks/flood.py). Each row says its target and by how much it is
 missed. Absolute figures move with the machine's load, which the table's head reports;
 the ratios, measured side by side, hold. A report, not a test: it exits 0 whatever the
 figures.
@@ -34,7 +35,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from benchmarks import defence, lockstep, network, traffic
+from benchmarks import defence, flood, lockstep, network, traffic
 from benchmarks.bench_experiments import protocol, trials_per_minute
 from benchmarks.delay_proxy import DelayProxy, parse_endpoint
 from tendril import bus, config, kinematics
@@ -220,6 +221,21 @@ def defence_rows(endpoint: str, say: Callable[[str], None]) -> list[Row]:
             for name, ratio, bound, phases in defence.rates(endpoint, say)]
 
 
+FLOODED_TARGET = 0.6
+"""docs/security.md, Denial of service: a flood by one admitted session leaves the arm at
+least this share of its rate, the flooder beside it on the machine."""
+
+
+def flood_rows(say: Callable[[str], None]) -> list[Row]:
+    found = flood.rates(say)
+    (ratio, bound, phases), (busy, _, _) = found["Flood"], found["Spin"]
+    return [Row(f"secure lockstep ticks/s with an admitted identity's flood on "
+                f"(security.max_put_hz {config.Security().max_put_hz:g})", ratio, "x off",
+                f"its process only busy {busy:.3f}; at most {bound:.3f} at "
+                f"{defence.CONFIDENCE:.0%} ({phases} phases on)", ratio / busy,
+                f">= {FLOODED_TARGET:g}", at_least(ratio, FLOODED_TARGET, "x off"))]
+
+
 def machine() -> str:
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     return (f"{platform.node()}: {os.cpu_count()} cores, {platform.python_implementation()} "
@@ -271,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="round trips per hop and chain figure (default: %(default)s)")
     p.add_argument("--skip-suite", action="store_true", help="leave out the experiments' row")
     p.add_argument("--skip-defence", action="store_true",
-                   help="leave out the rates under a stranger's attacks")
+                   help="leave out the rates under a stranger's attacks and a flood")
     p.add_argument("--markdown", metavar="FILE", help="also write the table to FILE")
     args = p.parse_args(argv)
 
@@ -290,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
             rows += defence_rows(endpoint, say)
     finally:
         router.close()
+    if not args.skip_defence:
+        rows += flood_rows(say)
     rows += codec_rows() + kinematics_rows()
     if not args.skip_suite:
         rows += suite_row(say)

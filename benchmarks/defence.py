@@ -27,6 +27,7 @@ import scipy.stats
 
 from benchmarks import lockstep
 from tendril import bus, keys
+from tendril.config import Security
 from tendril.messages import Clock, MotorGoal, SimDisturb, Target, encode
 
 RATE_TOLERANCE = 0.10
@@ -166,10 +167,13 @@ class Ticks:
         return max((tick for t, tick in self.heard if t <= at), default=0)
 
 
-def stranger(attack_name: str, endpoint: str, stop, switches) -> None:
-    """The stranger's process: its own session on the router, the attack on, then off, each
-    for PHASE_S, over and over until `stop`; (when, on) of each switch goes to `switches`."""
-    attack, client = ATTACKS[attack_name][0](), bus.open_session(endpoint, "client")
+def stranger(make: Callable[[], Attack], endpoint: str, stop, switches,
+             identity: tuple[Security, str] | None = None) -> None:
+    """The stranger's process: its own session on the router (in secure mode, as `identity`:
+    its machine's folder and its user), the attack `make()` on, then off, each for
+    PHASE_S, over and over until `stop`; (when, on) of each switch goes to `switches`."""
+    secure, user = identity or (None, "")
+    attack, client = make(), bus.open_session(endpoint, "client", secure, user)
     i, on = 0, True
     while not stop.is_set():
         attack.switch(client, on)
@@ -187,15 +191,16 @@ def stranger(attack_name: str, endpoint: str, stop, switches) -> None:
 
 
 @contextlib.contextmanager
-def on_and_off(attack_name: str, endpoint: str,
-               switched: list[tuple[float, bool]]) -> Iterator[None]:
+def on_and_off(make: Callable[[], Attack], endpoint: str, switched: list[tuple[float, bool]],
+               identity: tuple[Security, str] | None = None) -> Iterator[None]:
     """The attack, on and off, from a process of its own for as long as the block runs, as
     a stranger's would be: its puts of megabytes share no interpreter with the router and
     the listeners of this test's process (a CI run beside them gave 0.66 of the rate off
     for 200k_targets, where runs here give 0.95 to 1.16); `switched` gets its switches."""
     context = multiprocessing.get_context("spawn")  # no fork of a process running Zenoh
     stop, switches = context.Event(), context.Queue()
-    process = context.Process(target=stranger, args=(attack_name, endpoint, stop, switches))
+    process = context.Process(target=stranger,
+                              args=(make, endpoint, stop, switches, identity))
     process.start()
     try:
         yield
@@ -242,7 +247,7 @@ def rates(endpoint: str, say: Callable[[str], None]) -> list[tuple[str, float, f
         for name in ATTACKS:
             say(f"defence: an episode with the {name} attack on and off")
             clock, switched = Ticks(client), []
-            with on_and_off(name, endpoint, switched):
+            with on_and_off(ATTACKS[name][0], endpoint, switched):
                 lockstep.episode(endpoint, "--without", "rerun_bridge", *ROTATIONS, "--stall",
                                  "3")
             clock.subscriber.undeclare()

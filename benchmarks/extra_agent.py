@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 
 from tendril import config, keys
-from tendril.agent import Agent, on
+from tendril.agent import Agent, agent_name, on
 from tendril.messages import MOTORS, Proximity, Pull
 
 
@@ -18,7 +18,7 @@ class Extra(Agent):
     """Answer every proximity reading with a zero pull on pull/<name>."""
 
     def __init__(self, cfg: config.Config, args: argparse.Namespace) -> None:
-        self.pull_key = keys.pull(args.name or "extra")
+        self.pull_key = keys.pull(args.name or agent_name(Extra))
         self.publishes = (self.pull_key,)  # its key is its name's, known only now
         super().__init__(cfg, args)
 

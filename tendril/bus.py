@@ -157,7 +157,8 @@ def open_router(listen: str, secure: config.Security | None = None,
                 arm: str = "arm0") -> zenoh.Session:
     """An in-process Zenoh router listening on `listen`. With `secure` enabled: over TLS,
     admitting only the identities of its credentials file, under their access control
-    for `arm` (tendril.security.acl)."""
+    for `arm` (tendril.security.acl), each session's puts on each key limited to
+    `secure.max_put_hz` (tendril.security.put_limit)."""
     me = _identity(listen, secure, secure.user if secure else "")
     cfg = _config("router", [], [listen])
     if me:
@@ -166,6 +167,9 @@ def open_router(listen: str, secure: config.Security | None = None,
         cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
         users = list(security.credentials(me.folder / security.CREDENTIALS_FILE))
         cfg.insert_json5("access_control", json.dumps(security.acl(arm, users)))
+        if secure.max_put_hz > 0:
+            cfg.insert_json5("downsampling", json.dumps(
+                security.put_limit(arm, users, secure.max_put_hz)))
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as e:

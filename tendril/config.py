@@ -334,6 +334,12 @@ class Security:
     key.pem, credentials.txt); on the router's machine it holds every identity's password."""
     user: str = "operator"
     """The identity of the launcher and the network tools; an agent's is its name."""
+    max_put_hz: float = 2000.0
+    """The router takes at most this many puts a second from one session on one key of the
+    arm (Zenoh's downsampling at its ingress; 0: no limit): a flood by an admitted identity
+    reaches the agents at this rate at most (docs/security.md). A lockstep agent puts once
+    a key a tick, a few hundred a second here: keep it well above the arm's tick rate, as a
+    put that comes sooner than 1/max_put_hz after the one before is dropped."""
 
 
 @dataclass(frozen=True)
@@ -547,6 +553,8 @@ def _checked(cfg: Config, where: str) -> Config:
         raise ConfigError(f"{where}: 'motors.direction' values must be 1 or -1")
     if (problem := cfg.sensors.mux_problem()) is not None:
         raise ConfigError(f"{where}: {problem}")
+    if cfg.security.max_put_hz < 0:
+        raise ConfigError(f"{where}: 'security.max_put_hz' must not be negative (0: no limit)")
     if cfg.security.enabled and not (cfg.security.dir and cfg.security.user):
         raise ConfigError(f"{where}: secure mode needs 'security.dir' (the folder written by "
                           "`python -m tendril.security init`) and 'security.user'")

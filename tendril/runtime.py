@@ -366,9 +366,12 @@ def _join(agent: Agent, colocated: Sequence[Agent]) -> None:
 
 def _finish(agent: Agent) -> None:
     """On the way out: say the agent leaves the lockstep (unless it failed, or is to be
-    resumed), then its teardown."""
+    resumed), and what it dropped, then its teardown."""
     if not agent.exit_code and not agent.orphaned:
         agent.dispatch.leave()
+    if agent.dropped:
+        agent.log.info("dropped %d payloads in all (%s)", sum(agent.dropped.values()),
+                       ", ".join(f"{n} on {key}" for key, n in agent.dropped.most_common()))
     agent.teardown()
 
 

@@ -109,6 +109,12 @@ def identity(security: config.Security, user: str) -> Identity:
     return Identity(user, password, folder)
 
 
+def puts(user: str) -> list[keys.Key]:
+    """The keys identity `user` may put: its role's (ROLES), or a remote behaviour's pull;
+    its log and its TickDone."""
+    return [*ROLES.get(user, (keys.pull(user),)), keys.log(user), keys.tick_done(user)]
+
+
 def acl(arm: str, users: Sequence[str]) -> dict:
     """Zenoh's `access_control` for the router: deny by default; every identity may read the
     arm and be delivered to; each may put, declare liveliness tokens and reply only as its
@@ -123,7 +129,7 @@ def acl(arm: str, users: Sequence[str]) -> dict:
     subjects = [{"id": "everyone", "usernames": list(users)}]
     policies = [{"id": "everyone", "rules": ["read", "deliver"], "subjects": ["everyone"]}]
     for user in users:
-        writes = [*ROLES.get(user, (keys.pull(user),)), keys.log(user), keys.tick_done(user)]
+        writes = puts(user)
         tokens = [keys.agent(user), *(keys.publisher_token(user, k) for k in writes)]
         answers = [keys.agent_info(user), keys.agent_join(user), *QUERYABLES.get(user, ())]
         rules += [
@@ -139,6 +145,16 @@ def acl(arm: str, users: Sequence[str]) -> dict:
                          "rules": [f"put {user}", f"tokens {user}", f"answer {user}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
+
+
+def put_limit(arm: str, users: Sequence[str], max_put_hz: float) -> list[dict]:
+    """Zenoh's `downsampling` for the router: at its ingress, of each session, at most
+    `max_put_hz` puts a second on each key an identity may put (`puts`); Zenoh drops the
+    rest there, before any agent hears them (docs/security.md, Denial of service). Each
+    session, each key, keeps its own clock: one agent's flood costs no other its puts."""
+    exprs = sorted({k.on(arm) for user in users for k in puts(user)})
+    return [{"id": "max_put_hz", "flows": ["ingress"], "messages": ["put", "delete"],
+             "rules": [{"key_expr": expr, "freq": max_put_hz} for expr in exprs]}]
 
 
 def diagnose(endpoint: str, me: Identity) -> str:

@@ -15,7 +15,9 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import msgpack
 import pytest
+import zenoh
 
 from tendril import bus, keys
 from tendril.bus import free_endpoint
@@ -86,31 +88,35 @@ class Heard:
     def __init__(self, session, key: keys.Key) -> None:
         self._key = key
         self._got: list[Message] = []
-        self._lock = threading.Lock()
+        self._changed = threading.Condition()
         self._subscriber = session.declare_subscriber(key.on("arm0"), self._keep)
 
     def _keep(self, sample) -> None:
         msg = decode(self._key.message, sample.payload.to_bytes())
-        with self._lock:
+        with self._changed:
             self._got.append(msg)
+            self._changed.notify_all()
 
     def __call__(self) -> list[Message]:
-        with self._lock:
+        with self._changed:
             return list(self._got)
 
     def __len__(self) -> int:
-        with self._lock:
+        with self._changed:
             return len(self._got)
 
     @property
     def last(self) -> Message | None:
-        with self._lock:
+        with self._changed:
             return self._got[-1] if self._got else None
 
     def after(self, count: int, timeout_s: float = 10) -> Message:
         """The newest message once more than `count` have been heard."""
-        wait_for(lambda: len(self) > count, timeout_s, f"{self._key.expr} #{count + 1}")
-        return self.last
+        with self._changed:
+            if not self._changed.wait_for(lambda: len(self._got) > count, timeout_s):
+                pytest.fail(f"timed out after {timeout_s} s waiting for {self._key.expr} "
+                            f"#{count + 1}")
+            return self._got[-1]
 
 
 @contextlib.contextmanager
@@ -161,6 +167,44 @@ def rss_mb(pid: int) -> float:
     """A live process's resident memory, from /proc."""
     status = Path(f"/proc/{pid}/status").read_text()
     return int(re.search(r"VmRSS:\s+(\d+) kB", status).group(1)) / 1024
+
+
+class Clock:
+    """The newest `clock` tick heard."""
+
+    def __init__(self, session) -> None:
+        self.tick = -1
+        self.changed = threading.Condition()
+        self.subscriber = session.declare_subscriber(
+            keys.CLOCK.on("arm0"), zenoh.handlers.Callback(self.keep, indirect=False))
+
+    def keep(self, sample) -> None:
+        with self.changed:
+            self.tick = max(self.tick, msgpack.unpackb(sample.payload.to_bytes())["tick"])
+            self.changed.notify_all()
+
+    def reaches(self, tick: int, timeout_s: float = 120.0) -> None:
+        with self.changed:
+            assert self.changed.wait_for(lambda: self.tick >= tick, timeout_s), self.tick
+
+    def close(self) -> None:
+        self.subscriber.undeclare()
+
+
+def started_pids(out: Path, names: tuple[str, ...]) -> dict[str, int]:
+    """The pids of the agents `names` of the launcher writing to `out`, from their logs."""
+    found = {}
+    for name in names:
+        log = out / "logs" / f"{name}.log"
+        if log.exists() and (m := re.search(rf"{name} live on \S+ \(pid (\d+)\)",
+                                             log.read_text())):
+            found[name] = int(m.group(1))
+    return found
+
+
+def threads(pid: int) -> int:
+    """A live process's threads, from /proc."""
+    return len(list(Path(f"/proc/{pid}/task").iterdir()))
 
 
 def alive(pid: int) -> bool:

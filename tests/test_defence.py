@@ -26,8 +26,8 @@ def test_a_strangers_message_during_an_episode_leaves_it_the_same(
     the attack is said in the log of the agent it reached, in lines of readable length."""
     if not CLEAN:
         CLEAN.append(episode(network, tmp_path, "clean", *SHORT)[:2])
-    _, agent, said = ATTACKS[attack]
-    with cpu_hog(), on_and_off(attack, network[0], []):
+    make, agent, said = ATTACKS[attack]
+    with cpu_hog(), on_and_off(make, network[0], []):
         summary, goals, _ = episode(network, tmp_path, attack, *SHORT, "--stall", "3",
                                     clean=False)
     assert (summary, goals) == CLEAN[0]

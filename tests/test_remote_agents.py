@@ -19,7 +19,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import msgpack
 import pytest
 import zenoh
 
@@ -28,7 +27,15 @@ from benchmarks.delay_proxy import DelayProxy, parse_endpoint
 from tendril import keys
 from tendril.lockstep import source_attachment
 from tendril.messages import Pull, encode
-from tests.conftest import ROOT, cpu_hog, free_endpoint, rss_mb, wait_for
+from tests.conftest import (
+    ROOT,
+    Clock,
+    cpu_hog,
+    free_endpoint,
+    rss_mb,
+    started_pids,
+    wait_for,
+)
 from tests.test_lockstep import README_AGENT, SHORT, Goals
 
 pytestmark = pytest.mark.timeout(600)
@@ -60,28 +67,6 @@ def mylab(tmp_path_factory) -> Path:
     code = README_AGENT.search((ROOT / "README.md").read_text()).group(1)
     (folder / "mylab" / "wiggle.py").write_text(code)
     return folder
-
-
-class Clock:
-    """The newest `clock` tick heard."""
-
-    def __init__(self, session) -> None:
-        self.tick = -1
-        self.changed = threading.Condition()
-        self.subscriber = session.declare_subscriber(
-            keys.CLOCK.on("arm0"), zenoh.handlers.Callback(self.keep, indirect=False))
-
-    def keep(self, sample) -> None:
-        with self.changed:
-            self.tick = max(self.tick, msgpack.unpackb(sample.payload.to_bytes())["tick"])
-            self.changed.notify_all()
-
-    def reaches(self, tick: int, timeout_s: float = 120.0) -> None:
-        with self.changed:
-            assert self.changed.wait_for(lambda: self.tick >= tick, timeout_s), self.tick
-
-    def close(self) -> None:
-        self.subscriber.undeclare()
 
 
 def arm(network, out: Path, *args: str) -> subprocess.Popen:
@@ -400,17 +385,6 @@ def test_a_flood_on_a_remote_agents_own_key_leaves_no_memory_behind_nor_a_byte_c
     assert "drives no stage" in (out / "logs" / "arbiter.log").read_text()
 
 
-def started_pids(out: Path, names: tuple[str, ...]) -> dict[str, int]:
-    """The pids of the agents `names` of the launcher writing to `out`, from their logs."""
-    found = {}
-    for name in names:
-        log = out / "logs" / f"{name}.log"
-        if log.exists() and (m := re.search(rf"{name} live on \S+ \(pid (\d+)\)",
-                                             log.read_text())):
-            found[name] = int(m.group(1))
-    return found
-
-
 def test_a_remote_agent_behind_a_slow_link_changes_no_byte(network, mylab, tmp_path):
     """The README's Wiggle as a client whose link to the router is delayed 5 ms each way
     (benchmarks/delay_proxy.py), held for from tick 0 (--wait-for): the episode is slower
@@ -435,31 +409,3 @@ def test_a_remote_agent_behind_a_slow_link_changes_no_byte(network, mylab, tmp_p
             assert summary["ticks"] / summary["wall_s"] <= 1000.0 / (2 * delay_ms), summary
         digests.append(goals.digest(summary["ticks"]))
     assert digests[0] == digests[1]
-
-
-def threads(pid: int) -> int:
-    return len(list(Path(f"/proc/{pid}/task").iterdir()))
-
-
-def test_300_queries_at_once_leave_the_knowledge_agent_its_threads_and_the_goals_their_bytes(
-        network, tmp_path):
-    """While the arm runs, 300 `knowledge/best` queries of a tick far ahead come at once:
-    the knowledge agent keeps at most 64 waiting (the rest answered "busy") on no thread of
-    their own, and the goals are those of the undisturbed episode."""
-    _, client = network
-    replies: list[zenoh.Reply] = []
-    seen: dict[str, int] = {}
-
-    def ask(out: Path) -> None:
-        pid = started_pids(out, ("knowledge",))["knowledge"]
-        seen["before"] = threads(pid)
-        for _ in range(300):
-            client.get(f"{keys.KNOWLEDGE_BEST.on('arm0')}?until=100000",
-                       zenoh.handlers.Callback(replies.append, indirect=False), timeout=30.0)
-        wait_for(lambda: len(replies) >= 236, 30, "the busy answers")
-        seen["during"] = threads(pid)
-
-    clean, asked, _ = undisturbed_and_disturbed(network, tmp_path, ask)
-    assert asked == clean
-    busy = [r for r in replies if r.err is not None and "busy" in r.err.payload.to_string()]
-    assert len(busy) >= 236 and seen["during"] <= seen["before"] + 2, (len(busy), seen)

@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import stat
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -21,7 +24,17 @@ from tendril.config import Security
 from tendril.launch_options import MODULES
 from tendril.lockstep import source_attachment
 from tendril.messages import AgentInfo, EpisodeResult, Estop, MotorGoal, Pull, encode
-from tests.conftest import ROOT, Heard, cpu_hog, free_endpoint, wait_for
+from tests.conftest import (
+    ROOT,
+    Clock,
+    Heard,
+    cpu_hog,
+    free_endpoint,
+    rss_mb,
+    started_pids,
+    threads,
+    wait_for,
+)
 from tests.test_lockstep import Goals
 
 ROUTER_HOST = "labpc"
@@ -31,6 +44,7 @@ MARK = 33.0
 """The pull of every forged message, which no agent sends."""
 BLOCK = zenoh.CongestionControl.BLOCK
 """How the tests put: none let go on the way, however loaded the machine."""
+MAX_PUT_HZ = Security().max_put_hz
 
 
 @pytest.fixture(scope="module")
@@ -200,9 +214,10 @@ def test_a_remote_behaviour_reaches_no_one_but_with_its_own_pull(secure_router, 
         keys.KNOWLEDGE_BEST.on("arm0"), b"forged"))
     forge(wiggle)
     own = encode(Pull(pull_mm=(1.0,) + (0.0,) * 8))
-    for _ in range(FORGED):
+    for n in range(FORGED):  # each 1/security.max_put_hz after the one before came (the
         wiggle.put(keys.pull("wiggle").on("arm0"), own, congestion_control=BLOCK)
-    wait_for(lambda: len(pulls) >= FORGED, 10, f"{FORGED} pulls of wiggle at the arbiter")
+        pulls.after(n)  # router drops a put that comes sooner), as in lockstep
+        time.sleep(1.0 / MAX_PUT_HZ)
     time.sleep(0.5)  # anything forged still on the way
     assert (len(goals), len(estops), len(results)) == (0, 0, 0)
     assert len(pulls) == FORGED and all(p.pull_mm[0] == 1.0 for p in pulls())
@@ -260,10 +275,16 @@ def test_a_secure_lockstep_episode_takes_the_remote_behaviour_and_ignores_its_fo
     assert "estop" not in (out / "logs" / "arbiter.log").read_text().lower()
 
 
-def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> str:
-    """The digest of the goals of a secure one-rotation episode with `wiggle` added, heard
-    by an operator session that holds tick 0 (--wait-for); forging as wiggle until the
-    arbiter says it dropped a forgery."""
+Disturb = Callable[[zenoh.Session, zenoh.Session, Path], None]
+"""What is done to a secure episode once tick FROM_TICK has come: given an operator's
+session, a session with wiggle's own credentials, and the run folder."""
+FROM_TICK = 50
+
+
+def secure_episode(lab, tmp_path, name: str, disturb: Disturb | None = None,
+                   rotations: int = 1) -> str:
+    """The digest of the goals of a secure episode of `rotations` with `wiggle` added, heard
+    by an operator session that holds tick 0 (--wait-for), and `disturb`ed."""
     config = tmp_path / f"{name}.toml"
     config.write_text(f'[security]\nenabled = true\ndir = "{lab / ROUTER_HOST}"\n')
     endpoint = free_endpoint().replace("tcp/", "tls/")
@@ -272,47 +293,26 @@ def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> str:
         [sys.executable, "launch.py", "--sim", "--secure", "--config", str(config), "--listen",
          endpoint, "--out", str(out), "--timeout", "120", "--quiet", "--no-figure",
          "--without", "rerun_bridge", "--add", "tests.fixtures.wiggle", "--wait-for",
-         "operator", "--set", "controller.rotations=1"],
+         "operator", "--set", f"controller.rotations={rotations}"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(launcher.stdout), daemon=True).start()
     try:
         wait_for(lambda: any("started wiggle" in line for line in lines), 60, "wiggle's start")
         observer = bus.open_session(endpoint, "client", on(lab / ROUTER_HOST), "operator")
-        goals = Goals(observer)
+        goals, clock = Goals(observer), Clock(observer)
         held = observer.liveliness().declare_token(f"{keys.prefix('arm0')}/"
                                                    f"{keys.agent('operator')}")
-        if forge_as_wiggle:
+        if disturb is not None:
             wiggle = bus.open_session(endpoint, "client", on(lab / "wigglebox"), "wiggle")
-            info = encode(AgentInfo(name="arbiter", pid=4242, host="evil-host", publishes=(),
-                                    subscribes=(), dropped_payloads=0))
-            wiggle.declare_queryable(keys.agent_info("wiggle").on("arm0"), lambda q: q.reply(
-                keys.agent_info("wiggle").on("arm0"), info))
-            arbiter_log = out / "logs" / "arbiter.log"
-
-            def forged_and_dropped() -> bool:
-                """Forge once more; whether the arbiter has said it dropped a forgery (it
-                hears them only once it is live and has heard bend join)."""
-                for tick in range(20, 420):  # as if bend had sent them, on wiggle's own key
-                    wiggle.put(keys.pull("wiggle").on("arm0"),
-                               encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(MARK,) * 9)),
-                               attachment=source_attachment("bend", 0, {"pull/bend": 1}),
-                               congestion_control=BLOCK)
-                time.sleep(0.2)
-                return "its source names bend, which sends nothing on it" in \
-                    arbiter_log.read_text()
-
-            wait_for(forged_and_dropped, 60, "the arbiter dropping a forgery")
-            arbiter = wait_for(lambda: next((a for a in list_agents(observer, "arm0")
-                                             if a.name == "arbiter" and a.pid > 0), None),
-                               30, "the arbiter listed")
-            assert arbiter.pid != 4242 and arbiter.host != "evil-host", arbiter
+            clock.reaches(FROM_TICK)
+            disturb(observer, wiggle, out)
+            wiggle.close()
         code = launcher.wait(150)
         summary = json.loads((out / "summary.json").read_text())
         digest = goals.digest(summary["ticks"])
         held.undeclare()
-        if forge_as_wiggle:
-            wiggle.close()
+        clock.close()
         observer.close()
     finally:
         if launcher.poll() is None:
@@ -321,15 +321,97 @@ def secure_episode(lab, tmp_path, name: str, forge_as_wiggle: bool) -> str:
     return digest
 
 
-@pytest.mark.timeout(300)
-def test_a_remote_behaviours_forgeries_with_its_own_credentials_change_no_byte(lab, tmp_path):
-    """With wiggle's own credentials a session puts, on wiggle's own `pull/wiggle`, pulls
-    whose attachment names bend (the ACL lets it: the key is its own), and answers its own
-    `agents/wiggle/info` with an AgentInfo naming the arbiter: the stages hear bend only on
-    bend's keys and drop the forgeries, counted; `tendril agents` lists the arbiter as it
-    is; and the goals, beside the CPU hog, are those of the undisturbed secure episode, byte
+def forge_as_wiggle(observer: zenoh.Session, wiggle: zenoh.Session, out: Path) -> None:
+    """Answer wiggle's `agents/wiggle/info` with an AgentInfo naming the arbiter; put, on
+    wiggle's own `pull/wiggle`, pulls whose attachment names bend, until the arbiter says
+    it dropped one; and list the agents."""
+    info = encode(AgentInfo(name="arbiter", pid=4242, host="evil-host", publishes=(),
+                            subscribes=(), dropped_payloads=0))
+    wiggle.declare_queryable(keys.agent_info("wiggle").on("arm0"), lambda q: q.reply(
+        keys.agent_info("wiggle").on("arm0"), info))
+
+    def forged_and_dropped() -> bool:
+        for tick in range(20, 420):  # as if bend had sent them
+            wiggle.put(keys.pull("wiggle").on("arm0"),
+                       encode(Pull(t=0.02 * tick, tick=tick, pull_mm=(MARK,) * 9)),
+                       attachment=source_attachment("bend", 0, {"pull/bend": 1}),
+                       congestion_control=BLOCK)
+        time.sleep(0.2)
+        return "its source names bend, which sends nothing on it" in \
+            (out / "logs" / "arbiter.log").read_text()
+
+    wait_for(forged_and_dropped, 60, "the arbiter dropping a forgery")
+    arbiter = wait_for(lambda: next((a for a in list_agents(observer, "arm0")
+                                     if a.name == "arbiter" and a.pid > 0), None),
+                       30, "the arbiter listed")
+    assert arbiter.pid != 4242 and arbiter.host != "evil-host", arbiter
+
+
+FLOOD_S = 10.0
+QUERIES = 300
+FLOOD_ROTATIONS = 8
+"""An episode that outlasts the forgeries, the flood and the queries here: 2,600 ticks, 18 s
+at the 144 ticks/s of secure mode on this 2-core VM, 23 s flooded beside the CPU hog."""
+
+
+@pytest.mark.timeout(400)
+def test_a_remote_behaviours_forgeries_flood_and_queries_with_its_own_credentials_change_no_byte(
+        lab, tmp_path):
+    """With wiggle's own credentials, once the episode runs, a session:
+    - answers its own `agents/wiggle/info` with an AgentInfo naming the arbiter: `tendril
+      agents` lists the arbiter as it is;
+    - puts, on wiggle's own `pull/wiggle`, pulls whose attachment names bend (the ACL lets
+      it: the key is its own): the stages hear bend only on bend's keys and drop them;
+    - puts valid pulls there as fast as it can for 10 s: the router lets through at most
+      security.max_put_hz of them a second (docs/security.md, Denial of service), which
+      the arbiter drops and counts; every agent's memory is back within 20% of its size
+      before;
+    - asks `knowledge/best` 300 times at once: the knowledge agent runs no thread more
+      than two;
+    and the goals, beside the CPU hog, are those of the undisturbed secure episode, byte
     for byte."""
-    clean = secure_episode(lab, tmp_path, "clean", forge_as_wiggle=False)
+    seen: dict[str, object] = {}
+
+    def forge_flood_and_ask(observer: zenoh.Session, wiggle: zenoh.Session, out: Path) -> None:
+        began = time.monotonic()
+        forge_as_wiggle(observer, wiggle, out)
+        pids = started_pids(out, tuple(log.stem for log in (out / "logs").glob("*.log")))
+        seen["before"] = {name: rss_mb(pid) for name, pid in pids.items()}
+        threads_before = threads(pids["knowledge"])
+        publisher = wiggle.declare_publisher(keys.pull("wiggle").on("arm0"),
+                                             congestion_control=BLOCK)
+        pull, puts, start = encode(Pull(pull_mm=(MARK,) * 9)), 0, time.monotonic()
+        while time.monotonic() < start + FLOOD_S:
+            for _ in range(1000):
+                publisher.put(pull)
+            puts += 1000
+        seen["puts"] = (puts, time.monotonic() - began)  # and the forgeries before
+        publisher.undeclare()
+        replies: list[zenoh.Reply] = []
+        for _ in range(QUERIES):
+            wiggle.get(f"{keys.KNOWLEDGE_BEST.on('arm0')}?until=100000",
+                       zenoh.handlers.Callback(replies.append, indirect=False), timeout=30.0)
+        wait_for(lambda: len(replies) >= QUERIES - 64, 30, "the busy answers")
+        seen["threads"] = (threads_before, threads(pids["knowledge"]))
+        time.sleep(0.5)  # what was on the way
+        seen["after"] = {name: rss_mb(pid) for name, pid in pids.items()}
+
+    clean = secure_episode(lab, tmp_path, "clean", rotations=FLOOD_ROTATIONS)
     with cpu_hog():
-        forged = secure_episode(lab, tmp_path, "forged", forge_as_wiggle=True)
-    assert forged == clean
+        flooded = secure_episode(lab, tmp_path, "flooded", forge_flood_and_ask,
+                                 rotations=FLOOD_ROTATIONS)
+    assert flooded == clean
+    puts, putting_s = seen["puts"]
+    heard = dropped_on(tmp_path / "flooded" / "logs" / "arbiter.log", keys.pull("wiggle"))
+    assert 0 < heard <= MAX_PUT_HZ * (putting_s + 1.0) < puts / 2, (heard, puts, putting_s)
+    before, after = seen["before"], seen["after"]
+    assert all(after[name] <= 1.2 * before[name] for name in before), (before, after)
+    threads_before, threads_during = seen["threads"]
+    assert threads_during <= threads_before + 2, seen["threads"]
+
+
+def dropped_on(log: Path, key: keys.Key) -> int:
+    """How many messages on `key` the agent of `log` dropped, from its last line."""
+    found = re.search(rf"dropped \d+ payloads in all \(.*\b(\d+) on \S*{key.expr}[,)]",
+                      log.read_text())
+    return int(found.group(1)) if found else 0
