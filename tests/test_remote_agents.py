@@ -24,7 +24,7 @@ import zenoh
 
 from agents.knowledge import load
 from benchmarks.delay_proxy import DelayProxy, parse_endpoint
-from tendril import keys
+from tendril import bus, keys
 from tendril.lockstep import source_attachment
 from tendril.messages import Pull, encode
 from tests.conftest import (
@@ -347,6 +347,33 @@ def test_a_joining_launcher_whose_router_is_gone_says_so_and_exits(mylab, tmp_pa
     assert second.returncode == 1, stdout
     assert f"the router at {endpoint} is gone; waiting 3 s" in stdout
     assert f"the router at {endpoint} has been gone for 3 s" in stdout
+
+
+def test_an_agent_whose_router_is_gone_says_so_and_when_it_is_back(mylab, tmp_path):
+    """The README's Wiggle run on its own, joined to a router that then closes, and opens
+    again on the same endpoint (as a resumed launcher's would): Wiggle says the router is
+    gone and that it waits, then that it is back; Ctrl-C stops it with exit 0."""
+    endpoint = free_endpoint()
+    router = bus.open_router(endpoint)
+    wiggle = second_machine([sys.executable, "-m", "mylab.wiggle", "--connect", endpoint,
+                             "--run-dir", str(tmp_path)], mylab)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(wiggle.stdout), daemon=True).start()
+
+    def said(text: str) -> Callable[[], bool]:
+        return lambda: any(text in line for line in lines)
+
+    try:
+        wait_for(said("wiggle live on"), 60, "wiggle live")
+        router.close()
+        wait_for(said(f"the router at {endpoint} is gone; waiting for it to come back"), 30,
+                 "wiggle saying the router is gone")
+        router = bus.open_router(endpoint)
+        wait_for(said(f"the router at {endpoint} is back"), 60, "wiggle saying it is back")
+        wiggle.send_signal(signal.SIGINT)
+        assert wiggle.wait(30) == 0, "".join(lines)
+    finally:
+        router.close()
 
 
 FLOOD_S = 3.0
