@@ -9,7 +9,9 @@ calibration: the one turn of the calibrated zero that puts the pull in
 crash finds the tendons pulled and holds them there (motor/state says how far); a
 tendon farther out than that is no straight arm, and the driver refuses to start,
 naming it. Goal Position is set to the present position before torque comes on, so no
-servo moves at start.
+servo moves at start. A restart (--resume) first replays its journal, touching no servo:
+an estop latched before it keeps every servo's torque off (no Torque Enable = 1 is
+written) until it is cleared.
 
 Run. Only the newest motor/goal counts (the Agent base hands every queued message over
 before a cycle). Every `1 / motors.state_rate_hz` s one bus cycle writes every Goal
@@ -163,10 +165,27 @@ class Dynamixel(Agent):
                 self.log.warning("the servos do not answer FAST SYNC READ (%s) although their "
                                  "firmware should: reading them with SYNC READ, 55 bytes more "
                                  "a cycle", failed)
-            present = self.find_zeros(zeros)
+            self.find_zeros(zeros)
+        except (DriverError, CalibrationError) as e:
+            self.fail(str(e))
+
+    def ready(self) -> None:
+        """Set up, and the journal replayed: every servo held where it is now, torque on;
+        unless the journal left an estop latched, which keeps their torque off (configure
+        turned it off) until it is cleared: a restart writes no Torque Enable = 1 before
+        it knows (docs/protocol.md, Recovery, 6)."""
+        motors = self.cfg.motors
+        if self.estop_reason is not None:
+            self.log.warning("estop (%s) still latched, from before the restart: torque stays "
+                             "off on every servo until it is cleared (tendril estop --clear)",
+                             self.estop_reason)
+            return
+        try:
+            present = np.array([self.chain.read_register(i, xm430.PRESENT_POSITION)
+                                for i in motors.ids])
             for dxl_id, ticks in zip(motors.ids, present, strict=True):
                 self.chain.hold(dxl_id, int(ticks))
-        except (DriverError, CalibrationError) as e:
+        except DriverError as e:
             self.fail(str(e))
             return
         self.written_mm = ticks_to_pull_mm(present, motors, self.zero_ticks)
@@ -176,8 +195,8 @@ class Dynamixel(Agent):
                       "FAST SYNC READ" if self.chain.fast else "SYNC READ",
                       np.round(self.written_mm, 1).tolist())
 
-    def find_zeros(self, zeros: dict[int, ServoZero]) -> NDArray[np.int64]:
-        """Each tendon's zero from the calibration (sets `zero_ticks`); the present ticks."""
+    def find_zeros(self, zeros: dict[int, ServoZero]) -> None:
+        """Each tendon's zero from the calibration (sets `zero_ticks`)."""
         motors, chain = self.cfg.motors, self.chain
         changed = {i: (found, z.homing_offset) for i, z in zeros.items()
                    if (found := chain.read_register(i, xm430.HOMING_OFFSET)) != z.homing_offset}
@@ -204,7 +223,6 @@ class Dynamixel(Agent):
         if pulled:
             self.log.warning("tendons pulled at start (mm, a restart after a crash?): %s; the "
                              "driver holds them there and motor/state says so", pulled)
-        return present
 
     @on(keys.MOTOR_GOAL)
     def goal(self, goal: MotorGoal) -> None:
@@ -222,6 +240,8 @@ class Dynamixel(Agent):
             self.clear(msg.reason)
             return
         self.estop_reason = msg.reason
+        if self.replaying:  # its torque is off until `ready`, which knows of the latch
+            return
         self.log.warning("estop (%s): torque off on every servo, the springs straighten the arm;"
                          " goals are ignored until it is cleared (tendril estop --clear)",
                          msg.reason)
@@ -234,6 +254,9 @@ class Dynamixel(Agent):
         """The operator's clear of the latched estop (module docstring, Estop)."""
         if self.estop_reason is None:
             self.log.warning("estop clear (%s) ignored: there is no estop to clear", reason)
+            return
+        if self.replaying:  # `ready` holds every servo as the start does
+            self.estop_reason, self.ignored_goals, self.goal_pull_mm = None, 0, None
             return
         motors = self.cfg.motors
         try:

@@ -150,6 +150,8 @@ class Servo:
         self._ram_defaults()
         self.goal_writes: list[tuple[float, int]] = []
         """(monotonic time, value) of every write that set Goal Position."""
+        self.torque_writes: list[tuple[float, int]] = []
+        """(monotonic time, value) of every write that set Torque Enable."""
         self._moved_at = time.monotonic()
 
     # -- the control table ------------------------------------------------------------
@@ -196,8 +198,10 @@ class Servo:
         self.table[:] = staged
         if self.peek(xm430.OPERATING_MODE) != mode_before:
             self._mode_changed()
-        if any(r.address == xm430.GOAL_POSITION.address for r in touched):
-            self.goal_writes.append((time.monotonic(), self.peek(xm430.GOAL_POSITION)))
+        for register, writes in ((xm430.GOAL_POSITION, self.goal_writes),
+                                 (xm430.TORQUE_ENABLE, self.torque_writes)):
+            if any(r.address == register.address for r in touched):
+                writes.append((time.monotonic(), self.peek(register)))
         return 0
 
     def _check_write(self, register: xm430.Register, targets: list[int],

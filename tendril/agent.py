@@ -262,6 +262,17 @@ class Agent:
     def setup(self) -> None:
         """Called once the session is open, before the first message."""
 
+    def ready(self) -> None:
+        """Called once set up and, with --resume, its journal replayed, before it is live:
+        what the agent may do only once it knows the state its journal restored (the servo
+        driver's torque, which a latched estop keeps off)."""
+
+    @property
+    def replaying(self) -> bool:
+        """Whether its journal is being replayed (--resume): its handlers rebuild its state,
+        its messages are not sent, and a driver touches no hardware."""
+        return self.dispatch.muted
+
     def teardown(self) -> None:
         """Called once on the way out, while the session is still open."""
 

@@ -348,10 +348,10 @@ def serve(agents: Sequence[Agent], composed: bool = False) -> int:
 
 def _start(agent: Agent, first: bool = True, colocated: Sequence[Agent] = ()) -> None:
     """From a session with the liveliness history in: join the lockstep, set up, open the
-    journal, and say the agent is live (only once set up: a failed start is not a crash).
-    The `first` start of a process's agent refuses a namesake live already, and joins
-    unless it resumes (its journal has its members); a new episode's agent is live already
-    (its wire's token stays)."""
+    journal (replaying it with --resume), make it ready, and say the agent is live (only
+    once set up: a failed start is not a crash). The `first` start of a process's agent
+    refuses a namesake live already, and joins unless it resumes (its journal has its
+    members); a new episode's agent is live already (its wire's token stays)."""
     agent.dispatch.members()
     if first:
         _refuse_a_namesake(agent)
@@ -359,6 +359,8 @@ def _start(agent: Agent, first: bool = True, colocated: Sequence[Agent] = ()) ->
             _join(agent, colocated)
     agent.setup()
     agent.dispatch.open_journal(Path(agent.args.run_dir), agent.args.resume)
+    if not agent.exit_code:
+        agent.ready()
     if not agent.exit_code and first:
         agent.dispatch.wire.live()
         agent.log.info("%s live on %s (pid %d)", agent.name, agent.endpoint, os.getpid())

@@ -4,6 +4,7 @@ through a pseudo-terminal with the real Dynamixel SDK."""
 from __future__ import annotations
 
 import bisect
+import contextlib
 import itertools
 import math
 import os
@@ -30,7 +31,7 @@ from tendril import keys
 from tendril.__main__ import list_agents
 from tendril.config import Robot
 from tendril.messages import BendCmd, Estop, MotorGoal, encode
-from tests.conftest import ROOT, Heard, wait_for
+from tests.conftest import ROOT, Heard, cpu_hog, wait_for
 
 IDS = (11, 12, 13, 14, 15, 16, 17, 18, 19)
 DIRECTION = (1, -1, 1, 1, -1, 1, 1, 1, -1)
@@ -239,6 +240,43 @@ def test_an_estop_is_latched_until_tendril_estop_clear_then_goals_move_from_wher
     assert output.count("ignoring motor/goal after the estop until it is cleared") == 1
     assert "estop cleared (operator): torque on, every servo held where it is" in output
     assert "estop clear (again) ignored: there is no estop to clear" in output
+
+
+@pytest.mark.parametrize("loaded", [False, True], ids=["quiet", "beside a CPU hog"])
+def test_a_latched_estop_keeps_the_torque_off_across_a_kill_and_restart(
+        spawn, client, bus, config, router, tmp_path, loaded):
+    """Issue 30. Estop, then kill -9, and the driver started again with --resume on the same
+    run folder, as the launcher restarts it: from the estop to `tendril estop --clear`, the
+    real command, the bus's write log shows no Torque Enable = 1 on any servo, and the
+    restarted driver says the estop is still latched; the clear turns the torque on."""
+    path = config(bus.port, baudrate=baudrate_of(bus))
+    calibrate(path)
+    run = ("--run-dir", str(tmp_path / "run"))
+    states = Heard(client, keys.MOTOR_STATE)
+    proc = spawn("drivers.dynamixel", "--config", path, *run)
+    wait_for(lambda: states.last or proc.poll() is not None, START_S, "the first motor/state")
+    client.put(keys.ESTOP.on("arm0"), encode(Estop(reason="test")))
+    wait_for(lambda: torque(bus) == [0] * 9, 10, "torque off on every servo")
+    with bus.lock:
+        marks = {i: len(bus.servos[i].torque_writes) for i in IDS}
+    proc.kill()
+    proc.wait()
+    with cpu_hog() if loaded else contextlib.nullcontext():
+        restarted = spawn("drivers.dynamixel", "--config", path, *run, "--resume")
+        heard = len(states)
+        wait_for(lambda: len(states) > heard + 5 or restarted.poll() is not None, START_S,
+                 "motor/state from the restarted driver")
+    with bus.lock:
+        written = {i: [v for _, v in bus.servos[i].torque_writes[marks[i]:]] for i in IDS}
+    assert all(1 not in values for values in written.values()), written
+    assert torque(bus) == [0] * 9 and not states.last.torque_on
+    clear = subprocess.run([sys.executable, "-m", "tendril", "estop", "--clear", "--connect",
+                            router], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert clear.returncode == 0, clear.stdout + clear.stderr
+    wait_for(lambda: torque(bus) == [1] * 9, 10, "torque on after the clear")
+    restarted.send_signal(signal.SIGTERM)
+    restarted.wait(10)
+    assert "estop (test) still latched, from before the restart" in restarted.stdout.read()
 
 
 def test_a_hardware_error_shows_in_the_state(driver, bus):
