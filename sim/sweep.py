@@ -12,8 +12,9 @@ a report (`sweep.md`: the fraction reached of the placements the strategy can re
 observe, and every failure) and the map (`sweep.png`: final distance over the workspace,
 one panel per height and size). `--report-only` redraws both from a folder's sweep.csv;
 `--docs` writes them to docs/sweep.{md,png}, keeping the notes at the end of
-docs/sweep.md; nothing else under docs/ changes. A sweep run with another reach goal
-(`--set controller.reach_goal=sensed_surface`) goes to docs/sweep-<goal>.{md,png}, one on
+docs/sweep.md; nothing else under docs/ changes. A sweep of the paper's reach rule
+(`--set controller.reach_goal=best_record`) goes to docs/sweep.{md,png}, one of another
+goal (the default's, sensed_surface, among them) to docs/sweep-<goal>.*, one on
 the physical simulator (`--set sim.physics=mujoco`) to docs/sweep[-<goal>]-mujoco.*.
 
 Distances are of the target's surface from the arm's axis (the centre stands one radius
@@ -51,6 +52,9 @@ SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
 HEIGHTS_MM = (220.0, 260.0)
 """Target centres' heights: below and above the straight arm's tip (252 mm)."""
 DEFAULT_GOAL = Controller().reach_goal
+PAPER_GOAL = "best_record"
+"""docs/sweep.md is the sweep of the paper's reach rule; another goal's, the default's
+among them, has docs/sweep-<goal>.md."""
 DEFAULT_PHYSICS = Sim().physics
 FIELDS = ("name", "diameter_mm", "azimuth_deg", "surface_distance_mm", "height_mm",
           "reachable", "strategy_reachable", "observable", "strategy", "reached",
@@ -106,7 +110,7 @@ def report(rows: list[dict], settings: Sequence[str]) -> str:
     tagged = [r for r in rows if r["strategy_reachable"] and r["observable"]]
     goal = setting(settings, "controller.reach_goal", DEFAULT_GOAL)
     physics = setting(settings, "sim.physics", DEFAULT_PHYSICS)
-    lines = ["# Workspace sweep" + ("" if goal == DEFAULT_GOAL else f": reach goal {goal}")
+    lines = ["# Workspace sweep" + ("" if goal == PAPER_GOAL else f": reach goal {goal}")
              + ("" if physics == DEFAULT_PHYSICS else f", {physics} simulator"), "",
              f"`python -m sim.sweep --strategy {strategy}"
              f"{''.join(f' --set {s}' for s in settings)}`: one episode per placement, "
@@ -151,7 +155,7 @@ def docs_stem(settings: Sequence[str]) -> str:
     docs/sweep-<goal>, docs/sweep-<physics> or docs/sweep-<goal>-<physics> otherwise."""
     goal = setting(settings, "controller.reach_goal", DEFAULT_GOAL)
     physics = setting(settings, "sim.physics", DEFAULT_PHYSICS)
-    return "-".join(["sweep", *([goal] if goal != DEFAULT_GOAL else []),
+    return "-".join(["sweep", *([goal] if goal != PAPER_GOAL else []),
                      *([physics] if physics != DEFAULT_PHYSICS else [])])
 
 

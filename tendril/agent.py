@@ -352,9 +352,7 @@ class Agent:
         cls.add_arguments(parser)
         args = parser.parse_args(argv)
         try:
-            cfg = config.load(args.config)
-            if args.secure:
-                cfg = config.override(cfg, {"security.enabled": True})
+            cfg = config_of(args)
         except config.ConfigError as e:
             print(f"{name}: {e}", file=sys.stderr)
             sys.exit(2)
@@ -386,12 +384,25 @@ class Agent:
         return ParamChanged(agent=self.name, key=change.key, value=now, was=was, refused="")
 
 
+def config_of(args: argparse.Namespace) -> config.Config:
+    """The config an agent's command line gives: --config, then each --set, then --secure;
+    ConfigError naming the file or the key."""
+    settings = config.parse_settings(args.set)
+    if args.secure:
+        settings["security.enabled"] = True
+    cfg = config.load(args.config)
+    return config.override(cfg, settings) if settings else cfg
+
+
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags every agent takes (and the launcher passes on)."""
     parser.add_argument("--arm", help="arm name, the key prefix tendril/<arm>/ (default: arm0)")
     parser.add_argument("--connect", metavar="ENDPOINT",
                         help="Zenoh router endpoint (default: tcp/127.0.0.1:7447)")
     parser.add_argument("--config", metavar="FILE", help="TOML config file (default: paper values)")
+    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                        help="override one config value, as launch.py's --set does, e.g. "
+                        "--set motors.port=/dev/ttyUSB1 (repeatable; VALUE is TOML)")
     parser.add_argument("--mode", choices=("peer", "client"),
                         help="Zenoh session mode (default: peer)")
     parser.add_argument("--log-level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))

@@ -22,7 +22,7 @@ import sys
 from collections.abc import Sequence
 
 from tendril import config
-from tendril.agent import Agent, add_common_arguments, agent_name
+from tendril.agent import Agent, add_common_arguments, agent_name, config_of
 from tendril.runtime import serve
 
 
@@ -78,8 +78,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[list[type[Agent]],
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         classes, args = parse_args(argv)
-        cfg = config.load(args.config)
-        if args.secure or cfg.security.enabled:
+        cfg = config_of(args)
+        if cfg.security.enabled:
             raise ComposeError("secure mode tells agents apart by their session's identity, "
                                "and composed agents share one: run each agent in its own "
                                "process (without --compose)")

@@ -20,6 +20,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
@@ -194,11 +195,13 @@ class Controller:
     """Resistance to bending while reaching (IV.D, Table I)."""
     restore_mm: float = 2.0
     """Restoring length of the constant strategy."""
-    reach_goal: Literal["best_record", "sensed_surface"] = "best_record"
-    """The bend reaching goes to: the paper's, that of the record of least sensed distance,
-    then grown toward the stimulus while the sensed distance falls; or, beyond the paper,
-    the least bend that touches the surface the whole exploration sensed, held against the
-    resistance (agents/surface.py, docs/sweep.md)."""
+    reach_goal: Literal["best_record", "sensed_surface"] = "sensed_surface"
+    """The bend reaching goes to: by default, beyond the paper, the least bend that touches
+    the surface the whole exploration sensed, held against the resistance
+    (agents/surface.py), which reaches the default target on 50 of 50 seeds
+    (docs/sweep.md); or "best_record", the paper's rule, which the paper's protocols use:
+    the bend of the record of least sensed distance, then grown toward the stimulus while
+    the sensed distance falls."""
     approach_steps: int = 50
     """Ticks to move from the last explored configuration to the best one."""
     settle_ticks: int = 40
@@ -377,6 +380,17 @@ def parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+
+
+def parse_settings(items: Sequence[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` items as {dotted key: value}; ConfigError for one without '='."""
+    settings: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item}: expected KEY=VALUE, e.g. sim.seed=3")
+        settings[key.strip()] = parse_value(value)
+    return settings
 
 
 def value_of(cfg: Config, key: str) -> Any:

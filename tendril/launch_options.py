@@ -183,12 +183,10 @@ def composition(given: str, agents: dict[str, str], last: str | None, secure: bo
 
 def settings_of(args: argparse.Namespace) -> dict[str, object]:
     """The config values the command line sets: --set KEY=VALUE and the shortcut flags."""
-    settings: dict[str, object] = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise LaunchError(f"--set {item}: expected KEY=VALUE, e.g. sim.seed=3")
-        settings[key.strip()] = config.parse_value(value)
+    try:
+        settings = config.parse_settings(args.set)
+    except config.ConfigError as e:
+        raise LaunchError(str(e)) from None
     placement = args.placement
     shortcuts = {"sim.scenario": args.scenario,
                  "sim.placement": int(placement) if placement and is_int(placement) else None,

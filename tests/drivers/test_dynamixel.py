@@ -279,6 +279,24 @@ def test_a_latched_estop_keeps_the_torque_off_across_a_kill_and_restart(
     assert "estop (test) still latched, from before the restart" in restarted.stdout.read()
 
 
+def test_calibrate_takes_the_launchers_set_and_names_a_wrong_key(bus, config):
+    """`--calibrate --set motors.port=...` over a config naming another port calibrates
+    the servos on the port set, as launch.py's --set would; a key no config has is named,
+    exit 2."""
+    path = config("/dev/no-such-port", baudrate=baudrate_of(bus))
+
+    def calibrate_with(*sets: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "drivers.dynamixel", "--calibrate",
+                               "--config", path, *(f for s in sets for f in ("--set", s))],
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+    done = calibrate_with(f"motors.port={bus.port}")
+    assert done.returncode == 0 and "calibrated servos" in done.stdout + done.stderr, \
+        done.stdout + done.stderr
+    wrong = calibrate_with("motors.prot=/dev/ttyUSB0")
+    assert wrong.returncode == 2 and "motors.prot" in wrong.stderr, wrong.stderr
+
+
 def test_a_hardware_error_shows_in_the_state(driver, bus):
     _, states = driver
     bus.servos[13].fault(xm430.OVERLOAD_ERROR)

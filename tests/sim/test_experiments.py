@@ -253,18 +253,21 @@ def test_a_protocol_run_in_two_shards_and_merged_gives_the_same_results_csv(refe
     assert bad.returncode == 2 and "--shard 2/2: expected I/N with 0 <= I < N" in bad.stderr
 
 
-def test_without_growth_the_reaching_holds_the_best_record_s_bend(reference, tmp_path):
-    """The reference's proportional trial as a variant with `controller.growth = false`:
+def test_without_growth_the_reaching_holds_the_best_record_s_bend(tmp_path):
+    """The paper's reach rule (`controller.reach_goal = "best_record"`) on the small
+    protocol's proportional trial, as is and as a variant with `controller.growth = false`:
     the same exploration and best record; the reaching then holds that bend, so the
     episode is shorter by the growth's whole steps."""
-    _, rows = reference
-    protocol = write(tmp_path, SMALL.replace('["off", "proportional"]', '["proportional"]')
-                     + '[[variants]]\n"controller.growth" = false\n')
+    paper = SMALL.replace('["off", "proportional"]', '["proportional"]').replace(
+        '"controller.rotations" = 1', '"controller.rotations" = 1, '
+        '"controller.reach_goal" = "best_record"')
+    protocol = write(tmp_path, paper + '[[variants]]\nlabel = "grown"\n'
+                     '[[variants]]\n"controller.growth" = false\n')
     done = run(protocol, tmp_path / "run", workers=1)
     assert done.returncode == 0, done.stdout + done.stderr
-    [held] = results(tmp_path / "run")
-    [grown] = [r for r in rows if r["strategy"] == "proportional"]
-    assert held["settings"] == ["controller.rotations=1", "controller.growth=false"]
+    grown, held = results(tmp_path / "run")
+    assert held["settings"] == ["controller.rotations=1", 'controller.reach_goal="best_record"',
+                                "controller.growth=false"]
     assert held["best_sensed_mm"] == grown["best_sensed_mm"]  # the same exploration
     growth_ticks = load_config().controller.growth_ticks
     steps, rest = divmod(grown["ticks"] - held["ticks"], growth_ticks)
