@@ -9,9 +9,12 @@ calibration: the one turn of the calibrated zero that puts the pull in
 crash finds the tendons pulled and holds them there (motor/state says how far); a
 tendon farther out than that is no straight arm, and the driver refuses to start,
 naming it. Goal Position is set to the present position before torque comes on, so no
-servo moves at start. A restart (--resume) first replays its journal, touching no servo:
-an estop latched before it keeps every servo's torque off (no Torque Enable = 1 is
-written) until it is cleared.
+servo moves at start. A servo powered up since it was last set up knows its angle within
+one turn only, so a tendon of it that reads pulled may be slack by the rest of the turn:
+held, a pulled tendon loads its servo, and one whose Present Current stays under
+`motors.tension_current_ma` is slack, refused with every torque off. A restart
+(--resume) first replays its journal, touching no servo: an estop latched before it keeps
+every servo's torque off (no Torque Enable = 1 is written) until it is cleared.
 
 Run. Only the newest motor/goal counts (the Agent base hands every queued message over
 before a cycle). Every `1 / motors.state_rate_hz` s one bus cycle writes every Goal
@@ -71,6 +74,9 @@ from tendril.files import DiskError
 from tendril.messages import MOTORS, Estop, MotorGoal, MotorState
 from tendril.servo import limited, pull_mm_to_ticks, pull_window_mm, ticks_to_pull_mm, zero_near
 
+TENSION_SETTLE_S = 0.2
+"""From holding a tendon to reading its servo's load: the current settles within cycles of
+the servo's position loop (milliseconds); 0.2 s leaves the bus's latency too."""
 LOG_FIRST_FAILURES = 5
 """Failed cycles logged one by one; after these, one line every LOG_FAILURES_EVERY."""
 LOG_FAILURES_EVERY = 100
@@ -110,6 +116,9 @@ class Dynamixel(Agent):
         """...at this time."""
         self.hw_error = np.zeros(MOTORS, np.int64)
         self.switched_off: set[int] = set()
+        self.unsure: dict[int, float] = {}
+        """Servo id -> pull (mm) of the tendons that read pulled after a power cycle, which
+        may be slack (`refuse_slack`)."""
 
     def run(self) -> int:
         return self.calibrate() if self.args.calibrate else super().run()
@@ -157,6 +166,7 @@ class Dynamixel(Agent):
                               "bus cycle by up to 15 ms", motors.port, refused)
             self.chain.check_models()
             zeros = calibration.load(motors)
+            powered_up = {i for i in motors.ids if self.chain.indirect_lost(i)}
             faults = {i: fault for i in motors.ids if (fault := self.chain.configure(i))}
             if faults:
                 raise DriverError(f"servos report a hardware error, which keeps their torque "
@@ -165,7 +175,7 @@ class Dynamixel(Agent):
                 self.log.warning("the servos do not answer FAST SYNC READ (%s) although their "
                                  "firmware should: reading them with SYNC READ, 55 bytes more "
                                  "a cycle", failed)
-            self.find_zeros(zeros)
+            self.find_zeros(zeros, powered_up)
         except (DriverError, CalibrationError) as e:
             self.fail(str(e))
 
@@ -185,7 +195,8 @@ class Dynamixel(Agent):
                                 for i in motors.ids])
             for dxl_id, ticks in zip(motors.ids, present, strict=True):
                 self.chain.hold(dxl_id, int(ticks))
-        except DriverError as e:
+            self.refuse_slack()
+        except (DriverError, CalibrationError) as e:
             self.fail(str(e))
             return
         self.written_mm = ticks_to_pull_mm(present, motors, self.zero_ticks)
@@ -195,8 +206,10 @@ class Dynamixel(Agent):
                       "FAST SYNC READ" if self.chain.fast else "SYNC READ",
                       np.round(self.written_mm, 1).tolist())
 
-    def find_zeros(self, zeros: dict[int, ServoZero]) -> None:
-        """Each tendon's zero from the calibration (sets `zero_ticks`)."""
+    def find_zeros(self, zeros: dict[int, ServoZero], powered_up: set[int]) -> None:
+        """Each tendon's zero from the calibration (sets `zero_ticks`); of the servos
+        `powered_up` since they were last set up (their angle known within one turn), those
+        that read pulled, which may be slack (`unsure`)."""
         motors, chain = self.cfg.motors, self.chain
         changed = {i: (found, z.homing_offset) for i, z in zeros.items()
                    if (found := chain.read_register(i, xm430.HOMING_OFFSET)) != z.homing_offset}
@@ -223,6 +236,30 @@ class Dynamixel(Agent):
         if pulled:
             self.log.warning("tendons pulled at start (mm, a restart after a crash?): %s; the "
                              "driver holds them there and motor/state says so", pulled)
+        self.unsure = {i: p for i, p in pulled.items() if i in powered_up}
+
+    def refuse_slack(self) -> None:
+        """Of the `unsure` tendons, now held: CalibrationError, with every torque off, for
+        those whose servo carries no load (|Present Current| under
+        motors.tension_current_ma), which are slack, not pulled."""
+        if not self.unsure:
+            return
+        motors = self.cfg.motors
+        time.sleep(TENSION_SETTLE_S)
+        current_ma = {i: self.chain.read_register(i, xm430.PRESENT_CURRENT)
+                      * xm430.CURRENT_UNIT_MA for i in self.unsure}
+        slack = {i: round(pull, 1) for i, pull in self.unsure.items()
+                 if abs(current_ma[i]) < motors.tension_current_ma}
+        if not slack:
+            return
+        self.chain.torque_off()
+        raise CalibrationError(
+            f"servos {list(slack)} read pulled (mm: {slack}) after a power cycle, but carry no "
+            f"load (Present Current {[round(current_ma[i]) for i in slack]} mA, under "
+            f"motors.tension_current_ma {motors.tension_current_ma:g}): their tendons are "
+            f"slack, by up to one spool turn ({2 * np.pi * motors.spool_radius_mm:.1f} mm). "
+            f"With the servo power off, wind each spool until its tendon is taut with the arm "
+            f"straight, then start again")
 
     @on(keys.MOTOR_GOAL)
     def goal(self, goal: MotorGoal) -> None:
@@ -268,7 +305,8 @@ class Dynamixel(Agent):
             for dxl_id, ticks in zip(motors.ids, reading.position_ticks, strict=True):
                 if dxl_id not in faulted:
                     self.chain.hold(dxl_id, int(ticks))
-        except (CommError, DriverError) as e:
+            self.refuse_slack()
+        except (CommError, DriverError, CalibrationError) as e:
             self.log.error("estop clear (%s) failed: %s; still stopped, torque off: clear "
                            "again", reason, e)
             return

@@ -112,6 +112,11 @@ class Motors:
     """At start, a tendon may be this far outside [0, max_pull_mm] of its calibrated zero
     (a restart after a crash finds it pulled, and holds it there); farther, and the
     driver refuses to start."""
+    tension_current_ma: float = 20.0
+    """After a power cycle a servo knows its angle within one turn only, so a tendon that
+    reads pulled beyond `zero_tolerance_mm` may as well be slack by the rest of the turn.
+    Held there, a pulled tendon loads its servo: with less than this |Present Current|
+    the driver takes it for slack and refuses to start (docs/hardware.md)."""
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -510,7 +511,8 @@ def test_a_rebooted_servo_is_set_up_again_with_its_zero_within_a_second(driver, 
 def test_a_crash_with_the_tendons_pulled_does_not_re_zero_the_restart(spawn, client, bus,
                                                                       config):
     """kill -9 with every tendon pulled 20 mm: the restarted driver holds them there and
-    says 20 mm; after a power cycle too, when each servo counts within one turn again."""
+    says 20 mm; after a power cycle too, when each servo counts within one turn again and
+    its load (the tension of its pulled tendon) tells the pull from slack."""
     path = config(bus.port, baudrate=baudrate_of(bus))
     calibrate(path)
     proc, states = start(spawn, client, path)
@@ -524,6 +526,7 @@ def test_a_crash_with_the_tendons_pulled_does_not_re_zero_the_restart(spawn, cli
             with bus.lock:
                 for servo in bus.servos.values():
                     servo.power_cycle(boot_s=0.0)
+                    servo.current_ma = PULLED_LOAD_MA
         proc, states = start(spawn, client, path)
         assert states.last.pull_mm == pytest.approx(pull, abs=0.5 / TICKS_PER_MM)
         assert states.last.torque_on
@@ -531,6 +534,38 @@ def test_a_crash_with_the_tendons_pulled_does_not_re_zero_the_restart(spawn, cli
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(10) == 0
     assert "tendons pulled at start" in proc.stdout.read()
+
+
+PULLED_LOAD_MA = 150.0
+"""What a servo holding a tendon pulled 20 mm draws: the bent backbone's springs pull back."""
+
+
+@pytest.mark.parametrize("slack_mm", [8.0, 25.0, 60.0])
+def test_a_slack_tendon_after_a_power_cycle_is_refused_naming_the_servo(
+        spawn, bus, config, slack_mm):
+    """Issue 30. One tendon (servo 13) given `slack_mm` of slack by hand with the power off,
+    on the paper's 10 mm spool (62.8 mm a turn): 8 mm reads as no tendon can be, 25 and
+    60 mm as believable pulls of 37.8 and 2.8 mm, told from them by the servo's load,
+    none; each start is refused, naming servo 13 and how to re-tension it, with every
+    torque off."""
+    path = config(bus.port, baudrate=baudrate_of(bus))
+    file = Path(path)
+    file.write_text(file.read_text().replace(f"spool_radius_mm = {SPOOL_RADIUS_MM}",
+                                             "spool_radius_mm = 10.0"))
+    calibrate(path)
+    m = IDS.index(13)
+    with bus.lock:
+        bus.servos[13].horn_ticks -= DIRECTION[m] * slack_mm * 4096 / (2 * math.pi * 10.0)
+        for servo in bus.servos.values():
+            servo.power_cycle(boot_s=0.0)
+    proc = spawn("drivers.dynamixel", "--config", path)
+    output = proc.communicate(timeout=START_S)[0]
+    assert proc.returncode == 1, output
+    said = "not where a tendon of this arm can be" if slack_mm == 8.0 else \
+        "read pulled (mm: {13: %.1f}) after a power cycle, but carry no load" % (
+            2 * math.pi * 10.0 - slack_mm)
+    assert "servos [13]" in output and said in output, output
+    assert torque(bus) == [0] * 9
 
 
 def test_a_tendon_far_from_its_zero_is_refused_naming_the_servo(spawn, bus, config):
