@@ -94,6 +94,14 @@ class Reading:
     temperature_c: NDArray[np.float64]
 
 
+READ_WAIT_S = 0.002
+"""How long one read of the port waits for the bytes it asks for. The SDK opens the port
+without waiting and reads it in a loop until the status is whole or its packet timeout has
+passed: at 57600 baud that loop took 19 ms of CPU in a 40 ms cycle (1 Mbps: 2 ms;
+benchmarks/bench_servo_bus.py). A read returns as soon as its bytes are in, so waiting
+costs no latency; the SDK notices its packet timeout up to this much later."""
+
+
 class ServoChain:
     """The daisy chain of `motors.ids` on `motors.port`."""
 
@@ -112,10 +120,11 @@ class ServoChain:
     # -- the port -------------------------------------------------------------------
 
     def open(self) -> str | None:
-        """Open the port at `motors.baudrate` (the SDK opens it when it sets the rate) and
-        ask for low latency, which on Linux sets an FTDI interface's (the U2D2's) latency
-        timer to 1 ms instead of 16 (ROBOTIS, USB Latency Setting); why it could not, if not
-        (a pseudo-terminal, another chip, another system), else None."""
+        """Open the port at `motors.baudrate` (the SDK opens it when it sets the rate), its
+        reads waiting READ_WAIT_S for their bytes, and ask for low latency, which on Linux
+        sets an FTDI interface's (the U2D2's) latency timer to 1 ms instead of 16 (ROBOTIS,
+        USB Latency Setting); why it could not, if not (a pseudo-terminal, another chip,
+        another system), else None."""
         try:
             opened = self.port.setBaudRate(self.motors.baudrate)
         except serial.SerialException as e:
@@ -124,6 +133,7 @@ class ServoChain:
         if not opened:
             raise DriverError(f"motors.baudrate = {self.motors.baudrate} is not a rate the "
                               "Dynamixel SDK can set; the servos' factory rate is 57600")
+        self.port.ser.timeout = READ_WAIT_S
         try:
             self.port.ser.set_low_latency_mode(True)
         except (ValueError, AttributeError) as e:

@@ -203,7 +203,7 @@ class Controller:
     reach_goal: Literal["best_record", "sensed_surface"] = "sensed_surface"
     """The bend reaching goes to: by default, beyond the paper, the least bend that touches
     the surface the whole exploration sensed, held against the resistance
-    (agents/surface.py), which reaches the default target on 50 of 50 seeds
+    (agents/surface.py), which reached the default target on 50 of 50 seeds, 49 in MuJoCo
     (docs/sweep.md); or "best_record", the paper's rule, which the paper's protocols use:
     the bend of the record of least sensed distance, then grown toward the stimulus while
     the sensed distance falls."""
