@@ -35,7 +35,7 @@ import zenoh
 
 from agents.bend import bend_of
 from agents.knowledge import HISTORY_PAGE, NO_TARGET, UNTIL_WAIT_S
-from agents.surface import sensed_points, touching_bend
+from agents.surface import Planner, sensed_points, touching_bend
 from tendril import keys
 from tendril.agent import Agent, Ask, on
 from tendril.messages import (
@@ -86,6 +86,8 @@ class Reach(Agent):
     publishes = (keys.BEND_CMD, keys.RESIST_MODE, keys.PHASE, keys.EPISODE_RESULT)
     tunable = ("controller.strategy", "controller.restore_mm")
     plan: Plan | None = None
+    planner: Planner | None = None
+    """The sensed surface's bodies, made as the agent starts (agents/surface.py)."""
     resisting = False
     """Whether the reaching's resistance mode is out (it goes with the reaching's start)."""
     finished = False
@@ -99,6 +101,14 @@ class Reach(Agent):
     """Wall time the plan last went on after an answer: on the wall clock, a reading taken
     before it (queued while the plan was asked and made) is one the plan has not seen the
     arm move for."""
+
+    def setup(self) -> None:
+        self.planner = Planner(self.cfg) if self.cfg.controller.reach_goal == \
+            "sensed_surface" else None
+
+    def teardown(self) -> None:
+        if self.planner is not None:
+            self.planner.close()
 
     @on(keys.BEND_CMD)
     def remember(self, cmd: BendCmd) -> None:
@@ -182,7 +192,7 @@ class Reach(Agent):
             records = yield from self.explored_records(explored_until)
             explored = [r for r in records if r.phase == "explore"]
             points = sensed_points(explored, self.cfg.robot, self.cfg.sensors)
-            touch = touching_bend(points, self.cfg)
+            touch = touching_bend(points, self.cfg, self.planner.bodies(self.cfg))
             if touch is None:
                 return None
             direction, amplitude = touch.direction_rad, touch.amplitude_mm

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -56,14 +57,19 @@ def sensed_points(records: Sequence[KnowledgeRecord], robot: Robot, sensors: Sen
     return arm.sensor_origin_mm[valid] + ranges[valid][:, None] * axes[valid]
 
 
-def touching_bend(points_mm: np.ndarray, cfg: Config) -> Touch | None:
-    """The least bend that touches the sensed points: among PLAN_DIRECTIONS directions and
-    amplitudes up to `controller.reach_amplitude_max_mm` in steps of
-    `controller.growth_step_mm`, each held at rest against `controller.strategy`'s
-    resistance, the least amplitude whose body reaches a point, the least clearance of
-    those; with none that reaches, the least clearance. None without points."""
-    if len(points_mm) == 0:
-        return None
+class Bodies(NamedTuple):
+    """The bends `touching_bend` chooses among, each held at rest against the resistance:
+    their direction, amplitude, and body (the backbone's points, mm)."""
+
+    direction_rad: np.ndarray
+    amplitude_mm: np.ndarray
+    backbone_mm: np.ndarray
+
+
+def bodies(cfg: Config) -> Bodies:
+    """PLAN_DIRECTIONS directions and amplitudes up to `controller.reach_amplitude_max_mm`
+    in steps of `controller.growth_step_mm`, each held at rest against
+    `controller.strategy`'s resistance, and the arm model's body there."""
     c, robot = cfg.controller, cfg.robot
     directions = 2.0 * math.pi * np.arange(PLAN_DIRECTIONS) / PLAN_DIRECTIONS
     amplitudes = np.arange(0.0, c.reach_amplitude_max_mm + c.growth_step_mm / 2,
@@ -72,12 +78,22 @@ def touching_bend(points_mm: np.ndarray, cfg: Config) -> Touch | None:
                                                             indexing="ij"))
     pulls = resisted_pulls(agonist_pulls(direction, amplitude, robot), c.strategy,
                            c.restore_mm, robot, cfg.motors.max_pull_mm)
-    body = kinematics.forward(pulls, robot).backbone_mm
+    return Bodies(direction, amplitude, kinematics.forward(pulls, robot).backbone_mm)
+
+
+def touching_bend(points_mm: np.ndarray, cfg: Config, among: Bodies | None = None
+                  ) -> Touch | None:
+    """The least bend that touches the sensed points: among `bodies` (those of `cfg`
+    unless given), the least amplitude whose body reaches a point, the least clearance of
+    those; with none that reaches, the least clearance. None without points."""
+    if len(points_mm) == 0:
+        return None
+    direction, amplitude, body = among if among is not None else bodies(cfg)
     from scipy.spatial import cKDTree  # here: SciPy's import doubles the agent's start and memory
 
     nearest, _ = cKDTree(points_mm).query(body.reshape(-1, 3))
     clearance = (nearest.reshape(body.shape[:2])
-                 - kinematics.body_radius_mm(robot)).min(axis=1)
+                 - kinematics.body_radius_mm(cfg.robot)).min(axis=1)
     touching = clearance <= 0.0
     if touching.any():
         least = amplitude[touching].min()
@@ -86,3 +102,35 @@ def touching_bend(points_mm: np.ndarray, cfg: Config) -> Touch | None:
     else:
         best = int(np.argmin(clearance))
     return Touch(float(direction[best]), float(amplitude[best]), float(clearance[best]))
+
+
+class Planner:
+    """The bodies of `touching_bend`, made on a thread of its own from the agent's start
+    (1.3 s of CPU here: the arm model at 13,680 bends; SciPy's import with them), so that
+    the plan, in lockstep one tick, is only the search (0.3 s): it had outlasted
+    `arbiter.lockstep_timeout_s`. Made again, at once, for a config that changes them."""
+
+    def __init__(self, cfg: Config) -> None:
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="surface")
+        self._made_for = _changes_bodies(cfg)
+        self._bodies = self._pool.submit(_warm, cfg)
+
+    def bodies(self, cfg: Config) -> Bodies:
+        if _changes_bodies(cfg) != self._made_for:
+            self._made_for, self._bodies = _changes_bodies(cfg), self._pool.submit(bodies, cfg)
+        return self._bodies.result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _changes_bodies(cfg: Config) -> tuple:
+    c = cfg.controller
+    return (cfg.robot, c.strategy, c.restore_mm, c.reach_amplitude_max_mm, c.growth_step_mm,
+            cfg.motors.max_pull_mm)
+
+
+def _warm(cfg: Config) -> Bodies:
+    import scipy.spatial  # noqa: F401  (its import, off the tick that plans)
+
+    return bodies(cfg)

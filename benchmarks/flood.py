@@ -23,7 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from benchmarks import defence
-from benchmarks.lockstep import ROOT, SHORT
+from benchmarks.lockstep import ROOT
 from tendril import bus, keys, security
 from tendril.config import Security
 from tendril.messages import MOTORS, Pull, encode
@@ -40,14 +40,12 @@ class Flood(defence.Attack):
     def __init__(self) -> None:
         self.payload = encode(Pull(pull_mm=(0.0,) * MOTORS))
         self.publisher = None
-        self.puts = 0
 
     def send(self, client, i: int) -> None:
         if self.publisher is None:
             self.publisher = client.declare_publisher(keys.pull(REMOTE).on("arm0"))
         for _ in range(1000):
             self.publisher.put(self.payload)
-        self.puts += 1000
 
     def close(self) -> None:
         if self.publisher is not None:
@@ -78,7 +76,7 @@ def episode(lab: Path, attack: type[defence.Attack], max_put_hz: float,
     launcher = subprocess.Popen(
         [sys.executable, "launch.py", "--sim", "--secure", "--config", str(config), "--listen",
          endpoint, "--out", str(lab / attack.__name__), "--quiet", "--timeout", "600",
-         *SHORT, "--without", "rerun_bridge", "--add", "benchmarks.extra_agent", "--wait-for",
+         "--without", "rerun_bridge", "--add", "benchmarks.extra_agent", "--wait-for",
          "operator", *defence.ROTATIONS],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []

@@ -165,6 +165,12 @@ class ServoChain:
         firmware = [self.read_register(i, xm430.FIRMWARE_VERSION) for i in self.ids]
         self.fast = min(firmware) >= xm430.FAST_SYNC_READ_FIRMWARE
 
+    def scan(self) -> dict[int, tuple[int, int]]:
+        """Every servo that answers a broadcast PING at motors.baudrate: id -> (model
+        number, firmware version) (e-Manual, Protocol 2.0, Ping: each answers in turn)."""
+        found, _ = self.packets.broadcastPing(self.port)
+        return {dxl_id: (model, firmware) for dxl_id, (model, firmware) in found.items()}
+
     def configure(self, dxl_id: int) -> str | None:
         """Set servo `dxl_id` up for the arm (module docstring), its torque left off; its
         hardware error in words instead, if it has one (its torque stays off)."""

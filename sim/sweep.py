@@ -14,7 +14,7 @@ one panel per height and size). `--report-only` redraws both from a folder's swe
 `--docs` writes them to docs/sweep.{md,png}, keeping the notes at the end of
 docs/sweep.md; nothing else under docs/ changes. A sweep of the paper's reach rule
 (`--set controller.reach_goal=best_record`) goes to docs/sweep.{md,png}, one of another
-goal (the default's, sensed_surface, among them) to docs/sweep-<goal>.*, one on
+goal (sensed_surface) to docs/sweep-<goal>.*, one on
 the physical simulator (`--set sim.physics=mujoco`) to docs/sweep[-<goal>]-mujoco.*.
 
 Distances are of the target's surface from the arm's axis (the centre stands one radius
@@ -53,8 +53,8 @@ HEIGHTS_MM = (220.0, 260.0)
 """Target centres' heights: below and above the straight arm's tip (252 mm)."""
 DEFAULT_GOAL = Controller().reach_goal
 PAPER_GOAL = "best_record"
-"""docs/sweep.md is the sweep of the paper's reach rule; another goal's, the default's
-among them, has docs/sweep-<goal>.md."""
+"""docs/sweep.md is the sweep of the paper's reach rule; another goal's has
+docs/sweep-<goal>.md."""
 DEFAULT_PHYSICS = Sim().physics
 FIELDS = ("name", "diameter_mm", "azimuth_deg", "surface_distance_mm", "height_mm",
           "reachable", "strategy_reachable", "observable", "strategy", "reached",

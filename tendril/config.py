@@ -200,13 +200,14 @@ class Controller:
     """Resistance to bending while reaching (IV.D, Table I)."""
     restore_mm: float = 2.0
     """Restoring length of the constant strategy."""
-    reach_goal: Literal["best_record", "sensed_surface"] = "sensed_surface"
-    """The bend reaching goes to: by default, beyond the paper, the least bend that touches
-    the surface the whole exploration sensed, held against the resistance
-    (agents/surface.py), which reached the default target on 50 of 50 seeds, 49 in MuJoCo
-    (docs/sweep.md); or "best_record", the paper's rule, which the paper's protocols use:
-    the bend of the record of least sensed distance, then grown toward the stimulus while
-    the sensed distance falls."""
+    reach_goal: Literal["best_record", "sensed_surface"] = "best_record"
+    """The bend reaching goes to: the paper's, that of the record of least sensed distance,
+    then grown toward the stimulus while the sensed distance falls (27 of 50 seeds of the
+    default episode reached, 38 in MuJoCo); or, beyond the paper, the least bend that
+    touches the surface the whole exploration sensed, held against the resistance
+    (agents/surface.py: 50 of 50, 49 in MuJoCo; docs/sweep.md). Not yet the default: its
+    plan, one lockstep tick, can outlast `arbiter.lockstep_timeout_s` (agents/surface.py,
+    Planner)."""
     approach_steps: int = 50
     """Ticks to move from the last explored configuration to the best one."""
     settle_ticks: int = 40

@@ -80,8 +80,8 @@ class RouterWatch:
         elif self.gone_at is None:
             self.gone_at = now
             self.agent.log.warning(
-                "the router at %s is gone; waiting for it to come back (its launcher "
-                "resumed: `python launch.py ... --resume`), or stop this one with Ctrl-C",
+                "the router at %s is gone; waiting for it to come back (the arm's launcher "
+                "may be started again with --resume), or stop this one with Ctrl-C",
                 self.agent.endpoint)
 
 

@@ -1,0 +1,127 @@
+"""The bench's check-up: on which port, at which baud rate, with which ids and firmware
+the servos answer, against what the config says; and what to change.
+
+    python -m drivers.doctor [--config FILE] [--set KEY=VALUE]
+
+A broadcast PING (e-Manual, Protocol 2.0, Ping) on motors.port at every rate of Baud
+Rate(8), the factory 57600 first and 9600 last (the slowest), finds every servo's id,
+model number and firmware version. Then, against the config:
+- servos of motors.ids that answer at no rate (power, cables, ids);
+- servos that answer at another rate than motors.baudrate;
+- servos that answer but are not in motors.ids (they share the bus);
+- a model other than the XM430-W210;
+- firmware older than v45, which has no FAST SYNC READ: the driver falls back to SYNC READ,
+  55 bytes more a cycle (said, not a fault).
+With motors.port missing, the serial ports that are there are named. Exit 0 when the
+driver will find what the config says, 1 with what to fix, 2 for a config it cannot read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import sys
+from collections.abc import Callable
+
+from drivers import xm430
+from drivers.servo_chain import CHECK_CHAIN, DriverError, ServoChain
+from tendril import config
+
+FACTORY_BAUD = xm430.BAUD_RATES[1]
+SCAN_ORDER = sorted(xm430.BAUD_RATES.values(),
+                    key=lambda baud: (baud != FACTORY_BAUD, baud == 9600, baud))
+"""The factory rate first, the slowest to scan (a broadcast PING waits for 253 answers'
+worth of bytes: 4.5 s at 9600) last."""
+PORTS = ("/dev/serial/by-id/*", "/dev/ttyUSB*", "/dev/ttyACM*")
+
+Found = dict[int, dict[int, tuple[int, int]]]
+"""baud -> {id: (model number, firmware version)} of every rate some servo answers at."""
+
+
+def scan(motors: config.Motors, say: Callable[[str], None]) -> Found:
+    """Every servo on motors.port, at each rate of SCAN_ORDER."""
+    found: Found = {}
+    for baud in SCAN_ORDER:
+        chain = ServoChain(dataclasses.replace(motors, baudrate=baud))
+        if chain.port.getCFlagBaud(baud) < 0:
+            say(f"{baud:>8} baud: not scanned, the Dynamixel SDK cannot set it")
+            continue
+        chain.open()
+        try:
+            servos = chain.scan()
+        finally:
+            chain.close()
+        say(f"{baud:>8} baud: " + (", ".join(
+            f"id {i} (model {m}, firmware v{f})" for i, (m, f) in sorted(servos.items()))
+            or "none"))
+        if servos:
+            found[baud] = servos
+    return found
+
+
+def advice(motors: config.Motors, found: Found) -> tuple[list[str], list[str]]:
+    """(what to fix, what to know) for the driver to find the servos the config names."""
+    at = {i: baud for baud, servos in found.items() for i in servos}
+    what = {i: servo for servos in found.values() for i, servo in servos.items()}
+    fix, know = [], []
+    if missing := [i for i in motors.ids if i not in at]:
+        fix.append(f"servos {missing} of motors.ids answer at no baud rate: {CHECK_CHAIN}")
+    elsewhere = {i: baud for i, baud in at.items() if i in motors.ids and baud != motors.baudrate}
+    if elsewhere:
+        rates = sorted(set(elsewhere.values()))
+        fix.append(f"servos {sorted(elsewhere)} answer at {rates} baud, not at motors.baudrate "
+                   f"= {motors.baudrate}: set motors.baudrate = {rates[0]} in the config (or "
+                   f"--set motors.baudrate={rates[0]}), or their Baud Rate(8) with Dynamixel "
+                   f"Wizard")
+    if extra := sorted(i for i in at if i not in motors.ids):
+        fix.append(f"servos {extra} answer but are not in motors.ids {list(motors.ids)}: add "
+                   f"them there, or take them off the bus")
+    if wrong := {i: m for i, (m, _) in what.items() if m != xm430.MODEL_XM430_W210}:
+        fix.append(f"servos of another model {wrong} (id: model number): the driver drives "
+                   f"XM430-W210 ({xm430.MODEL_XM430_W210}) only")
+    old = {i: f for i, (_, f) in what.items() if f < xm430.FAST_SYNC_READ_FIRMWARE}
+    if old:
+        know.append(f"servos {sorted(old)} have firmware {sorted(set(old.values()))}, older "
+                    f"than v{xm430.FAST_SYNC_READ_FIRMWARE}: no FAST SYNC READ, so the driver "
+                    f"reads with SYNC READ (55 bytes more a cycle); Dynamixel Wizard's firmware "
+                    f"update brings it")
+    return fix, know
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m drivers.doctor",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", metavar="FILE", help="TOML config file (default: paper values)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override one config value, as launch.py's --set does")
+    args = p.parse_args(argv)
+    try:
+        cfg = config.load(args.config)
+        if settings := config.parse_settings(args.set):
+            cfg = config.override(cfg, settings)
+    except config.ConfigError as e:
+        print(f"doctor: {e}", file=sys.stderr)
+        return 2
+    motors = cfg.motors
+    print(f"doctor: servos on {motors.port}, every baud rate (motors.ids {list(motors.ids)}, "
+          f"motors.baudrate {motors.baudrate})")
+    try:
+        found = scan(motors, lambda line: print(f"doctor: {line}", flush=True))
+    except DriverError as e:
+        there = sorted({port for pattern in PORTS for port in glob.glob(pattern)})
+        print(f"doctor: {e}\ndoctor: serial ports here: {', '.join(there) or 'none'}")
+        return 1
+    fix, know = advice(motors, found)
+    for line in know:
+        print(f"doctor: note: {line}")
+    for line in fix:
+        print(f"doctor: fix: {line}")
+    if not fix:
+        print(f"doctor: the driver will find servos {list(motors.ids)} on {motors.port} at "
+              f"{motors.baudrate} baud")
+    return 1 if fix else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,49 @@
+"""`python -m drivers.doctor` as a user runs it, against emulated XM430s on a
+pseudo-terminal through the real Dynamixel SDK."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from sim.dynamixel_emulator import DynamixelBus, Servo
+from tests.conftest import ROOT
+
+IDS = (11, 12, 13, 14, 15, 16, 17, 18, 19)
+
+
+def doctor(tmp_path, port: str, ids: tuple[int, ...], baudrate: int
+           ) -> subprocess.CompletedProcess:
+    path = tmp_path / "motors.toml"
+    path.write_text(f'[motors]\nport = "{port}"\nids = {list(ids)}\nbaudrate = {baudrate}\n')
+    return subprocess.run([sys.executable, "-m", "drivers.doctor", "--config", str(path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+def test_the_doctor_finds_every_servo_and_says_what_to_fix(tmp_path):
+    """Servos 11-18 at the factory 57600 (13 and 14 on firmware v44) and 30, which the
+    config lacks; the config says 11-19 at 1 Mbps: the doctor names 19 as answering at no
+    rate, 11-18 as answering at 57600 with the fix, 30 as not in motors.ids, and 13 and 14's
+    firmware without FAST SYNC READ; exit 1. With the config it suggests, exit 0."""
+    servos = [Servo(i, position_ticks=0, baudrate=57600, firmware=44 if i in (13, 14) else 46)
+              for i in (*IDS[:-1], 30)]
+    with DynamixelBus(servos) as bus:
+        wrong = doctor(tmp_path, bus.port, IDS, 1_000_000)
+        right = doctor(tmp_path, bus.port, (*IDS[:-1], 30), 57600)
+    out = wrong.stdout
+    assert wrong.returncode == 1, out + wrong.stderr
+    assert "57600 baud: id 11 (model 1030, firmware v46)" in out
+    assert "fix: servos [19] of motors.ids answer at no baud rate" in out
+    assert ("fix: servos [11, 12, 13, 14, 15, 16, 17, 18] answer at [57600] baud, not at "
+            "motors.baudrate = 1000000: set motors.baudrate = 57600") in out
+    assert "fix: servos [30] answer but are not in motors.ids" in out
+    assert "note: servos [13, 14] have firmware [44], older than v45: no FAST SYNC READ" in out
+    assert right.returncode == 0, right.stdout + right.stderr
+    assert "the driver will find servos [11, 12, 13, 14, 15, 16, 17, 18, 30]" in right.stdout
+
+
+def test_a_missing_port_is_named_with_the_ports_that_are_there(tmp_path):
+    missing = doctor(tmp_path, str(tmp_path / "ttyUSB9"), IDS, 57600)
+    assert missing.returncode == 1
+    assert f"cannot open the servo port {tmp_path / 'ttyUSB9'}" in missing.stdout
+    assert "serial ports here:" in missing.stdout
