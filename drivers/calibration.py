@@ -34,8 +34,10 @@ class CalibrationError(RuntimeError):
     """No calibration, or one that does not fit the servos; the message says what to do."""
 
 
-HOW = ("straighten the arm, tension the tendons, then run `python -m drivers.dynamixel "
-       "--calibrate` (with the same --config)")
+def how(command: str) -> str:
+    """What to do about a calibration that is missing or does not fit: `command` is the
+    --calibrate command for these servos, as it runs (`drivers.dynamixel`)."""
+    return f"straighten the arm, tension the tendons, then run `{command}`"
 
 
 @dataclass(frozen=True)
@@ -51,15 +53,18 @@ def path_of(motors: Motors) -> Path:
     return Path(motors.calibration_file).expanduser()
 
 
-def load(motors: Motors) -> dict[int, ServoZero]:
-    """The calibration of every servo of `motors.ids`, or a `CalibrationError`."""
+def load(motors: Motors, command: str) -> dict[int, ServoZero]:
+    """The calibration of every servo of `motors.ids`, or a `CalibrationError` saying to
+    run `command`."""
     path = path_of(motors)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise CalibrationError(f"the servos are not calibrated (no {path}): {HOW}") from None
+        raise CalibrationError(f"the servos are not calibrated (no {path}): "
+                               f"{how(command)}") from None
     except (OSError, tomllib.TOMLDecodeError) as e:
-        raise CalibrationError(f"cannot read the calibration {path}: {e}; {HOW}") from None
+        raise CalibrationError(f"cannot read the calibration {path}: {e}; "
+                               f"{how(command)}") from None
     servos = data.get("servo", {})
     zeros = {}
     for dxl_id in motors.ids:
@@ -68,7 +73,7 @@ def load(motors: Motors) -> dict[int, ServoZero]:
             zeros[dxl_id] = ServoZero(int(entry["homing_offset"]), int(entry["zero_ticks"]))
         except (TypeError, KeyError, ValueError):
             raise CalibrationError(f"{path} has no calibration of servo {dxl_id} (of "
-                                   f"motors.ids {list(motors.ids)}): {HOW}") from None
+                                   f"motors.ids {list(motors.ids)}): {how(command)}") from None
     return zeros
 
 

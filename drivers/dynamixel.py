@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shlex
 import time
 
 import numpy as np
@@ -123,6 +124,15 @@ class Dynamixel(Agent):
     def run(self) -> int:
         return self.calibrate() if self.args.calibrate else super().run()
 
+    def calibrate_command(self) -> str:
+        """The --calibrate command for the servos this driver drives: its --config and
+        --set, so that the command works as printed (under the launcher, its run's
+        config.toml)."""
+        return " ".join(["python -m drivers.dynamixel --calibrate",
+                         *([f"--config {shlex.quote(self.args.config)}"]
+                           if self.args.config else []),
+                         *(f"--set {shlex.quote(s)}" for s in self.args.set)])
+
     def calibrate(self) -> int:
         """The --calibrate step: per servo, torque off, a Homing Offset that puts the
         present position at a whole turn, and that position stored as the zero."""
@@ -165,7 +175,7 @@ class Dynamixel(Agent):
                               "/sys/bus/usb-serial/devices/<tty>/latency_timer shortens each "
                               "bus cycle by up to 15 ms", motors.port, refused)
             self.chain.check_models()
-            zeros = calibration.load(motors)
+            zeros = calibration.load(motors, self.calibrate_command())
             powered_up = {i for i in motors.ids if self.chain.indirect_lost(i)}
             faults = {i: fault for i in motors.ids if (fault := self.chain.configure(i))}
             if faults:
@@ -217,7 +227,7 @@ class Dynamixel(Agent):
             raise CalibrationError(
                 f"servos {list(changed)} have another Homing Offset than calibrated (found, "
                 f"calibrated: {changed}): reset to factory settings, replaced, or set up by "
-                f"another program; {calibration.HOW}")
+                f"another program; {calibration.how(self.calibrate_command())}")
         self.in_turn = np.array([zeros[i].zero_ticks % motors.ticks_per_rev for i in motors.ids])
         present = np.array([chain.read_register(i, xm430.PRESENT_POSITION) for i in motors.ids])
         self.zero_ticks = zero_near(present, self.in_turn, motors)
@@ -230,7 +240,7 @@ class Dynamixel(Agent):
                 f"servos {list(far)} are not where a tendon of this arm can be (pull in mm from "
                 f"the calibrated zero: {far}; [0, {motors.max_pull_mm}] expected): a tendon "
                 f"re-tensioned, slipped on its spool or a servo moved by hand? If the arm is "
-                f"straight and taut now, {calibration.HOW.split(', ', 2)[2]}")
+                f"straight and taut now, run `{self.calibrate_command()}`")
         pulled = {i: round(float(p), 1) for i, p in zip(motors.ids, pull_mm, strict=True)
                   if p > tolerance}
         if pulled:

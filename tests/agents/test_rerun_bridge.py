@@ -330,18 +330,21 @@ def test_a_bad_payload_is_dropped_and_counted_and_the_bridge_goes_on(spawn, clie
         return bridge_info(client).dropped_payloads
 
     def garbage_counted() -> bool:  # sent again until the bridge's subscription is known
-        client.put(key, b"\xc1 not msgpack")
+        client.put(keys.SENSOR_PROXIMITY.on("arm0"), b"\xc1 not msgpack")
         time.sleep(0.2)
         return dropped() > 0
 
     wait_for(garbage_counted, 10, "the bridge to count a payload that is not msgpack")
-    first = dropped()
+    first = dropped()  # garbage still on its way is counted after: on another key, though
     client.put(key, msgpack.packb({"t": 1.0, "tick": -1, "pull_mm": [1.0]}))
     client.put(key, encode(state))
-    wait_for(lambda: dropped() == first + 1, 10, "a dropped payload with missing fields")
+    wait_for(lambda: dropped() >= first + 1, 10, "a dropped payload of 1 pull, not 9")
     assert bridge.poll() is None
     bridge.send_signal(signal.SIGTERM)
     assert bridge.wait(5) == 0
+    said = bridge.stdout.read()
+    assert "dropped payload #1 on motor/state: MotorState: Expected `array` of 9 values" in \
+        said, said
     rows = read(tmp_path / rb.RECORDING)
     logged = [r for r in rows[rb.PRESENT] if "sim_time" in r]
     assert [r["Scalars:scalars"] for r in logged] == [[1.0] * 9]

@@ -8,6 +8,8 @@ import contextlib
 import itertools
 import math
 import os
+import re
+import shlex
 import signal
 import statistics
 import subprocess
@@ -83,10 +85,10 @@ def calibrate(config_path: str) -> str:
     return run.stdout + run.stderr
 
 
-def start(spawn, client, config_path: str):
+def start(spawn, client, config_path: str, *args: str):
     """The driver started; (process, motor/state listener) once it publishes."""
     states = Heard(client, keys.MOTOR_STATE)
-    proc = spawn("drivers.dynamixel", "--config", config_path)
+    proc = spawn("drivers.dynamixel", "--config", config_path, *args)
     wait_for(lambda: states.last or proc.poll() is not None, START_S, "the first motor/state")
     assert proc.poll() is None, proc.stdout.read()
     return proc, states
@@ -580,12 +582,24 @@ def test_a_tendon_far_from_its_zero_is_refused_naming_the_servo(spawn, bus, conf
     assert torque(bus) == [0] * 9
 
 
-def test_without_a_calibration_the_driver_refuses_and_says_how(spawn, bus, config):
-    proc = spawn("drivers.dynamixel", "--config", config(bus.port))
+def test_without_a_calibration_the_driver_refuses_and_says_how(spawn, client, bus, config):
+    """The refusal prints the --calibrate command of this driver's --config and --set; run
+    as printed, it calibrates, and the driver then starts."""
+    path = config("/dev/no-such-port")
+    port = f"motors.port={bus.port}"
+    proc = spawn("drivers.dynamixel", "--config", path, "--set", port)
     assert proc.wait(START_S) == 1
     output = proc.stdout.read()
-    assert "the servos are not calibrated" in output and "--calibrate" in output
+    assert "the servos are not calibrated" in output, output
     assert torque(bus) == [0] * 9
+    printed = re.search(r"then run `([^`]+)`", output).group(1)
+    assert printed == f"python -m drivers.dynamixel --calibrate --config {path} --set {port}"
+    run = subprocess.run([sys.executable, *shlex.split(printed)[1:]], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stdout + run.stderr
+    started, _ = start(spawn, client, path, "--set", port)
+    started.send_signal(signal.SIGTERM)
+    assert started.wait(10) == 0
 
 
 def test_a_homing_offset_changed_since_calibration_is_refused(spawn, bus, config):
