@@ -178,3 +178,36 @@ def open_router(listen: str, secure: config.Security | None = None,
             f"Is another launcher already running there? Join it with --connect {listen}, "
             f"or pick another --listen endpoint."
         ) from None
+
+
+ROUTER_LOOK_S = 1.0
+"""How often a session's router is looked for (`RouterWatch`)."""
+
+
+class RouterWatch:
+    """Whether the router a session joined is there, looked at once every ROUTER_LOOK_S:
+    `look` says when it went (GONE) and when it came back (BACK)."""
+
+    GONE, BACK = "gone", "back"
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.gone_at: float | None = None
+        """When it went, while it is away."""
+        self.away_s = 0.0
+        """How long it was away, once BACK."""
+        self._next_look = 0.0
+
+    def look(self, now: float) -> str | None:
+        if now < self._next_look:
+            return None
+        self._next_look = now + ROUTER_LOOK_S
+        if self.session.info.routers_zid():
+            if self.gone_at is None:
+                return None
+            self.away_s, self.gone_at = now - self.gone_at, None
+            return self.BACK
+        if self.gone_at is not None:
+            return None
+        self.gone_at = now
+        return self.GONE

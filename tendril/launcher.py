@@ -262,8 +262,6 @@ class Launcher:
         """The newest lockstep tick, and when it came."""
         self.waiting: dict[str, str] = {}
         """Per agent, its newest warning that a tick waits for something."""
-        self.router_gone: float | None = None
-        """When the router this launcher joined (--connect) was found gone."""
         self.lost: list[dict[str, object]] = []
         """The members dropped from the lockstep (--drop-lost): agent, and tick."""
         self.summarised = False
@@ -327,6 +325,8 @@ class Launcher:
         # also while the router is down (secure mode makes it a client of the router)
         session = self.session = bus.open_session(self.endpoint, "peer", sec)
         self.remotes = Remotes(session, self.arm, self.names)
+        self.router = bus.RouterWatch(session)
+        """Whether the router this launcher joined (--connect) is there."""
         where = (f"joined {self.args.connect}" if self.args.connect
                  else f"router on {self.listen}")
         how = f", secure as {sec.user} from {sec.dir}" if self.secure else ""
@@ -689,15 +689,13 @@ class Launcher:
         resumed, meanwhile)."""
         if not self.args.connect:
             return
-        if self.session.info.routers_zid():
-            if self.router_gone is not None:
-                self.say(f"tendril: the router at {self.args.connect} is back")
-            self.router_gone = None
-        elif self.router_gone is None:
-            self.router_gone = now
+        change = self.router.look(now)
+        if change == self.router.BACK:
+            self.say(f"tendril: the router at {self.args.connect} is back")
+        elif change == self.router.GONE:
             self.say(f"tendril: the router at {self.args.connect} is gone; waiting "
                      f"{self.args.stall:g} s for it to come back (its launcher resumed)")
-        elif now - self.router_gone > self.args.stall:
+        elif self.router.gone_at is not None and now - self.router.gone_at > self.args.stall:
             raise LaunchError(f"the router at {self.args.connect} has been gone for "
                               f"{self.args.stall:g} s: is the arm's launcher still running "
                               f"there? Start this one again once it is")

@@ -52,38 +52,9 @@ JOIN_ASKS = 5
 """How many times an agent asks to join the lockstep before it gives up."""
 JOIN_TIMEOUT_S = 2.0
 """How long a join's ask waits for the answers."""
-ROUTER_LOOK_S = 1.0
-"""How often the main thread looks whether the process's router is still there."""
 NAMESAKE_WAIT_S = 15.0
 """--resume: how long a restarted agent waits for its predecessor's token to go (a machine
 that vanished is noticed after Zenoh's lease, 10 s)."""
-
-class RouterWatch:
-    """Says in the log when the router the process joined is gone, and when it is back: its
-    agents wait for it meanwhile, for its launcher may be resumed (docs/protocol.md,
-    Recovery, 8)."""
-
-    def __init__(self, session: zenoh.Session, agent: Agent) -> None:
-        self.session, self.agent = session, agent
-        self.gone_at: float | None = None
-        self.next_look = 0.0
-
-    def look(self, now: float) -> None:
-        if now < self.next_look:
-            return
-        self.next_look = now + ROUTER_LOOK_S
-        if self.session.info.routers_zid():
-            if self.gone_at is not None:
-                self.agent.log.info("the router at %s is back, after %.0f s",
-                                    self.agent.endpoint, now - self.gone_at)
-            self.gone_at = None
-        elif self.gone_at is None:
-            self.gone_at = now
-            self.agent.log.warning(
-                "the router at %s is gone; waiting for it to come back (the arm's launcher "
-                "may be started again with --resume), or stop this one with Ctrl-C",
-                self.agent.endpoint)
-
 
 class Runtime:
     """The agents of one process, their lock, and the work waiting for it: samples that
@@ -271,11 +242,11 @@ class Runtime:
         """The main thread until an agent stops: the timers, and the looks, as they fall
         due, unless another thread holding the lock does them meanwhile; and whether the
         router is still there."""
-        router = RouterWatch(self.session, self.agents[0])
+        router = bus.RouterWatch(self.session)
         while not self.stopped:
             if self._episodes:
                 self._renew()
-            router.look(time.monotonic())
+            _say_router(router, self.agents[0])
             wake = min([*self._due, self._looked_at + LOOK_EVERY_S])
             if (wait := wake - time.monotonic()) > 0:
                 time.sleep(min(wait, LOOK_EVERY_S))
@@ -287,6 +258,20 @@ class Runtime:
                 finally:
                     self.lock.release()
             self.pump()
+
+
+def _say_router(router: bus.RouterWatch, agent: Agent) -> None:
+    """Say in the log when the process's router is gone, and when it is back: its agents
+    wait for it meanwhile, for its launcher may be resumed (docs/protocol.md, Recovery,
+    8)."""
+    change = router.look(time.monotonic())
+    if change == router.GONE:
+        agent.log.warning("the router at %s is gone; waiting for it to come back (the arm's "
+                          "launcher may be started again with --resume), or stop this one "
+                          "with Ctrl-C", agent.endpoint)
+    elif change == router.BACK:
+        agent.log.info("the router at %s is back, after %.0f s", agent.endpoint,
+                       router.away_s)
 
 
 def _look(agent: Agent, now: float) -> None:
