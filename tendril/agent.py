@@ -444,7 +444,7 @@ def holder(session: zenoh.Session, arm: str, name: str, attempts: int = 5) -> st
                                  target=zenoh.QueryTarget.ALL):  # not only the nearest
             if reply.replier_id is not None and str(reply.replier_id.zid) == me:
                 continue
-            if (info := info_in(reply)) is not None and info.name == name:
+            if (info := info_in(reply)) is not None:  # the key asked names `name`
                 return f"pid {info.pid} on host {info.host}"
         time.sleep(0.5)
     return "its info does not answer"

@@ -490,7 +490,7 @@ class Launcher:
                               f"the other agents (--without {','.join(taken)})")
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        name = keys.agent_in(str(sample.key_expr))
         self.live_changes += 1
         if sample.kind == zenoh.SampleKind.PUT:
             self.live.add(name)

@@ -37,7 +37,7 @@ class Remotes:
             return
 
         def keep(reply: zenoh.Reply) -> None:
-            if (info := info_in(reply)) is not None and info.name == name:
+            if (info := info_in(reply)) is not None:  # the key asked names `name`
                 with self._lock:
                     self.infos[name] = info
 

@@ -172,7 +172,7 @@ class Wire:
                             f"({self.inbox.limit}) waiting on it: not read", count=n)
 
     def _agent_token(self, sample: zenoh.Sample) -> None:
-        name, live = str(sample.key_expr).rsplit("/", 1)[1], sample.kind == zenoh.SampleKind.PUT
+        name, live = keys.agent_in(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT
         membership = self.agent.dispatch.membership
         membership.agent_token(name, live)
         if live and name != self.agent.name and not membership.knows(name) \

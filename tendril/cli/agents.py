@@ -38,7 +38,7 @@ def list_agents(session: zenoh.Session, arm: str, timeout_s: float = 1.0,
     info is taken only from the key of the agent it names. The info query goes at
     `priority`."""
     live = sorted(
-        str(reply.ok.key_expr).rsplit("/", 1)[-1]
+        keys.agent_in(str(reply.ok.key_expr))
         for reply in session.liveliness().get(f"{keys.prefix(arm)}/{keys.AGENTS_ANY}",
                                               timeout=timeout_s)
         if reply.ok is not None
