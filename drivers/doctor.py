@@ -97,9 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="override one config value, as launch.py's --set does")
     args = p.parse_args(argv)
     try:
-        cfg = config.load(args.config)
-        if settings := config.parse_settings(args.set):
-            cfg = config.override(cfg, settings)
+        cfg = config.load_set(args.config, args.set)
     except config.ConfigError as e:
         print(f"doctor: {e}", file=sys.stderr)
         return 2

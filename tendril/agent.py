@@ -387,11 +387,8 @@ class Agent:
 def config_of(args: argparse.Namespace) -> config.Config:
     """The config an agent's command line gives: --config, then each --set, then --secure;
     ConfigError naming the file or the key."""
-    settings = config.parse_settings(args.set)
-    if args.secure:
-        settings["security.enabled"] = True
-    cfg = config.load(args.config)
-    return config.override(cfg, settings) if settings else cfg
+    return config.load_set(args.config, args.set,
+                           {"security.enabled": True} if args.secure else None)
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:

@@ -399,6 +399,15 @@ def parse_settings(items: Sequence[str]) -> dict[str, Any]:
     return settings
 
 
+def load_set(path: str | Path | None, items: Sequence[str],
+             more: dict[str, Any] | None = None) -> Config:
+    """The config of the file at `path` (None: the paper's), with the `--set KEY=VALUE`
+    `items` over it, then `more`; ConfigError naming the file or the key."""
+    settings = {**parse_settings(items), **(more or {})}
+    cfg = load(path)
+    return override(cfg, settings) if settings else cfg
+
+
 def value_of(cfg: Config, key: str) -> Any:
     """The value of the dotted `key` (`controller.restore_mm`); ConfigError naming it."""
     table, _, name = key.partition(".")
