@@ -6,7 +6,6 @@ import re
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -210,8 +209,8 @@ def test_two_workers_from_elsewhere_beside_a_cpu_hog_one_killed_mid_trial_give_t
         survivor = worker("survivor")
         trial = int(re.search(r"trial (\d+)", (tmp_path / "doomed.log").read_text()).group(1))
         agents_of_doomed = wait_for(lambda: agents_of(doomed.pid), 30, "its episode")
-        time.sleep(2.0)  # mid-episode
-        doomed.kill()
+        doomed.kill()  # its trial's episode is starting: at once (a 2 s wait for "mid-episode"
+        # outlasted both trials of one rotation in a CI run, and nothing was left to hand on)
         output, _ = runner.communicate(timeout=400)
     assert runner.returncode == 0, output
     assert survivor.wait(60) == 0
