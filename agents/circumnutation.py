@@ -19,14 +19,9 @@ from tendril import keys
 from tendril.agent import Agent, on
 from tendril.config import Controller
 from tendril.messages import BendCmd, Phase, Proximity
+from tendril.pacing import StepClock
 
 SOURCE = "circumnutation"
-MAX_READING_GAP_S = 1.0
-"""Readings further apart than this (or going back in time) are a jump of their clock, a
-wall clock set or a pause, which the sweep's own time skips."""
-STEP_ROUNDING = 1e-9
-"""Added to the steps elapsed before flooring: simulated time, a sum of ticks, lands a
-hair below a step's start (twelve ticks of 0.02 s add up to 0.23999999999999996)."""
 
 
 def schedule(step: int, c: Controller) -> tuple[float, float] | None:
@@ -41,31 +36,13 @@ def schedule(step: int, c: Controller) -> tuple[float, float] | None:
     return 2.0 * math.pi * index / c.steps_per_rotation, amplitude
 
 
-class SweepClock:
-    """The step of the sweep at a reading's time `t`: one every `step_s` seconds from the
-    first reading; a jump of the readings' clock is skipped, not swept."""
-
-    def __init__(self, step_s: float) -> None:
-        self.step_s = step_s
-        self.started_t: float | None = None
-        self.last_t = 0.0
-
-    def step(self, t: float) -> int:
-        if self.started_t is None:
-            self.started_t = t
-        elif not 0.0 <= t - self.last_t <= MAX_READING_GAP_S:
-            self.started_t += t - self.last_t
-        self.last_t = t
-        return math.floor((t - self.started_t) / self.step_s + STEP_ROUNDING)
-
-
 class Circumnutation(Agent):
     """Abstract: sweep the bending direction counter-clockwise with growing amplitude."""
 
     publishes = (keys.BEND_CMD, keys.PHASE)
     tunable = ("controller.early_stop", "controller.early_stop_rise_mm")
     readings = 0
-    clock: SweepClock | None = None
+    clock: StepClock | None = None
     exploring = True
     closest_mm: float | None = None
     last = BendCmd(direction_rad=0.0, amplitude_mm=0.0, source=SOURCE)
@@ -76,7 +53,7 @@ class Circumnutation(Agent):
             return
         c = self.cfg.controller
         if self.clock is None:
-            self.clock = SweepClock(c.step_s)
+            self.clock = StepClock(c.step_s)
             self.publish(keys.PHASE, Phase(phase="explore"))
             self.log.info("exploring: %d rotations of %d steps of %g s", c.rotations,
                           c.steps_per_rotation, c.step_s)

@@ -5,15 +5,16 @@ knowledge base to find the configuration that has the least distance with the
 external stimulus. Then it applies the corresponding bending configuration ...
 we also investigate the effect on the curvature by activating the resistance to
 the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
-strategy, move the bend smoothly to the best configuration, then keep growing
-toward the stimulus while the sensed distance falls, stopping at contact or when
-it rises (`controller.growth`; the paper's text names no such step); report the
-episode. The best configuration is the one the arm was in when it sensed best (its
-motor pulls, read back as a bend), not the command of that moment, which the servos
-were still following. With `controller.reach_goal = "sensed_surface"` (beyond the
-paper, agents/surface.py) the goal is instead the least bend, held against the
-resistance, that touches the surface the whole exploration sensed (the records from
-`knowledge/history`), held ARRIVE_TICKS, with no growth after it.
+strategy, and move the bend smoothly to the goal (`controller.reach_goal`). With
+"best_record", the paper's, the goal is the best configuration: the one the arm was in
+when it sensed best (its motor pulls, read back as a bend), not the command of that
+moment, which the servos were still following; then keep growing toward the stimulus
+while the sensed distance falls, stopping at contact or when it rises
+(`controller.growth`; the paper's text names no such step). With "sensed_surface", the
+default and beyond the paper (agents/surface.py), it is the least bend, held against
+the resistance, that touches the surface the whole exploration sensed (the records from
+`knowledge/history`), held ARRIVE_TICKS, with no growth after it. Then report the
+episode. On the wall clock the ticks are counted on the readings' time (`Pacer`).
 
 The best configuration is taken from the knowledge agent only: from the session whose
 Zenoh id the knowledge agent's own info gives (`agents/knowledge/info`, an answer whose
@@ -51,6 +52,7 @@ from tendril.messages import (
     SimTruth,
     decode,
 )
+from tendril.pacing import Pacer
 
 SOURCE = "reach"
 KNOWLEDGE = "knowledge"
@@ -101,8 +103,12 @@ class Reach(Agent):
     """Wall time the plan last went on after an answer: on the wall clock, a reading taken
     before it (queued while the plan was asked and made) is one the plan has not seen the
     arm move for."""
+    pacer: Pacer
+    """The plan's ticks at each reading; on the wall clock, from the first after it was
+    made (docs/protocol.md, Changes from the design)."""
 
     def setup(self) -> None:
+        self.pacer = Pacer(self.cfg.sim.tick_s)
         self.planner = Planner(self.cfg) if self.cfg.controller.reach_goal == \
             "sensed_surface" else None
 
@@ -137,18 +143,30 @@ class Reach(Agent):
                 or (reading.tick < 0 and reading.t < self.planned_t):
             return  # in lockstep, the tick that ended exploration is circumnutation's; on
             # the wall clock, the readings taken while the plan was made go by
+        wanted = None
         try:
-            wanted = self.plan.send(reading)
-            while isinstance(wanted, Ask):
-                self.asking = True
-                replies = yield wanted
-                self.asking = False
-                wanted = self.plan.send(replies)
-                self.planned_t = time.time()
+            for _ in range(self.pacer.ticks(reading.tick, reading.t)):
+                wanted = self.plan.send(reading)
+                if isinstance(wanted, Ask):
+                    wanted = yield from self.answered(wanted)
+                    break
         except StopIteration:
             self.plan, self.finished = None, True
             return
-        self.publish(keys.BEND_CMD, wanted)
+        if wanted is not None:
+            self.publish(keys.BEND_CMD, wanted)
+
+    def answered(self, ask: Ask) -> Generator[Ask, list[zenoh.Reply], BendCmd]:
+        """The plan's first command, once its asks are answered; the plan's ticks start
+        again at the next reading."""
+        while isinstance(ask, Ask):
+            self.asking = True
+            replies = yield ask
+            self.asking = False
+            ask = self.plan.send(replies)
+            self.planned_t = time.time()
+        self.pacer.restart()
+        return ask
 
     def reaching(self, explored_until: int) -> Plan:
         """One command per tick; each `yield` of a command returns the next sensor

@@ -67,18 +67,62 @@ class Bodies(NamedTuple):
 
 
 def bodies(cfg: Config) -> Bodies:
-    """PLAN_DIRECTIONS directions and amplitudes up to `controller.reach_amplitude_max_mm`
-    in steps of `controller.growth_step_mm`, each held at rest against
-    `controller.strategy`'s resistance, and the arm model's body there."""
+    """PLAN_DIRECTIONS directions from the first route's, and amplitudes up to
+    `controller.reach_amplitude_max_mm` in steps of `controller.growth_step_mm`, each held
+    at rest against `controller.strategy`'s resistance, and the arm model's body there.
+
+    Routes 120 degrees apart make the arm symmetric under their turns and their
+    mirrors (every rule, from the bend's pattern to the statics, is written on the
+    route angles alone): the bodies of one sixth of the round, from the first route to
+    the bisector after it, give all the others turned and mirrored, a sixth of the arm
+    model's work (1.3 s of CPU here for the whole round)."""
     c, robot = cfg.controller, cfg.robot
-    directions = 2.0 * math.pi * np.arange(PLAN_DIRECTIONS) / PLAN_DIRECTIONS
+    first = robot.route_angle_rad[0]
+    directions = first + 2.0 * math.pi * np.arange(PLAN_DIRECTIONS) / PLAN_DIRECTIONS
     amplitudes = np.arange(0.0, c.reach_amplitude_max_mm + c.growth_step_mm / 2,
                            c.growth_step_mm)
+    if evenly_routed(robot):
+        sector = _backbones(directions[: PLAN_DIRECTIONS // 6 + 1], amplitudes, cfg)
+        third = np.concatenate([sector, _turned(sector[-2:0:-1], _mirror(first + math.pi / 3))])
+        backbone = np.concatenate([third, _turned(third, _rotation(2.0 * math.pi / 3)),
+                                   _turned(third, _rotation(4.0 * math.pi / 3))])
+    else:
+        backbone = _backbones(directions, amplitudes, cfg)
     direction, amplitude = (g.ravel() for g in np.meshgrid(directions, amplitudes,
                                                             indexing="ij"))
+    return Bodies(direction, amplitude, backbone.reshape(-1, *backbone.shape[2:]))
+
+
+def evenly_routed(robot: Robot) -> bool:
+    """Whether the three routes stand 120 degrees apart."""
+    turns = sorted(a % (2.0 * math.pi) for a in robot.route_angle_rad)
+    gaps = np.diff([*turns, turns[0] + 2.0 * math.pi])
+    return bool(np.allclose(gaps, 2.0 * math.pi / 3, rtol=0.0, atol=1e-9))
+
+
+def _backbones(directions: np.ndarray, amplitudes: np.ndarray, cfg: Config) -> np.ndarray:
+    """(directions, amplitudes, points, 3) the bodies of every direction and amplitude."""
+    c, robot = cfg.controller, cfg.robot
+    direction, amplitude = np.meshgrid(directions, amplitudes, indexing="ij")
     pulls = resisted_pulls(agonist_pulls(direction, amplitude, robot), c.strategy,
                            c.restore_mm, robot, cfg.motors.max_pull_mm)
-    return Bodies(direction, amplitude, kinematics.forward(pulls, robot).backbone_mm)
+    return kinematics.forward(pulls, robot).backbone_mm
+
+
+def _rotation(turn_rad: float) -> np.ndarray:
+    return np.array([[math.cos(turn_rad), -math.sin(turn_rad)],
+                     [math.sin(turn_rad), math.cos(turn_rad)]])
+
+
+def _mirror(line_rad: float) -> np.ndarray:
+    """The reflection of the plane in the line through the axis at `line_rad`."""
+    return np.array([[math.cos(2.0 * line_rad), math.sin(2.0 * line_rad)],
+                     [math.sin(2.0 * line_rad), -math.cos(2.0 * line_rad)]])
+
+
+def _turned(points_mm: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """(..., 3) points with their x, y through the 2x2 `plane`, z as it is."""
+    return np.concatenate([points_mm[..., :2] @ plane.T, points_mm[..., 2:]], axis=-1)
 
 
 def touching_bend(points_mm: np.ndarray, cfg: Config, among: Bodies | None = None
@@ -106,8 +150,8 @@ def touching_bend(points_mm: np.ndarray, cfg: Config, among: Bodies | None = Non
 
 class Planner:
     """The bodies of `touching_bend`, made on a thread of its own from the agent's start
-    (1.3 s of CPU here: the arm model at 13,680 bends; SciPy's import with them), so that
-    the plan, in lockstep one tick, is only the search (0.3 s): it had outlasted
+    (0.4 s of CPU here, SciPy's import 0.45 s with them), so that the plan, in lockstep one
+    tick, is only the search (0.3 s): with the whole round made in it, it had outlasted
     `arbiter.lockstep_timeout_s`. Made again, at once, for a config that changes them."""
 
     def __init__(self, cfg: Config) -> None:

@@ -200,14 +200,13 @@ class Controller:
     """Resistance to bending while reaching (IV.D, Table I)."""
     restore_mm: float = 2.0
     """Restoring length of the constant strategy."""
-    reach_goal: Literal["best_record", "sensed_surface"] = "best_record"
-    """The bend reaching goes to: the paper's, that of the record of least sensed distance,
-    then grown toward the stimulus while the sensed distance falls (27 of 50 seeds of the
-    default episode reached, 38 in MuJoCo); or, beyond the paper, the least bend that
-    touches the surface the whole exploration sensed, held against the resistance
-    (agents/surface.py: 50 of 50, 49 in MuJoCo; docs/sweep.md). Not yet the default: its
-    plan, one lockstep tick, can outlast `arbiter.lockstep_timeout_s` (agents/surface.py,
-    Planner)."""
+    reach_goal: Literal["best_record", "sensed_surface"] = "sensed_surface"
+    """The bend reaching goes to. By default, beyond the paper, the least bend that touches
+    the surface the whole exploration sensed, held against the resistance
+    (agents/surface.py: 50 of 50 seeds of the default episode reached, 49 in MuJoCo;
+    docs/sweep.md); or the paper's, that of the record of least sensed distance, then
+    grown toward the stimulus while the sensed distance falls (27 of 50, 38 in MuJoCo),
+    which the paper's protocols (docs/protocols/paper*.toml) set."""
     approach_steps: int = 50
     """Ticks to move from the last explored configuration to the best one."""
     settle_ticks: int = 40
@@ -586,5 +585,5 @@ def _checked(cfg: Config, where: str) -> Config:
         raise ConfigError(f"{where}: 'security.max_put_hz' must not be negative (0: no limit)")
     if cfg.security.enabled and not (cfg.security.dir and cfg.security.user):
         raise ConfigError(f"{where}: secure mode needs 'security.dir' (the folder written by "
-                          "`python -m tendril.security init`) and 'security.user'")
+                          "`python -m tendril.security init --out DIR`) and 'security.user'")
     return cfg

@@ -21,13 +21,6 @@ reaching at the sensors' ~30 Hz) on an idle 2-core machine."""
 ROTATIONS = ("--set", "controller.rotations=2")
 """Two rotations, not the paper's 6: the default target is in view in the first, and the
 test, which has the machine to itself, holds the other tests for 25 s less."""
-REACH = ("--set", "controller.reach_goal=sensed_surface")
-"""The reach of issue 17 (agents/surface.py): on the wall clock the paper's (the best
-record, then growth) reaches the default target in about four dry runs of five; in the
-others the growth takes the arm from 3 mm to 6 mm, the tip sensor's range falling as the
-body draws away (docs/hardware.md, The dry run)."""
-
-
 @pytest.fixture(scope="module")
 def dry_run(tmp_path_factory):
     """One whole episode on the twin; (completed process, run folder, wall s)."""
@@ -35,7 +28,7 @@ def dry_run(tmp_path_factory):
     started = time.monotonic()
     run = subprocess.run([sys.executable, "launch.py", "--hardware", "--emulate", "--listen",
                           free_endpoint(), "--out", str(out), "--timeout", str(EPISODE_S),
-                          "--quiet", *ROTATIONS, *REACH], cwd=ROOT, capture_output=True, text=True,
+                          "--quiet", *ROTATIONS], cwd=ROOT, capture_output=True, text=True,
                          timeout=EPISODE_S + 60)
     return run, out, time.monotonic() - started
 

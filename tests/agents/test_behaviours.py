@@ -8,11 +8,12 @@ import pytest
 
 from agents.arbiter import composed
 from agents.bend import agonist_pulls, agonist_shortening, bend_vector
-from agents.circumnutation import SweepClock, schedule
+from agents.circumnutation import schedule
 from agents.reach import towards
 from agents.resist import antagonist_pulls, antagonist_shortening
 from tendril import config, kinematics
 from tendril.messages import BendCmd
+from tendril.pacing import Pacer, StepClock
 
 CFG = config.load()
 ROBOT = CFG.robot
@@ -163,23 +164,38 @@ def test_the_amplitude_rises_once_per_rotation_up_to_the_maximum():
 
 
 def test_a_step_is_held_for_its_time_whatever_the_readings_rate():
-    lockstep = SweepClock(C.step_s)
+    lockstep = StepClock(C.step_s)
     t, steps = 0.0, []
     for _ in range(3000):  # simulated time, a sum of 20 ms ticks, as the simulator keeps it
         steps.append(lockstep.step(t))
         t += 0.02
     assert steps == [tick // 3 for tick in range(3000)]
-    on_the_arm = SweepClock(C.step_s)
+    on_the_arm = StepClock(C.step_s)
     readings_at_30_hz = [on_the_arm.step(1.8e9 + i / 30) for i in range(9)]  # wall time
     assert readings_at_30_hz == [0, 0, 1, 1, 2, 2, 3, 3, 4]
 
 
 def test_a_jump_of_the_readings_clock_is_skipped_not_swept():
-    clock = SweepClock(C.step_s)
+    clock = StepClock(C.step_s)
     assert clock.step(1.8e9) == 0  # a first reading stamped with wall time, then sim time
     assert [clock.step(0.02 * i) for i in range(1, 7)] == [0, 0, 0, 1, 1, 1]
     assert clock.step(0.14 + 3600.0) == 1  # a wall clock set an hour ahead
     assert clock.step(0.16 + 3600.0) == 2
+
+
+def test_the_reachings_ticks_last_their_time_whatever_the_readings_rate():
+    """In lockstep a tick per reading; on the wall clock a tick per 20 ms of the readings'
+    time: 50 in a second at 30 readings a second, and a reading 0.31 s late moves the plan
+    on by the 15 ticks it missed, not one."""
+    lockstep = Pacer(0.02)
+    assert [lockstep.ticks(tick, 0.02 * tick) for tick in range(5)] == [1] * 5
+    pacer = Pacer(0.02)
+    at_30_hz = [pacer.ticks(-1, 1.8e9 + i / 30) for i in range(31)]
+    assert sum(at_30_hz) == 51 and set(at_30_hz) == {1, 2}
+    assert pacer.ticks(-1, 1.8e9 + 1.31) == 15
+    pacer.restart()
+    assert pacer.ticks(-1, 1.8e9 + 5.0) == 1  # the first reading after the plan was made
+    assert pacer.ticks(-1, 1.8e9 + 5.0 + 0.001) == 0  # readings faster than ticks
 
 
 def test_max_amplitude_bends_the_arm_about_60_degrees():

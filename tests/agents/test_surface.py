@@ -9,7 +9,14 @@ import pytest
 
 from agents.bend import agonist_pulls
 from agents.resist import resisted_pulls
-from agents.surface import sensed_points, touching_bend
+from agents.surface import (
+    PLAN_DIRECTIONS,
+    _backbones,
+    bodies,
+    evenly_routed,
+    sensed_points,
+    touching_bend,
+)
 from sim.proximity_model import cone_sphere_range
 from sim.scenarios import surface_gap_mm
 from tendril import config, kinematics
@@ -94,3 +101,28 @@ def test_a_surface_out_of_reach_gives_the_bend_that_comes_closest():
     assert touch.clearance_mm > 100.0
     assert touch.amplitude_mm == CFG.controller.reach_amplitude_max_mm
     assert touching_bend(np.empty((0, 3)), CFG) is None
+
+
+@pytest.mark.parametrize("first_route_deg", [0.0, 37.0])
+def test_the_bodies_turned_and_mirrored_are_those_the_arm_model_gives(first_route_deg):
+    """Routes 120 degrees apart: a sixth of the round gives the rest (agents/surface.py)."""
+    routes = tuple(first_route_deg + a for a in (0.0, 120.0, 240.0))
+    cfg = dataclasses.replace(CFG, robot=dataclasses.replace(CFG.robot, route_angle_deg=routes))
+    made = bodies(cfg)
+    directions = made.direction_rad.reshape(PLAN_DIRECTIONS, -1)[:, 0]
+    amplitudes = made.amplitude_mm.reshape(PLAN_DIRECTIONS, -1)[0]
+    assert evenly_routed(cfg.robot)
+    assert directions[0] == pytest.approx(math.radians(first_route_deg))
+    every = _backbones(directions, amplitudes, cfg).reshape(made.backbone_mm.shape)
+    assert np.abs(made.backbone_mm - every).max() < 1e-9
+
+
+def test_routes_not_evenly_spaced_make_every_body():
+    uneven = dataclasses.replace(CFG.robot, route_angle_deg=(0.0, 110.0, 240.0))
+    assert not evenly_routed(uneven)
+    cfg = dataclasses.replace(CFG, robot=uneven)
+    made = bodies(cfg)
+    directions = made.direction_rad.reshape(PLAN_DIRECTIONS, -1)[:, 0]
+    amplitudes = made.amplitude_mm.reshape(PLAN_DIRECTIONS, -1)[0]
+    every = _backbones(directions, amplitudes, cfg).reshape(made.backbone_mm.shape)
+    assert np.array_equal(made.backbone_mm, every)
