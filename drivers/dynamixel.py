@@ -124,14 +124,26 @@ class Dynamixel(Agent):
     def run(self) -> int:
         return self.calibrate() if self.args.calibrate else super().run()
 
-    def calibrate_command(self) -> str:
-        """The --calibrate command for the servos this driver drives: its --config and
-        --set, so that the command works as printed (under the launcher, its run's
-        config.toml)."""
-        return " ".join(["python -m drivers.dynamixel --calibrate",
-                         *([f"--config {shlex.quote(self.args.config)}"]
-                           if self.args.config else []),
+    def own_command(self, command: str) -> str:
+        """`command` with this driver's --config and --set, so that it works as printed on
+        the servos this driver drives (under the launcher, its run's config.toml)."""
+        return " ".join([command, *([f"--config {shlex.quote(self.args.config)}"]
+                                    if self.args.config else []),
                          *(f"--set {shlex.quote(s)}" for s in self.args.set)])
+
+    def calibrate_command(self) -> str:
+        return self.own_command("python -m drivers.dynamixel --calibrate")
+
+    def doctor_hint(self) -> str:
+        return (f"`{self.own_command('python -m drivers.doctor')}` lists the serial ports and "
+                "the servos that answer at every baud rate")
+
+    def clear_command(self) -> str:
+        """`tendril estop --clear` for this driver's arm, on its router."""
+        return " ".join(["tendril estop --clear",
+                         *([f"--arm {shlex.quote(self.args.arm)}"] if self.args.arm else []),
+                         *([f"--connect {shlex.quote(self.args.connect)}"]
+                           if self.args.connect else [])])
 
     def calibrate(self) -> int:
         """The --calibrate step: per servo, torque off, a Homing Offset that puts the
@@ -152,7 +164,7 @@ class Dynamixel(Agent):
                 zeros[dxl_id] = ServoZero(homing, self.chain.read_register(
                     dxl_id, xm430.PRESENT_POSITION))
         except DriverError as e:
-            self.log.error("%s", e)
+            self.log.error("%s; %s", e, self.doctor_hint())
             return 1
         finally:
             if self.chain.is_open:
@@ -186,7 +198,9 @@ class Dynamixel(Agent):
                                  "firmware should: reading them with SYNC READ, 55 bytes more "
                                  "a cycle", failed)
             self.find_zeros(zeros, powered_up)
-        except (DriverError, CalibrationError) as e:
+        except DriverError as e:
+            self.fail(f"{e}; {self.doctor_hint()}")
+        except CalibrationError as e:
             self.fail(str(e))
 
     def ready(self) -> None:
@@ -197,8 +211,8 @@ class Dynamixel(Agent):
         motors = self.cfg.motors
         if self.estop_reason is not None:
             self.log.warning("estop (%s) still latched, from before the restart: torque stays "
-                             "off on every servo until it is cleared (tendril estop --clear)",
-                             self.estop_reason)
+                             "off on every servo until it is cleared (`%s`)",
+                             self.estop_reason, self.clear_command())
             return
         try:
             present = np.array([self.chain.read_register(i, xm430.PRESENT_POSITION)
@@ -277,7 +291,7 @@ class Dynamixel(Agent):
             self.ignored_goals += 1
             if self.ignored_goals == 1:
                 self.log.warning("ignoring motor/goal after the estop until it is cleared "
-                                 "(tendril estop --clear)")
+                                 "(`%s`)", self.clear_command())
             return
         self.goal_pull_mm = np.asarray(goal.pull_mm)
 
@@ -290,8 +304,8 @@ class Dynamixel(Agent):
         if self.replaying:  # its torque is off until `ready`, which knows of the latch
             return
         self.log.warning("estop (%s): torque off on every servo, the springs straighten the arm;"
-                         " goals are ignored until it is cleared (tendril estop --clear)",
-                         msg.reason)
+                         " goals are ignored until it is cleared (`%s`)", msg.reason,
+                         self.clear_command())
         try:
             self.chain.torque_off()
         except CommError as e:
@@ -367,7 +381,7 @@ class Dynamixel(Agent):
                              self.unpublished)
             if self.unpublished_in_a_row >= motors.max_comm_failures:
                 self.fail(f"the servos read values out of range {self.unpublished_in_a_row} "
-                          f"cycles in a row; {CHECK_CHAIN}")
+                          f"cycles in a row; {CHECK_CHAIN}; {self.doctor_hint()}")
             return
         self.unpublished_in_a_row = 0
         self.report_hw_errors(reading.hw_error)
@@ -449,7 +463,8 @@ class Dynamixel(Agent):
         limit = self.cfg.motors.max_comm_failures
         if self.failures_in_a_row >= limit:
             self.fail(f"the servos stopped answering on {self.cfg.motors.port}: {limit} bus "
-                      f"cycles in a row failed (last: {error}); {CHECK_CHAIN}")
+                      f"cycles in a row failed (last: {error}); {CHECK_CHAIN}; "
+                      f"{self.doctor_hint()}")
 
     def report_hw_errors(self, hw_error: NDArray[np.int64]) -> None:
         """Log each servo's hardware error once, when it appears."""

@@ -58,10 +58,11 @@ HW_ERROR_NAMES = {xm430.INPUT_VOLTAGE_ERROR: "input voltage",
                   xm430.MOTOR_ENCODER_ERROR: "motor encoder",
                   xm430.ELECTRICAL_SHOCK_ERROR: "electrical shock",
                   xm430.OVERLOAD_ERROR: "overload"}
-CHECK_PORT = ("check that the USB interface (U2D2) is plugged in and named so (ls /dev/ttyUSB*), "
-              "that you may open it (the dialout group: sudo usermod -aG dialout $USER, then log "
-              "in again), that no other program holds it; or name the port: motors.port in the "
-              "config, or launch.py --set motors.port=...")
+CHECK_PORT = ("check that the USB interface (U2D2) is plugged in and named so "
+              "(`ls /dev/ttyUSB*`), that you may open it (the dialout group: "
+              "`sudo usermod -aG dialout $USER`, then log in again), that no other program "
+              "holds it; or name the port: motors.port in the config, or --set "
+              "motors.port=PORT on the command")
 CHECK_CHAIN = ("check the servos' 12 V supply, the baud rate (motors.baudrate; the factory "
                "setting is 57600), the ids (motors.ids; Dynamixel Wizard scans for them) and the "
                "daisy-chain cables")

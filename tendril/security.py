@@ -87,7 +87,7 @@ def credentials(path: Path) -> dict[str, str]:
         lines = path.read_text().splitlines()
     except FileNotFoundError:
         raise SecurityError(f"{path} does not exist: copy this machine's folder written by "
-                            f"`python -m tendril.security init` there") from None
+                            f"`python -m tendril.security init --out DIR` there") from None
     pairs = (line.split(":", 1) for line in lines if line.strip())
     return {user: password for user, password in pairs}
 
@@ -98,7 +98,7 @@ def identity(security: config.Security, user: str) -> Identity:
     for name in (CA_FILE, CERT_FILE, KEY_FILE, CREDENTIALS_FILE):
         if not (folder / name).is_file():
             raise SecurityError(f"secure mode: {folder / name} is missing; write this machine's "
-                                f"folder with `python -m tendril.security init` and set "
+                                f"folder with `python -m tendril.security init --out DIR` and set "
                                 f"security.dir to it")
     password = credentials(folder / CREDENTIALS_FILE).get(user)
     if password is None:

@@ -6,6 +6,7 @@ import contextlib
 import fcntl
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -136,6 +137,14 @@ def running(loop: Callable[[threading.Event], None]) -> Iterator[None]:
 def python(*args: str, **kwargs) -> subprocess.Popen:
     """A Python child process run from the repository root, as a user would run it."""
     return subprocess.Popen([sys.executable, *args], cwd=ROOT, text=True, **kwargs)
+
+
+def typed(command: str) -> list[str]:
+    """A command printed for a user, as the shell runs it from the repository's root:
+    `python` this interpreter, `tendril` the entry point the project installs beside it."""
+    words = shlex.split(command)
+    program = {"python": sys.executable, "tendril": str(Path(sys.executable).with_name("tendril"))}
+    return [program.get(words[0], words[0]), *words[1:]]
 
 
 HOG = """

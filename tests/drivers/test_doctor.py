@@ -3,11 +3,12 @@ pseudo-terminal through the real Dynamixel SDK."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
 from sim.dynamixel_emulator import DynamixelBus, Servo
-from tests.conftest import ROOT
+from tests.conftest import ROOT, typed
 
 IDS = (11, 12, 13, 14, 15, 16, 17, 18, 19)
 
@@ -47,3 +48,26 @@ def test_a_missing_port_is_named_with_the_ports_that_are_there(tmp_path):
     assert missing.returncode == 1
     assert f"cannot open the servo port {tmp_path / 'ttyUSB9'}" in missing.stdout
     assert "serial ports here:" in missing.stdout
+
+
+def test_the_doctor_the_driver_names_runs_as_printed_and_finds_the_fix(tmp_path):
+    """The driver started at another baud rate than the servos' stops with the doctor's
+    command for its own --config and --set; run as printed, the doctor finds the servos at
+    their rate and says what to set."""
+    servos = [Servo(i, position_ticks=0, baudrate=57600) for i in IDS]
+    path = tmp_path / "motors.toml"
+    with DynamixelBus(servos) as bus:
+        path.write_text(f'[motors]\nport = "/dev/no-such-port"\nids = {list(IDS)}\n')
+        driver = subprocess.run(
+            [sys.executable, "-m", "drivers.dynamixel", "--calibrate", "--config", str(path),
+             "--set", f"motors.port={bus.port}", "--set", "motors.baudrate=1000000"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120)
+        said = re.search(r"`(python -m drivers\.doctor[^`]*)` lists the serial ports",
+                         driver.stdout + driver.stderr)
+        assert driver.returncode == 1 and said, driver.stdout + driver.stderr
+        doctor = subprocess.run(typed(said[1]), cwd=ROOT, capture_output=True, text=True,
+                                timeout=120)
+    assert said[1].startswith(f"python -m drivers.doctor --config {path} --set motors.port=")
+    assert doctor.returncode == 1, doctor.stdout + doctor.stderr
+    assert ("answer at [57600] baud, not at motors.baudrate = 1000000: set motors.baudrate = "
+            "57600") in doctor.stdout

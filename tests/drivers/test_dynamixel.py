@@ -34,7 +34,7 @@ from tendril import keys
 from tendril.__main__ import list_agents
 from tendril.config import Robot
 from tendril.messages import BendCmd, Estop, MotorGoal, encode
-from tests.conftest import ROOT, Heard, cpu_hog, wait_for
+from tests.conftest import ROOT, Heard, cpu_hog, typed, wait_for
 
 IDS = (11, 12, 13, 14, 15, 16, 17, 18, 19)
 DIRECTION = (1, -1, 1, 1, -1, 1, 1, 1, -1)
@@ -273,13 +273,20 @@ def test_a_latched_estop_keeps_the_torque_off_across_a_kill_and_restart(
         written = {i: [v for _, v in bus.servos[i].torque_writes[marks[i]:]] for i in IDS}
     assert all(1 not in values for values in written.values()), written
     assert torque(bus) == [0] * 9 and not states.last.torque_on
-    clear = subprocess.run([sys.executable, "-m", "tendril", "estop", "--clear", "--connect",
-                            router], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    logged: list[str] = []
+
+    def latch_said() -> re.Match | None:
+        logged.append(logged_so_far(restarted))
+        return re.search(r"estop \(test\) still latched, from before the restart.*until it "
+                         r"is cleared \(`([^`]+)`\)", "".join(logged))
+
+    said = wait_for(latch_said, 10, "the restarted driver saying the estop is latched")
+    assert said[1] == f"tendril estop --clear --connect {router}"
+    clear = subprocess.run(typed(said[1]), cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert clear.returncode == 0, clear.stdout + clear.stderr
-    wait_for(lambda: torque(bus) == [1] * 9, 10, "torque on after the clear")
+    wait_for(lambda: torque(bus) == [1] * 9, 10, "torque on after the clear, as printed")
     restarted.send_signal(signal.SIGTERM)
     restarted.wait(10)
-    assert "estop (test) still latched, from before the restart" in restarted.stdout.read()
 
 
 def test_calibrate_takes_the_launchers_set_and_names_a_wrong_key(bus, config):
