@@ -8,7 +8,8 @@ the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
 strategy, and move the bend smoothly to the goal (`controller.reach_goal`). With
 "best_record", the paper's, the goal is the best configuration: the one the arm was in
 when it sensed best (its motor pulls, read back as a bend), not the command of that
-moment, which the servos were still following; then keep growing toward the stimulus
+moment, which the servos were still following (`controller.read_back`; the paper applies
+that command: the paper profile, tendril/profiles/paper.toml); then keep growing toward the stimulus
 while the sensed distance falls, stopping at contact or when it rises
 (`controller.growth`; the paper's text names no such step). With "sensed_surface", the
 default and beyond the paper (agents/surface.py), it is the least bend, held against
@@ -201,11 +202,15 @@ class Reach(Agent):
 
     def goal(self, best: KnowledgeRecord, explored_until: int) -> Asking[BendCmd | None]:
         """The bend to reach (`controller.reach_goal`): the one the arm was in when it
-        sensed best, or the least that touches the sensed surface (agents/surface.py)."""
-        if self.cfg.controller.reach_goal == "best_record":
-            direction, amplitude = bend_of(np.asarray(best.motor_pull_mm), self.cfg.robot)
-            self.log.info("best known: %.1f mm at direction %.1f deg, amplitude %.2f mm",
-                          best.sensed_mm, math.degrees(direction), amplitude)
+        sensed best (read back, or as stored: `controller.read_back`), or the least that
+        touches the sensed surface (agents/surface.py)."""
+        c = self.cfg.controller
+        if c.reach_goal == "best_record":
+            direction, amplitude = bend_of(np.asarray(best.motor_pull_mm), self.cfg.robot) \
+                if c.read_back else (best.direction_rad, best.amplitude_mm)
+            self.log.info("best known: %.1f mm at direction %.1f deg, amplitude %.2f mm (%s)",
+                          best.sensed_mm, math.degrees(direction), amplitude,
+                          "read back from its pulls" if c.read_back else "as stored")
         else:
             records = yield from self.explored_records(explored_until)
             explored = [r for r in records if r.phase == "explore"]

@@ -211,6 +211,11 @@ class Controller:
     """Ticks to move from the last explored configuration to the best one."""
     settle_ticks: int = 40
     """Ticks to wait for the servos to arrive before judging a configuration."""
+    read_back: bool = True
+    """With `reach_goal = "best_record"`, beyond the paper: the best record's bend read back
+    from its motor pulls through the arm model (`agents.bend.bend_of`: where the arm was
+    when it sensed best, the servos lagging the sweep). False: the direction and amplitude
+    stored with the record, applied through the bending primitive, as the paper does."""
     growth: bool = True
     """Tropism, with `reach_goal = "best_record"`: after arriving at the best record, grow
     the bend toward the stimulus while the sensed distance falls (False: hold the best
@@ -395,6 +400,25 @@ def parse_settings(items: Sequence[str]) -> dict[str, Any]:
         if not sep:
             raise ConfigError(f"--set {item}: expected KEY=VALUE, e.g. sim.seed=3")
         settings[key.strip()] = parse_value(value)
+    return settings
+
+
+PROFILES = Path(__file__).with_name("profiles")
+"""Named sets of settings, one TOML file each (`--profile NAME`): tendril/profiles/."""
+
+
+def profile_names() -> list[str]:
+    return sorted(p.stem for p in PROFILES.glob("*.toml"))
+
+
+def profile(name: str) -> dict[str, Any]:
+    """The settings of profile `name` ({dotted key: value}, as `--set` gives them), checked
+    against the config; ConfigError naming the profile's file or the profiles there are."""
+    path = PROFILES / f"{name}.toml"
+    if not path.is_file():
+        raise ConfigError(f"no profile '{name}' (there are: {', '.join(profile_names())})")
+    settings = read_toml(path, "profile", ConfigError)
+    override(load(), settings, where=str(path))
     return settings
 
 

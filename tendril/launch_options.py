@@ -70,6 +70,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    "(another launcher, another machine), are live too, so that they take "
                    "part from tick 0 (comma-separated agent names)")
     p.add_argument("--config", metavar="FILE", help="TOML config (default: the paper's values)")
+    p.add_argument("--profile", metavar="NAME", choices=config.profile_names(),
+                   help="a named set of settings under --set's, from tendril/profiles/: "
+                   "paper, the paper's controller as written (%(choices)s)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    help="override one config value, e.g. --set controller.rotations=4 "
                    "(repeatable; VALUE is TOML)")
@@ -182,9 +185,11 @@ def composition(given: str, agents: dict[str, str], last: str | None, secure: bo
 
 
 def settings_of(args: argparse.Namespace) -> dict[str, object]:
-    """The config values the command line sets: --set KEY=VALUE and the shortcut flags."""
+    """The config values the command line sets: --profile's, --set KEY=VALUE over them,
+    and the shortcut flags."""
     try:
-        settings = config.parse_settings(args.set)
+        settings = {**(config.profile(args.profile) if args.profile else {}),
+                    **config.parse_settings(args.set)}
     except config.ConfigError as e:
         raise LaunchError(str(e)) from None
     placement = args.placement

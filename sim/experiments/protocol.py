@@ -5,6 +5,7 @@
     seed = 0                          # trial k of every cell has sim.seed = seed + k
     physics = "kinematic"             # or "mujoco"
     strategies = ["off", "constant", "proportional"]
+    profile = "paper"                 # optional: a named profile (tendril/profiles/) under
     settings = { "controller.rotations" = 6 }   # launch.py --set for every trial
 
     [[scenarios]]
@@ -37,8 +38,8 @@ from sim.scenarios import ScenarioError, load_scenario
 from tendril import config
 from tendril.messages import PhysicsName, ResistModeName, TrialSpec
 
-KEYS = {"name", "trials", "seed", "physics", "strategies", "settings", "scenarios", "sweep",
-        "variants"}
+KEYS = {"name", "trials", "seed", "physics", "strategies", "profile", "settings", "scenarios",
+        "sweep", "variants"}
 NAME = re.compile(r"[A-Za-z0-9_-]+")
 """An experiment's name is a key chunk: it prefixes its keys and its trials' arms."""
 
@@ -117,6 +118,11 @@ def load(path: str | Path) -> Protocol:
     sweep = data.get("sweep", {})
     if not isinstance(settings, dict):
         raise fail("settings", "a table of config keys, e.g. { \"controller.rotations\" = 6 }")
+    if "profile" in data:
+        try:
+            settings = {**config.profile(data["profile"]), **settings}
+        except (config.ConfigError, TypeError) as e:
+            raise fail("profile", str(e)) from None
     if not isinstance(sweep, dict) or any(not isinstance(v, list) or not v
                                           for v in sweep.values()):
         raise fail("sweep", "a table of config keys, each with a list of values")

@@ -84,6 +84,15 @@ label = "defaults"
     assert protocols.trial_config(specs[2 * cells]).controller.growth is True
 
 
+def test_a_profile_sets_every_trial_under_the_protocols_own_settings(tmp_path):
+    chosen = protocols.load(write(tmp_path, SMALL.replace(
+        "trials = 1", 'trials = 1\nprofile = "paper"\n', 1)))
+    spec = chosen.trial_specs()[0]
+    assert spec.settings[-1] == "controller.rotations=1"
+    assert "controller.read_back=false" in spec.settings
+    assert protocols.trial_config(spec).controller.growth is False
+
+
 @pytest.mark.parametrize(("old", "new", "said"), [
     ("trials = 1", "trials = 1\nspeed = 2", "speed: unknown key"),
     ('strategies = ["off", "proportional"]', 'strategies = ["off", "fast"]',
@@ -97,6 +106,7 @@ label = "defaults"
      "controller.growth"),
     ("placements = [0]", 'placements = [0]\n[[variants]]\nlabel = "a"\n[[variants]]\n'
      'label = "b"', "variants[1]: the same settings as an earlier variant"),
+    ("trials = 1", 'trials = 1\nprofile = "papr"', "profile: no profile 'papr'"),
 ])
 def test_a_wrong_protocol_is_refused_naming_the_file_and_the_key(tmp_path, old, new, said):
     path = write(tmp_path, SMALL.replace(old, new, 1))

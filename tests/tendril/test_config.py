@@ -100,3 +100,18 @@ def test_overrides_are_checked_like_a_file():
         config.override(cfg, {"sim.sede": 3})
     with pytest.raises(ConfigError, match=r"'sim\.seed' must be int"):
         config.override(cfg, {"sim.seed": "three"})
+
+
+def test_the_paper_profile_sets_the_paper_controller_and_a_wrong_profile_is_named(
+        tmp_path, monkeypatch):
+    paper = config.override(config.load(), config.profile("paper"))
+    c = paper.controller
+    assert (c.reach_goal, c.read_back, c.growth) == ("best_record", False, False)
+    assert paper.robot.kappa_max_per_mm == (1.0, 1.0, 1.0)
+    assert config.profile_names() == ["paper"]
+    with pytest.raises(ConfigError, match="no profile 'papr' \\(there are: paper\\)"):
+        config.profile("papr")
+    (tmp_path / "typo.toml").write_text('"controller.grwth" = false\n')
+    monkeypatch.setattr(config, "PROFILES", tmp_path)
+    with pytest.raises(ConfigError, match=f"{tmp_path / 'typo.toml'}.*controller.grwth"):
+        config.profile("typo")

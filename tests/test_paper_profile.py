@@ -1,0 +1,59 @@
+"""The paper profile (`launch.py --profile paper`, tendril/profiles/paper.toml): the paper's
+controller as written, through the real launcher, router and processes in lockstep. The
+reaching applies the best explored record's bending configuration as stored, through the
+bending primitive, and holds it: no arm model read-back, no growth. Run twice, once
+beside a CPU hog: the knowledge bases are the same bytes."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import subprocess
+import sys
+
+import pytest
+
+from agents.knowledge import best, knowledge_path, load
+from tendril import config
+from tests.conftest import ROOT, cpu_hog, free_endpoint
+
+pytestmark = pytest.mark.timeout(600)
+
+EPISODE = ("--seed", "5", "--set", "controller.rotations=2", "--without", "rerun_bridge")
+
+
+def episode(tmp_path, name: str, hog: bool):
+    out = tmp_path / name
+    with cpu_hog() if hog else contextlib.nullcontext():
+        run = subprocess.run([sys.executable, "launch.py", "--sim", "--profile", "paper",
+                              "--listen", free_endpoint(), "--out", str(out), "--quiet",
+                              "--no-figure", *EPISODE], cwd=ROOT, capture_output=True,
+                             text=True, timeout=500)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return out
+
+
+def test_the_paper_profile_applies_the_stored_best_configuration_and_holds_it(tmp_path):
+    quiet, loaded = episode(tmp_path, "quiet", False), episode(tmp_path, "hog", True)
+    stored = knowledge_path(quiet, "arm0")
+    assert stored.read_bytes() == knowledge_path(loaded, "arm0").read_bytes()
+    summaries = [json.loads((out / "summary.json").read_text()) for out in (quiet, loaded)]
+    for summary in summaries:
+        summary.pop("wall_s")
+    assert summaries[0] == summaries[1]
+
+    cfg = config.load(quiet / "config.toml")
+    c = cfg.controller
+    assert (c.reach_goal, c.read_back, c.growth) == ("best_record", False, False)
+    assert cfg.robot.kappa_max_per_mm == (1.0, 1.0, 1.0)  # alpha = kappa, in 1/mm
+
+    records = load(stored, logging.getLogger("test"))
+    chosen = best(records, "explore")
+    reaching = [(r.direction_rad, r.amplitude_mm) for r in records if r.bend_source == "reach"]
+    assert len(reaching) > c.approach_steps + c.settle_ticks
+    held = reaching[c.approach_steps:]
+    assert set(held) == {(chosen.direction_rad, chosen.amplitude_mm)}  # bit for bit, held
+    assert max(a for _, a in reaching) <= max(chosen.amplitude_mm,
+                                              reaching[0][1])  # nothing grown past it
+    assert "(as stored)" in (quiet / "logs" / "reach.log").read_text()
