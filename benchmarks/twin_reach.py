@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nmachine: {os.cpu_count()} cores, {args.hogs} hog(s) busy beside the runs; load "
           f"average {load_before[0]:.2f} before, {load[1]:.2f} over the last 5 min, "
           f"{load[2]:.2f} over 15 ({minutes:.0f} min of runs)")
-    for goal in goals:
+    for goal in goals if runs else ():
         of = [r for r in runs if r.goal == goal]
         reached = sum(r.reached for r in of)
         verdict = "met" if reached >= TARGET * len(of) else "missed"

@@ -6,9 +6,11 @@ here, it stops with the error that names the device and what to check.
 
 Two things a reader fills in are filled in: the placeholders (<host>, <out>, arm.toml),
 and, for a command that relies on the default router endpoint, the twin's (a test
-cannot own port 7447). The system's own commands (`sudo`, `ls`, `i2cdetect`, `tee`) are
-the system's. The commands the drivers' errors print are run as printed by the drivers'
-tests (tests/drivers: the calibration, the doctor, the estop's clear)."""
+cannot own port 7447). A benchmark of many minutes runs with `--runs 0`: its start, its
+hogs and its report, without the episodes the dry run's tests run. The system's own
+commands (`sudo`, `ls`, `i2cdetect`, `tee`) are the system's. The commands the drivers'
+errors print are run as printed by the drivers' tests (tests/drivers: the calibration,
+the doctor, the estop's clear)."""
 
 from __future__ import annotations
 
@@ -122,6 +124,8 @@ ON_THE_BENCH = {
         f"{free_endpoint()} --out {b.out}-arm"),
     "python -m benchmarks.bench_servo_bus": lambda b: benchmarked(
         run("python -m benchmarks.bench_servo_bus", timeout_s=240)),
+    "python -m benchmarks.twin_reach": lambda b: reported(
+        run("python -m benchmarks.twin_reach --runs 0")),
 }
 
 
@@ -205,6 +209,11 @@ def brought_up(command: str) -> None:
 def benchmarked(done: subprocess.CompletedProcess) -> None:
     assert done.returncode == 0, done.stdout + done.stderr
     assert "57600" in done.stdout and "1000000" in done.stdout, done.stdout
+
+
+def reported(done: subprocess.CompletedProcess) -> None:
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "1 hog(s) busy beside the runs" in done.stdout, done.stdout
 
 
 def test_the_page_prints_no_command_this_test_does_not_run():

@@ -25,17 +25,22 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime
+import json
 import shutil
 import sys
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sim.experiments import protocol as protocols
-from sim.experiments.runner import PROTOCOL, Runner, load_results, parse_shard
+from sim.experiments.runner import PROTOCOL, RECORDED, Runner, load_results, parse_shard
 from sim.experiments.worker import work
 from sim.scenarios import load_scenario
 from tendril.bus import free_endpoint
 from tendril.files import write_keeping_notes
+
+if TYPE_CHECKING:
+    from sim.experiments.stats import Design
 
 
 @cache
@@ -51,12 +56,27 @@ def group_of(scenario: str, placement: int) -> str | None:
     return None if not observable else "reachable" if reachable else "not reachable"
 
 
-PROVENANCE = ("worker", "wall_s")
+PROVENANCE = ("worker", "wall_s", "received_at")
 """Fields of a result that say who ran the trial and how long it took, not what it found:
 in results.jsonl, not in results.csv."""
 
 
-def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> str:
+def design_of(chosen: protocols.Protocol, out: Path, rows: list[dict]) -> Design:
+    """What the protocol stated before its run, and when it was recorded (the run folder's
+    recorded.json, by the first run of the folder; None for a folder older than it)."""
+    from sim.experiments.stats import Design
+
+    recorded = out / RECORDED
+    at = json.loads(recorded.read_text())["recorded_at"] if recorded.exists() else None
+    received = [r["received_at"] for r in rows if "received_at" in r]
+    placements = {g: len({(s, p) for s, ps in chosen.scenarios for p in ps
+                          if group_of(s, p) == g}) for g in ("reachable", "not reachable")}
+    return Design(chosen.equivalence_mm, chosen.assumed_sd_mm, chosen.predictions, placements,
+                  at, min(received, default=None), chosen.base_label or "defaults")
+
+
+def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs: str | None
+                  ) -> str:
     """results.csv and report.md in `out` (and the report at `docs`); the report's text.
     SciPy and matplotlib are imported here, not by a worker (1-3 s before its first trial)."""
     from sim.experiments.figures import draw
@@ -71,8 +91,9 @@ def write_outputs(out: Path, name: str, rows: list[dict], docs: str | None) -> s
         writer = csv.DictWriter(f, fieldnames=list(table[0]))
         writer.writeheader()
         writer.writerows(table)
-    figures = draw(rows, group_of, out)
-    text = report(name, rows, group_of)
+    design = design_of(chosen, out, rows)
+    figures = draw(rows, group_of, out, design.base_label)
+    text = report(chosen.name, rows, group_of, design)
 
     def with_figures(names: list[str]) -> str:
         return text + "".join(f"\n![{f.stem}]({n})\n" for f, n in zip(figures, names,
@@ -170,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sim.experiments: {missing} trials have no result yet; the report is of "
                   f"the {len(merged)} that have", file=sys.stderr)
         out = Path(args.out) if args.out else folders[0]
-        print(write_outputs(out, chosen[0].name, [r for _, r in sorted(merged.items())],
+        print(write_outputs(out, chosen[0], [r for _, r in sorted(merged.items())],
                             args.docs))
         return 0
     try:
@@ -187,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         parser.error(str(e))
     rows = Runner(chosen, out, args.listen or free_endpoint(), shard).run(args.workers)
-    print(write_outputs(out, chosen.name, rows, args.docs))
+    print(write_outputs(out, chosen, rows, args.docs))
     print(f"sim.experiments: {len(rows)} trials in {out}/results.csv, report {out}/report.md")
     return 0
 

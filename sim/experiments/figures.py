@@ -54,8 +54,10 @@ def _pyplot():
     return plt
 
 
-def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
-    """The figures of `rows` in `folder`; their paths."""
+def draw(rows: list[dict], group_of: Grouping, folder: Path, base: str = "defaults"
+         ) -> list[Path]:
+    """The figures of `rows` in `folder` (`base` naming the sweep point that changes
+    nothing of the protocol's settings); their paths."""
     import matplotlib
 
     plt = _pyplot()
@@ -123,12 +125,13 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path) -> list[Path]:
     fig.savefig(paths[1], dpi=110)
     plt.close(fig)
     if len(sweep_points(done)) > 1:
-        paths.append(_draw_sensitivity(plt, done, group_of, folder / "sensitivity.png"))
+        paths.append(_draw_sensitivity(plt, done, group_of, folder / "sensitivity.png", base))
     return paths
 
 
-def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path) -> Path:
-    found = claim_differences(rows, group_of)
+def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path, base: str
+                      ) -> Path:
+    found = claim_differences(rows, group_of, base)
     labels = list(found)
     fig, axes = plt.subplots(1, len(CLAIMS), sharey=True, figsize=(
         3.2 * len(CLAIMS) + 0.07 * max(len(label) for label in labels),

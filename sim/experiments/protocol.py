@@ -20,6 +20,11 @@
     [[variants]]
     "controller.restore_mm" = 4.0
 
+    equivalence_mm = 1.0              # optional: the margin of "the same" (TOST)
+    assumed_sd_mm = 1.5               # optional: the placements' SD the power analysis takes
+    [predictions]                     # optional: what each claim will show, written before
+    "off vs proportional" = "..."     # the run; recorded with it, reported beside the outcome
+
 A cell is one sweep point, scenario, placement and strategy; its trials differ by seed
 (the sensor noise), and trial k has the same seed in every strategy of its placement, so
 that strategies compare paired over trials.
@@ -39,7 +44,7 @@ from tendril import config
 from tendril.messages import PhysicsName, ResistModeName, TrialSpec
 
 KEYS = {"name", "trials", "seed", "physics", "strategies", "profile", "settings", "scenarios",
-        "sweep", "variants"}
+        "sweep", "variants", "equivalence_mm", "assumed_sd_mm", "predictions"}
 NAME = re.compile(r"[A-Za-z0-9_-]+")
 """An experiment's name is a key chunk: it prefixes its keys and its trials' arms."""
 
@@ -62,6 +67,14 @@ class Protocol:
     sweep: dict[str, list[Any]]
     variants: tuple[dict[str, Any], ...] = ({},)
     """The settings each variant changes ({} alone without variants)."""
+    equivalence_mm: float | None = None
+    """The margin within which two strategies count as the same (two one-sided tests)."""
+    assumed_sd_mm: float | None = None
+    """The SD of the placements' differences the design's power analysis assumes."""
+    predictions: tuple[tuple[str, str], ...] = ()
+    """(what, predicted) pairs, written before the run."""
+    base_label: str | None = None
+    """The `label` of the variant that changes nothing of `settings`, if it has one."""
 
     def sweep_points(self) -> list[dict[str, Any]]:
         """Every variant with every combination of the sweep's values ({} alone without
@@ -127,6 +140,20 @@ def load(path: str | Path) -> Protocol:
                                           for v in sweep.values()):
         raise fail("sweep", "a table of config keys, each with a list of values")
     variants = tuple(_variants(data.get("variants", [{}]), fail))
+    base_label = next((v.get("label") for v in data.get("variants", [])
+                       if isinstance(v, dict) and set(v) == {"label"}), None)
+    margins = {}
+    for key in ("equivalence_mm", "assumed_sd_mm"):
+        value = data.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                                  or value <= 0):
+            raise fail(key, f"{value!r}: a length in mm, above 0")
+        margins[key] = None if value is None else float(value)
+    predictions = data.get("predictions", {})
+    if not isinstance(predictions, dict) or any(not isinstance(v, str)
+                                                for v in predictions.values()):
+        raise fail("predictions", "a table of texts, e.g. [predictions] \"off vs "
+                   "proportional\" = \"proportional comes 0.5 mm closer\"")
     for point in Protocol(path, name, 1, 0, physics, (), {}, (), sweep,
                           variants).sweep_points():
         try:
@@ -136,7 +163,8 @@ def load(path: str | Path) -> Protocol:
     return Protocol(path=path, name=name, trials=trials, seed=seed, physics=physics,
                     strategies=tuple(strategies), settings=settings,
                     scenarios=tuple(_scenarios(data.get("scenarios"), fail)), sweep=sweep,
-                    variants=variants)
+                    variants=variants, **margins, predictions=tuple(predictions.items()),
+                    base_label=base_label)
 
 
 def _variants(entries: Any, fail) -> list[dict[str, Any]]:

@@ -34,6 +34,9 @@ from tendril.messages import BadPayload, TrialResult, as_dict, decode, encode
 
 RESULTS = "results.jsonl"
 PROTOCOL = "protocol.toml"
+RECORDED = "recorded.json"
+"""When the run first recorded its protocol (its predictions with it), before any result:
+written once, kept when the run is resumed or extended."""
 LEASE_S = 1800.0
 """A trial out this long with one worker is handed to another as well."""
 ATTEMPTS = 3
@@ -83,6 +86,10 @@ class Runner:
             raise SystemExit(f"{out} holds the results of another protocol ({saved}): pick "
                              "another --out, or run that protocol (or it with more trials)")
         saved.write_text(protocol.path.read_text())
+        recorded = out / RECORDED
+        if not recorded.exists():
+            recorded.write_text(json.dumps({"recorded_at": time.time(),
+                                            "protocol": protocol.path.read_text()}) + "\n")
         self.rows = load_results(out)
         self.pending = deque(s.index for s in self.specs if s.index not in self.rows
                              and s.index % shard[1] == shard[0])
@@ -130,7 +137,7 @@ class Runner:
                 if self.failures[index] < ATTEMPTS:
                     self.pending.appendleft(index)
                     return
-            row = {**as_dict(self.specs[index]), **as_dict(result)}
+            row = {**as_dict(self.specs[index]), **as_dict(result), "received_at": time.time()}
             row.pop("t"), row.pop("tick")
             self.rows[index] = row
             spec = self.specs[index]

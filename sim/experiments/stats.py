@@ -6,16 +6,30 @@ standard deviation and a 95% confidence interval (Student's t). Between strategi
 Table I compares them, "A vs B" is B's value minus A's (negative: B comes closer), paired
 over trials: the same sweep point, scenario, placement and seed; with a paired t-test
 (SciPy's `ttest_rel`) and its two-sided p-value.
+
+At the placement (`at_placements`): the trials of one placement differ by sensor noise and
+jitter alone, so the independent unit is the placement. Each placement's mean paired
+difference, over the placements: its mean with a t interval, d_z (mean over SD), the
+Wilcoxon signed-rank test (SciPy), p-values corrected by Holm's method across the report
+(statsmodels), and, where the paper says the strategies come out "the same" (targets not
+reachable), the two one-sided tests of equivalence within a margin the protocol states
+(statsmodels' `ttost_paired`). The paper's ± is of unstated kind (SD or SE), so its
+values are set beside, not tested against.
 """
 
 from __future__ import annotations
 
+import datetime
 import math
 import statistics
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 from scipy import stats as scipy_stats
+from statsmodels.stats.multitest import multipletests
+from statsmodels.stats.power import TTestPower
+from statsmodels.stats.weightstats import ttost_paired
 
 STRATEGIES = ("off", "constant", "proportional")
 PAIRS = (("off", "constant"), ("off", "proportional"), ("constant", "proportional"))
@@ -125,6 +139,80 @@ def pairs_of(rows: Iterable[dict], metric: str, a: str, b: str) -> tuple[list[fl
     return [of[a][k] for k in common], [of[b][k] for k in common]
 
 
+@dataclass(frozen=True)
+class AtPlacements:
+    """B minus A with the placement as the unit: one mean paired difference per placement."""
+
+    n: int
+    mean: float
+    ci: tuple[float, float]
+    dz: float
+    """The mean over the SD of the placements' differences; nan when they do not vary."""
+    p: float
+    """Wilcoxon signed-rank, two-sided, on the placements' differences; nan with fewer than
+    two placements, or none differing."""
+
+    def __str__(self) -> str:
+        low, high = self.ci
+        return (f"{self.mean:+.2f} [{low:+.2f}, {high:+.2f}], d_z {self.dz:+.2f}, "
+                f"p {self.p:.2g} (n {self.n})")
+
+
+def by_placement(rows: Iterable[dict], metric: str, a: str, b: str) -> list[float]:
+    """B's `metric` minus A's, one per placement (sweep point, scenario, placement): the
+    mean over the seeds both ran there, in order."""
+    of = {s: {pairing(r): r[metric] for r in rows if r["strategy"] == s and not r["failure"]
+              and r[metric] is not None} for s in (a, b)}
+    placements: dict[tuple, list[float]] = {}
+    for key in sorted(of[a].keys() & of[b].keys()):
+        placements.setdefault(key[:3], []).append(of[b][key] - of[a][key])
+    return [statistics.fmean(d) for d in placements.values()]
+
+
+def at_placements(differences: Sequence[float]) -> AtPlacements | None:
+    """The placements' differences summarised and signed-rank tested; None without any."""
+    s = summary(differences)
+    if s is None:
+        return None
+    dz = s.mean / s.sd if s.sd > 0 else math.nan
+    p = math.nan
+    if len(differences) > 1 and any(differences):
+        p = float(scipy_stats.wilcoxon(differences).pvalue)
+    return AtPlacements(s.n, s.mean, s.ci, dz, p)
+
+
+def holm(ps: Sequence[float]) -> list[float]:
+    """`ps` corrected by Holm's step-down method as one family; a nan stays nan and is not
+    counted in the family."""
+    tested = [i for i, p in enumerate(ps) if not math.isnan(p)]
+    corrected = [math.nan] * len(ps)
+    if tested:
+        for i, p in zip(tested, multipletests([ps[i] for i in tested], method="holm")[1],
+                        strict=True):
+            corrected[i] = float(p)
+    return corrected
+
+
+def equivalence_p(differences: Sequence[float], margin_mm: float) -> float:
+    """The larger p of the two one-sided paired t-tests that the placements' mean
+    difference lies within +-`margin_mm` (TOST): below 0.05, equivalent at that margin;
+    nan with fewer than two placements."""
+    if len(differences) < 2:
+        return math.nan
+    d = np.asarray(differences, float)
+    return float(ttost_paired(d, np.zeros_like(d), -margin_mm, margin_mm)[0])
+
+
+def detectable_mm(placements: int, sd_mm: float, alpha: float = SIGNIFICANT,
+                  power: float = 0.8) -> float:
+    """The smallest mean difference over `placements` whose placement-level SD is `sd_mm`
+    that a two-sided paired t-test at `alpha` finds with `power` (the signed-rank test
+    needs about 5% more placements for the same)."""
+    dz = TTestPower().solve_power(nobs=placements, alpha=alpha, power=power,
+                                  alternative="two-sided")
+    return float(dz) * sd_mm
+
+
 def values(rows: Iterable[dict], metric: str) -> list[float]:
     return [r[metric] for r in rows if not r["failure"] and r[metric] is not None]
 
@@ -143,13 +231,13 @@ def sweep_points(rows: Iterable[dict]) -> list[tuple[str, ...]]:
     return sorted(first, key=first.__getitem__)
 
 
-def point_labels(points: Sequence[tuple[str, ...]]) -> list[str]:
-    """Each point by the settings not common to all ("defaults" where none)."""
+def point_labels(points: Sequence[tuple[str, ...]], base: str = "defaults") -> list[str]:
+    """Each point by the settings not common to all (`base` where none)."""
     common = set.intersection(*(set(p) for p in points)) if points else set()
-    return [", ".join(s for s in p if s not in common) or "defaults" for p in points]
+    return [", ".join(s for s in p if s not in common) or base for p in points]
 
 
-def claim_differences(rows: list[dict], group_of: Grouping
+def claim_differences(rows: list[dict], group_of: Grouping, base: str = "defaults"
                       ) -> dict[str, dict[Claim, Paired | None]]:
     """Each claim's paired difference on reachable targets, by sweep point's label, in the
     protocol's order."""
@@ -157,13 +245,13 @@ def claim_differences(rows: list[dict], group_of: Grouping
     reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
     return {label: {c: paired(*pairs_of([r for r in reachable if tuple(r["settings"]) == point],
                                         c.metric, c.a, c.b)) for c in CLAIMS}
-            for point, label in zip(points, point_labels(points), strict=True)}
+            for point, label in zip(points, point_labels(points, base), strict=True)}
 
 
-def sensitivity(rows: list[dict], group_of: Grouping) -> list[str]:
+def sensitivity(rows: list[dict], group_of: Grouping, base: str = "defaults") -> list[str]:
     """How the paper's conclusions (CLAIMS) move over the sweep points, on reachable
     targets: each difference per point, and at how many points each conclusion holds."""
-    found = claim_differences(rows, group_of)
+    found = claim_differences(rows, group_of, base)
     if len(found) < 2:
         return []
     lines = ["## Sensitivity: the paper's conclusions, setting by setting", "",
@@ -195,8 +283,103 @@ def sensitivity(rows: list[dict], group_of: Grouping) -> list[str]:
     return [*lines, ""]
 
 
-def report(name: str, rows: list[dict], group_of: Grouping) -> str:
-    """The markdown report of an experiment's rows (sim.experiments.runner)."""
+@dataclass(frozen=True)
+class Design:
+    """What a protocol stated before its run (sim.experiments.protocol), and when."""
+
+    equivalence_mm: float | None = None
+    assumed_sd_mm: float | None = None
+    predictions: tuple[tuple[str, str], ...] = ()
+    placements: dict[str, int] | None = None
+    """Placements per group of GROUPS."""
+    recorded_at: float | None = None
+    """When the run first recorded the protocol (Unix time)."""
+    first_result_at: float | None = None
+    base_label: str = "defaults"
+    """The name of the sweep point that changes nothing of the protocol's settings."""
+
+
+def preface(design: Design, tests: int) -> list[str]:
+    """The design as stated before the run: its power analysis (for `tests` tests, Holm's
+    smallest threshold is 0.05 / tests) and its predictions, with when they were recorded."""
+    lines = ["## The design, stated before the run", ""]
+    if design.assumed_sd_mm and design.placements:
+        sd = design.assumed_sd_mm
+        lines.append(f"Power (a paired t-test on the placements' differences, 80%, two-sided; "
+                     f"the protocol's assumed SD of a placement's difference, {sd:g} mm): "
+                     + "; ".join(f"{n} {g} placements detect {detectable_mm(n, sd):.2f} mm at "
+                                 f"alpha 0.05, {detectable_mm(n, sd, SIGNIFICANT / tests):.2f}"
+                                 f" mm at 0.05/{tests} (Holm's first step)"
+                                 for g, n in design.placements.items() if n > 1) + ".")
+        lines.append("")
+    if design.predictions:
+        when = ", not recorded (a run folder older than the record)"
+        if design.recorded_at is not None:
+            when = f", recorded {_utc(design.recorded_at)}"
+            if design.first_result_at is not None:
+                order = "before" if design.recorded_at < design.first_result_at else "AFTER"
+                when += f", {order} the first result at {_utc(design.first_result_at)}"
+        lines += [f"Predictions, as the protocol wrote them{when}:", ""]
+        lines += [f"- {what}: {predicted}" for what, predicted in design.predictions]
+        lines.append("")
+    return lines if len(lines) > 2 else []
+
+
+def _utc(t: float) -> str:
+    return datetime.datetime.fromtimestamp(t, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def at_the_placement(rows: list[dict], group_of: Grouping, equivalence_mm: float | None,
+                     base: str = "defaults") -> tuple[list[str], int]:
+    """Table I with the placement as the unit: every pair of strategies in every group at
+    every sweep point, signed-rank tested, and on targets not reachable (where the paper
+    finds the strategies the same) tested for equivalence within +-`equivalence_mm`; every
+    p of the section corrected by Holm's method as one family. Its lines, and the count of
+    tests in the family."""
+    points = sweep_points(rows)
+    tests = []
+    for point, label in zip(points, point_labels(points, base), strict=True):
+        at = [r for r in rows if tuple(r["settings"]) == point]
+        for group in GROUPS:
+            mine = [r for r in at if group_of(r["scenario"], r["placement"]) == group]
+            for a, b in PAIRS:
+                d = by_placement(mine, "best_distance_mm", a, b)
+                same = equivalence_p(d, equivalence_mm) if equivalence_mm and \
+                    group == "not reachable" else math.nan
+                tests.append((label, group, a, b, at_placements(d), same))
+    family = [t[4].p if t[4] else math.nan for t in tests] + [t[5] for t in tests]
+    corrected = holm(family)
+    tested = sum(not math.isnan(p) for p in family)
+    same = (f"Equivalence (two one-sided paired t-tests on the placements' differences) "
+            f"within +-{equivalence_mm:g} mm, the protocol's `equivalence_mm`, where the paper "
+            "finds the strategies the same." if equivalence_mm else
+            "No equivalence margin stated (the protocol's `equivalence_mm`): no equivalence "
+            "tests.")
+    lines = ["## Table I at the placement", "",
+             "The independent unit is the placement: its trials differ by sensor noise and "
+             "jitter alone. Per placement, the mean of B minus A over its paired trials; "
+             "over the placements, their mean [95% t interval], d_z (mean over SD), the "
+             "Wilcoxon signed-rank p, two-sided, and Holm's correction across the "
+             f"{tested} tests of this table. {same} The paper's ± is of unstated kind.", "",
+             "| " + ("settings | " if len(points) > 1 else "") + "target | A vs B | "
+             "B - A at the placement (mm) | p (Holm) | equivalent: p (Holm) | paper |",
+             "|---" * (6 + (len(points) > 1)) + "|"]
+    for k, (label, group, a, b, found, same) in enumerate(tests):
+        if found is None:
+            continue
+        paper = "{:+.2f} ± {:.2f}".format(*PAPER_TABLE_I[(a, b)][group == "reachable"])
+        lines.append("| " + (f"{label} | " if len(points) > 1 else "") + f"{group} | "
+                     f"{a} vs {b} | {found} | "
+                     + ("-" if math.isnan(found.p) else
+                        f"{corrected[k]:.2g}") + " | "
+                     + ("-" if math.isnan(same) else
+                        f"{same:.2g} ({corrected[len(tests) + k]:.2g})") + f" | {paper} |")
+    return [*lines, ""], tested
+
+
+def report(name: str, rows: list[dict], group_of: Grouping, design: Design = Design()) -> str:
+    """The markdown report of an experiment's rows (sim.experiments.runner), with what its
+    protocol stated before the run (`design`)."""
     failed = [r for r in rows if r["failure"]]
     points = sweep_points(rows)
     lines = [f"# Experiment `{name}`", "",
@@ -208,7 +391,11 @@ def report(name: str, rows: list[dict], group_of: Grouping) -> str:
              "Values: mean ± standard deviation [95% confidence interval] (n). \"A vs B\": "
              "B's value minus A's, paired over trials (the same placement and seed), "
              "negative where B comes closer; p: paired t-test, two-sided.", ""]
-    lines += sensitivity(rows, group_of)
+    placement_table, tested = at_the_placement(rows, group_of, design.equivalence_mm,
+                                               design.base_label)
+    lines += preface(design, tested)
+    lines += placement_table
+    lines += sensitivity(rows, group_of, design.base_label)
     for point in points:
         at = [r for r in rows if tuple(r["settings"]) == point]
         if len(points) > 1 or point:

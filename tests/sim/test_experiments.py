@@ -165,7 +165,7 @@ def run(protocol, out, workers: int, *more: str) -> subprocess.CompletedProcess:
 def results(out) -> list[dict]:
     """The rows of a run, without what depends on who ran them and when."""
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    return sorted(({k: v for k, v in r.items() if k not in ("worker", "wall_s")}
+    return sorted(({k: v for k, v in r.items() if k not in ("worker", "wall_s", "received_at")}
                    for r in rows), key=lambda r: r["index"])
 
 
@@ -271,10 +271,17 @@ def test_without_growth_the_reaching_holds_the_best_record_s_bend(tmp_path):
         '"controller.rotations" = 1', '"controller.rotations" = 1, '
         '"controller.reach_goal" = "best_record"')
     protocol = write(tmp_path, paper + '[[variants]]\nlabel = "grown"\n'
-                     '[[variants]]\n"controller.growth" = false\n')
+                     '[[variants]]\n"controller.growth" = false\n'
+                     '[predictions]\n"the growth" = "the held bend ends farther"\n')
     done = run(protocol, tmp_path / "run", workers=1)
     assert done.returncode == 0, done.stdout + done.stderr
     grown, held = results(tmp_path / "run")
+    report = (tmp_path / "run" / "report.md").read_text()
+    said = re.search(r"Predictions, as the protocol wrote them, recorded (.+) UTC, before the "
+                     r"first result at (.+) UTC:\n\n- the growth: the held bend ends "
+                     r"farther\n", report)
+    assert said and said[1] <= said[2], report
+    assert "## Table I at the placement" in report and "| grown | " in report
     assert held["settings"] == ["controller.rotations=1", 'controller.reach_goal="best_record"',
                                 "controller.growth=false"]
     assert held["best_sensed_mm"] == grown["best_sensed_mm"]  # the same exploration

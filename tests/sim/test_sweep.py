@@ -115,11 +115,11 @@ def test_a_sweep_with_another_reach_goal_says_so_and_has_its_own_docs():
     surface = ["controller.rotations=6", "controller.reach_goal=sensed_surface"]
     paper = ["controller.reach_goal=best_record"]
     assert docs_stem(paper) == docs_stem(["controller.rotations=6", *paper]) == "sweep"
-    assert docs_stem(surface) == "sweep-sensed_surface" and docs_stem([]) == "sweep"
+    assert docs_stem(surface) == docs_stem([]) == "sweep-sensed_surface"  # the default goal
     assert docs_stem([*surface, "sim.physics=mujoco"]) == "sweep-sensed_surface-mujoco"
     assert docs_stem([*paper, "sim.physics=mujoco"]) == "sweep-mujoco"
     assert report(ROWS, [*surface, "sim.physics=mujoco"]).startswith(
         "# Workspace sweep: reach goal sensed_surface, mujoco simulator\n")
     assert report(ROWS, surface).startswith("# Workspace sweep: reach goal sensed_surface\n")
     assert report(ROWS, paper).startswith("# Workspace sweep\n")
-    assert report(ROWS, []).startswith("# Workspace sweep\n")
+    assert report(ROWS, []).startswith("# Workspace sweep: reach goal sensed_surface\n")
