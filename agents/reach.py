@@ -8,10 +8,10 @@ the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
 strategy, and move the bend smoothly to the goal (`controller.reach_goal`). With
 "best_record", the paper's, the goal is the best configuration: the one the arm was in
 when it sensed best (its motor pulls, read back as a bend), not the command of that
-moment, which the servos were still following (`controller.read_back`; the paper applies
-that command: the paper profile, tendril/profiles/paper.toml); then keep growing toward the stimulus
-while the sensed distance falls, stopping at contact or when it rises
-(`controller.growth`; the paper's text names no such step). With "sensed_surface", the
+moment, which the servos were still following (`controller.read_back`; the paper
+applies that command: the paper profile, tendril/profiles/paper.toml); then keep
+growing toward the stimulus while the sensed distance falls, stopping at contact or when
+it rises (`controller.growth`; the paper's text names no such step). With "sensed_surface", the
 default and beyond the paper (agents/surface.py), it is the least bend, held against
 the resistance, that touches the surface the whole exploration sensed (the records from
 `knowledge/history`), held ARRIVE_TICKS, with no growth after it. Then report the

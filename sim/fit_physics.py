@@ -2,7 +2,7 @@
 
     python -m sim.fit_physics [--config FILE] [--target-loop-fraction F]
 
-The paper's characterisation of the arm (Donato et al., section IV.A, Fig. 5) gives three
+The paper's characterisation of the arm (Donato et al., section IV.A, Fig. 4) gives three
 facts, measured with gravity, the arm standing upward: a bending angle of "approximately
 60 degrees" at the largest bend, one that changes with a "linear trend" from the straight
 arm, and "a low hysteresis while moving back and forth along the same direction". The
@@ -39,7 +39,7 @@ from tendril.config import Config
 
 TARGET_LOOP_FRACTION = 0.03
 """Assumption for "low hysteresis": the loop is 3% of the tip's travel wide (3.4 mm of the
-114 mm the tip travels in x), a loop drawn in Fig. 5A would hardly show."""
+114 mm the tip travels in x), a loop drawn in Fig. 4A would hardly show."""
 PAPER_BEND_DEG = 60.0
 """The bending angle at the largest bend (paper IV.A)."""
 SWEEP_STEPS = 10

@@ -38,18 +38,25 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Robot:
-    """Geometry and stiffness of the modular continuum arm (paper II, Fig. 1)."""
+    """Geometry and stiffness of the modular continuum arm. Each value says its source: the
+    paper (II, Fig. 1; IV.A), or an assumption with its reason (the paper gives no offset,
+    stiffness or preload)."""
 
     sections: int = 3
+    """Paper II: three serially concatenated modular sections."""
     units_per_section: int = 2
+    """Paper II: a section is two activation units."""
     unit_length_mm: float = 42.0
-    """Rest length of an activation unit's spring backbone (h = 42 mm)."""
+    """Paper II: rest length of an activation unit's spring backbone (h = 42 mm)."""
     outer_diameter_mm: tuple[float, ...] = (50.0, 45.0, 40.0)
-    """Plate diameter per section, base to tip: tapers from 50 mm to 40 mm."""
+    """Plate diameter per section, base to tip. Paper II: "from 50 mm to 40 mm"; the
+    middle 45 mm is an assumption, a linear taper."""
     tendon_offset_mm: tuple[float, ...] = (20.0, 18.0, 16.0)
-    """Radial offset d of the tendon-guiding holes per section."""
+    """Radial offset d of the tendon-guiding holes per section. Assumption: 5 mm inside each
+    plate's rim (the paper gives no offset)."""
     route_angle_deg: tuple[float, ...] = (0.0, 120.0, 240.0)
-    """Angle beta_k of actuation route k around the arm, from +x toward +y."""
+    """Angle beta_k of actuation route k around the arm, from +x toward +y. Paper II: holes
+    120 degrees apart; where the first stands is this project's convention."""
     max_bend_deg: float = 60.0
     """Bending angle of the whole arm at its largest bend (paper IV.A)."""
     kappa_max_per_mm: tuple[float, ...] = (0.45 / 20.0, 0.45 / 18.0, 0.45 / 16.0)
@@ -58,18 +65,21 @@ class Robot:
     (1 - solid_length_ratio) / d_j. (Not the 60 degrees of the whole arm seen in the
     paper: alpha would then reach 1 at the explored bend and straighten the arm.)"""
     solid_length_ratio: float = 0.55
-    """A section cannot compress below this fraction of its rest length (spring solid)."""
+    """A section cannot compress below this fraction of its rest length (spring solid).
+    Assumption: a compression spring's usual solid height (the paper gives none)."""
     bending_stiffness_nmm2: tuple[float, ...] = (3.125e4, 2.53e4, 2.0e4)
     """EI per section of the spring backbone with its rubber bands, base to tip. The bands
     sit at the rim, so EI grows with the square of the diameter (50, 45, 40 mm); that
     makes EI_j / d_j fall from base to tip, which a uniform bend needs to keep every
-    tendon of a route taut (a distal tendon's moment d_j * T is largest proximally)."""
+    tendon of a route taut (a distal tendon's moment d_j * T is largest proximally).
+    Assumption: the paper gives no stiffness; only the ratios shape a quasi-static bend."""
     axial_stiffness_n_per_mm: float = 0.5
-    """Axial stiffness of a section's spring backbone."""
+    """Axial stiffness of a section's spring backbone. Assumption (the paper gives none)."""
     spring_preload_n: float = 10.0
     """Axial force of the preloaded spring at rest length: it keeps every tendon taut
     (paper II: "the system always remains in tension"), so the antagonists of a bend
-    hold and the section shortens rather than letting them go slack."""
+    hold and the section shortens rather than letting them go slack. The value is an
+    assumption."""
 
     @property
     def section_length_mm(self) -> float:

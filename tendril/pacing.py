@@ -1,6 +1,6 @@
 """The readings' clock: a behaviour's steps counted on the time its readings were taken
 (`t`, simulated time in lockstep, wall time on the arm), whatever the sensors' rate or
-the machine's load (docs/protocol.md, "Time")."""
+the machine's load (docs/protocol.md, Changes from the design)."""
 
 from __future__ import annotations
 
