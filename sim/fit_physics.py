@@ -80,15 +80,17 @@ class Sweep:
         return float(1.0 - residual / np.sum((self.bend_up_deg - self.bend_up_deg.mean()) ** 2))
 
 
-def sweep(cfg: Config, steps: int = SWEEP_STEPS, hold_s: float = HOLD_S) -> Sweep:
-    """The arm of `cfg` bent along route 0 to controller.amplitude_max_mm and back."""
+def sweep(cfg: Config, steps: int = SWEEP_STEPS, hold_s: float = HOLD_S,
+          direction_rad: float = 0.0) -> Sweep:
+    """The arm of `cfg` bent toward `direction_rad` (route 0 by default) to
+    controller.amplitude_max_mm and back."""
     arm = PhysicalArm(cfg)
     grid = np.linspace(0.0, cfg.controller.amplitude_max_mm, steps + 1)
     legs: dict[str, tuple[list, list]] = {}
     for leg, amplitudes in (("up", grid), ("down", grid[::-1])):
         tips, bends = [], []
         for amplitude in amplitudes:
-            arm.ramp(agonist_pulls(0.0, amplitude, cfg.robot), RAMP_S)
+            arm.ramp(agonist_pulls(direction_rad, amplitude, cfg.robot), RAMP_S)
             arm.step(hold_s)
             tips.append(arm.tip_mm())
             bends.append(math.degrees(math.acos(min(arm.tip_axis()[2], 1.0))))
