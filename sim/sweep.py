@@ -88,13 +88,17 @@ def placements(azimuths: int, diameters_mm: Sequence[float],
             for az in (first_azimuth_deg + 360.0 * i / azimuths for i in range(azimuths))]
 
 
-def scenario_text(sweep: Sequence[SweepPlacement], cfg: Config) -> str:
-    """The placements as a scenario file, tagged by the arm model."""
-    lines = ['name = "sweep"', 'description = "Single targets all round the arm '
-             '(python -m sim.sweep)."', ""]
+def scenario_text(sweep: Sequence[SweepPlacement], cfg: Config, name: str = "sweep",
+                  reachable_only: bool = False, command: str = "python -m sim.sweep") -> str:
+    """The placements as a scenario file named `name`, tagged by the arm model; with
+    `reachable_only`, only those tagged reachable and observable."""
+    lines = [f'name = "{name}"', 'description = "Single targets all round the arm, '
+             f'generated ({command})."', ""]
     workspace = sample(cfg)
     for p in sweep:
         tags = workspace.tags((p.target,), cfg)
+        if reachable_only and not (tags.reachable and tags.observable):
+            continue
         centre = ", ".join(f"{c:.1f}" for c in p.target.center_mm)
         lines += ["[[placements]]", f'name = "{p.name}"',
                   f"targets = [{{center_mm = [{centre}], radius_mm = {p.target.radius_mm}}}]",
@@ -304,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="write the report and the map to docs/ (the report's notes kept)")
     p.add_argument("--report-only", action="store_true",
                    help="redraw the report and the map from --out's sweep.csv, running nothing")
+    p.add_argument("--scenario-only", metavar="FILE", type=Path,
+                   help="write the placements as a scenario (named as FILE's stem; with "
+                   "--reachable-only, those reachable and observable), running nothing")
     args = p.parse_args(argv)
     if args.azimuths < 1:
         p.error("--azimuths: at least 1")
@@ -314,6 +321,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.report_only and not (args.out and (Path(args.out) / "sweep.csv").exists()):
         p.error("--report-only redraws an earlier sweep: give its folder with --out (it "
                 "holds sweep.csv)")
+    if args.scenario_only:
+        command = " ".join(["python -m sim.sweep", *(argv if argv is not None else sys.argv[1:])])
+        args.scenario_only.write_text(scenario_text(
+            placements(args.azimuths, sizes, first_azimuth_deg=args.first_azimuth), Config(),
+            args.scenario_only.stem, args.reachable_only, command))
+        print(f"wrote {args.scenario_only}: "
+              f"{len(load_scenario(args.scenario_only).placements)} placements")
+        return 0
     out = Path(args.out or ROOT / "runs" / time.strftime("sweep-%Y%m%d-%H%M%S"))
     if args.report_only:
         with (out / "sweep.csv").open() as f:

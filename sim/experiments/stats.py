@@ -11,9 +11,9 @@ At the placement (`at_placements`): the trials of one placement differ by sensor
 jitter alone, so the independent unit is the placement. Each placement's mean paired
 difference, over the placements: its mean with a t interval, d_z (mean over SD), the
 Wilcoxon signed-rank test (SciPy), p-values corrected by Holm's method across the report
-(statsmodels), and, where the paper says the strategies come out "the same" (targets not
-reachable), the two one-sided tests of equivalence within a margin the protocol states
-(statsmodels' `ttost_paired`). The paper's ± is of unstated kind (SD or SE), so its
+(statsmodels), and the two one-sided tests of equivalence within a margin the protocol
+states (statsmodels' `ttost_paired`: the paper says the strategies come out "the same" on
+targets not reachable). The paper's ± is of unstated kind (SD or SE), so its
 values are set beside, not tested against.
 """
 
@@ -200,6 +200,8 @@ def equivalence_p(differences: Sequence[float], margin_mm: float) -> float:
     if len(differences) < 2:
         return math.nan
     d = np.asarray(differences, float)
+    if np.ptp(d) == 0.0:  # no spread: inside the margin or not, surely
+        return 0.0 if abs(d[0]) < margin_mm else 1.0
     return float(ttost_paired(d, np.zeros_like(d), -margin_mm, margin_mm)[0])
 
 
@@ -332,10 +334,11 @@ def _utc(t: float) -> str:
 def at_the_placement(rows: list[dict], group_of: Grouping, equivalence_mm: float | None,
                      base: str = "defaults") -> tuple[list[str], int]:
     """Table I with the placement as the unit: every pair of strategies in every group at
-    every sweep point, signed-rank tested, and on targets not reachable (where the paper
-    finds the strategies the same) tested for equivalence within +-`equivalence_mm`; every
-    p of the section corrected by Holm's method as one family. Its lines, and the count of
-    tests in the family."""
+    every sweep point, signed-rank tested, and tested for equivalence within
+    +-`equivalence_mm` (the paper finds the strategies the same on targets not reachable;
+    a literal alpha would make none and proportional the same everywhere); every p of the
+    section corrected by Holm's method as one family. Its lines, and the count of tests in
+    the family."""
     points = sweep_points(rows)
     tests = []
     for point, label in zip(points, point_labels(points, base), strict=True):
@@ -344,15 +347,14 @@ def at_the_placement(rows: list[dict], group_of: Grouping, equivalence_mm: float
             mine = [r for r in at if group_of(r["scenario"], r["placement"]) == group]
             for a, b in PAIRS:
                 d = by_placement(mine, "best_distance_mm", a, b)
-                same = equivalence_p(d, equivalence_mm) if equivalence_mm and \
-                    group == "not reachable" else math.nan
+                same = equivalence_p(d, equivalence_mm) if equivalence_mm else math.nan
                 tests.append((label, group, a, b, at_placements(d), same))
     family = [t[4].p if t[4] else math.nan for t in tests] + [t[5] for t in tests]
     corrected = holm(family)
     tested = sum(not math.isnan(p) for p in family)
     same = (f"Equivalence (two one-sided paired t-tests on the placements' differences) "
-            f"within +-{equivalence_mm:g} mm, the protocol's `equivalence_mm`, where the paper "
-            "finds the strategies the same." if equivalence_mm else
+            f"within +-{equivalence_mm:g} mm, the protocol's `equivalence_mm`: below 0.05, "
+            "the two strategies are the same at that margin." if equivalence_mm else
             "No equivalence margin stated (the protocol's `equivalence_mm`): no equivalence "
             "tests.")
     lines = ["## Table I at the placement", "",

@@ -105,17 +105,19 @@ def test_the_smallest_detectable_difference_has_power_080():
 
 
 def test_the_table_corrects_every_test_of_the_report_as_one_family():
+    """Three pairs of strategies on seven placements: three signed-rank tests and three of
+    equivalence within 1 mm, corrected together."""
     rows = near_duplicates(7, 2)
     rows += [row("constant", r["placement"], r["seed"], r["best_distance_mm"] + 2.0)
              for r in near_duplicates(7, 2) if r["strategy"] == "off"]
     lines, tested = at_the_placement(rows, lambda scenario, placement: "reachable", 1.0)
-    assert tested == 3
+    assert tested == 6
     table = [line for line in lines if line.startswith("| reachable")]
-    assert len(table) == 3
-    off_constant = at_placements([2.0] * 7)
-    assert off_constant.p == pytest.approx(2 / 2 ** 7)
-    corrected = holm([2 / 2 ** 7, at_placements([-0.5] * 6 + [1.0]).p,
-                      at_placements([-2.5] * 6 + [-1.0]).p])
-    for line, p in zip(table, corrected, strict=True):
-        assert f"| {p:.2g} |" in line
-    assert "across the 3 tests of this table" in "\n".join(lines)
+    differences = [[2.0] * 7, [-0.5] * 6 + [1.0], [-2.5] * 6 + [-1.0]]  # off-c, off-p, c-p
+    assert at_placements(differences[0]).p == pytest.approx(2 / 2 ** 7)
+    corrected = holm([at_placements(d).p for d in differences]
+                     + [equivalence_p(d, 1.0) for d in differences])
+    for k, line in enumerate(table):
+        assert f"| {corrected[k]:.2g} | " in line
+        assert f"({corrected[3 + k]:.2g}) |" in line
+    assert "across the 6 tests of this table" in "\n".join(lines)
