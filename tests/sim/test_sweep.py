@@ -12,7 +12,9 @@ import pytest
 
 from agents.bend import agonist_pulls, bend_vector
 from agents.resist import antagonist_pulls, resisted_pulls
+from sim.scenarios import load_scenario
 from sim.sweep import FIELDS, SweepPlacement, docs_stem, placements, report
+from sim.sweep import main as sweep_main
 from sim.workspace import sample
 from tendril import config, kinematics
 from tests.conftest import ROOT
@@ -123,3 +125,16 @@ def test_a_sweep_with_another_reach_goal_says_so_and_has_its_own_docs():
     assert report(ROWS, surface).startswith("# Workspace sweep: reach goal sensed_surface\n")
     assert report(ROWS, paper).startswith("# Workspace sweep\n")
     assert report(ROWS, []).startswith("# Workspace sweep: reach goal sensed_surface\n")
+
+
+def test_the_generated_placements_can_be_written_as_a_scenario_of_their_own(tmp_path):
+    """`--scenario-only FILE`: a scenario named by the file, of the placements reachable
+    and observable with --reachable-only, which the experiments can load by path."""
+    path = tmp_path / "ring.toml"
+    assert sweep_main(["--azimuths", "2", "--sizes", "100", "--reachable-only",
+                       "--scenario-only", str(path)]) == 0
+    scenario = load_scenario(path)
+    every = placements(2, [100.0])
+    assert scenario.name == "ring" and 0 < len(scenario.placements) < len(every)
+    assert all(p.reachable and p.observable for p in scenario.placements)
+    assert "--scenario-only" in scenario.description
