@@ -352,17 +352,18 @@ def at_the_placement(rows: list[dict], group_of: Grouping, equivalence_mm: float
     family = [t[4].p if t[4] else math.nan for t in tests] + [t[5] for t in tests]
     corrected = holm(family)
     tested = sum(not math.isnan(p) for p in family)
-    same = (f"Equivalence (two one-sided paired t-tests on the placements' differences) "
-            f"within +-{equivalence_mm:g} mm, the protocol's `equivalence_mm`: below 0.05, "
-            "the two strategies are the same at that margin." if equivalence_mm else
-            "No equivalence margin stated (the protocol's `equivalence_mm`): no equivalence "
-            "tests.")
+    equivalence = (f"Equivalence (two one-sided paired t-tests on the placements' differences) "
+                   f"within +-{equivalence_mm:g} mm, the protocol's `equivalence_mm`: below "
+                   "0.05, the two strategies are the same at that margin." if equivalence_mm
+                   else "No equivalence margin stated (the protocol's `equivalence_mm`): no "
+                   "equivalence tests.")
     lines = ["## Table I at the placement", "",
              "The independent unit is the placement: its trials differ by sensor noise and "
              "jitter alone. Per placement, the mean of B minus A over its paired trials; "
              "over the placements, their mean [95% t interval], d_z (mean over SD), the "
              "Wilcoxon signed-rank p, two-sided, and Holm's correction across the "
-             f"{tested} tests of this table. {same} The paper's ± is of unstated kind.", "",
+             f"{tested} tests of this table. {equivalence} The paper's ± is of unstated "
+             "kind.", "",
              "| " + ("settings | " if len(points) > 1 else "") + "target | A vs B | "
              "B - A at the placement (mm) | p (Holm) | equivalent: p (Holm) | paper |",
              "|---" * (6 + (len(points) > 1)) + "|"]
