@@ -72,7 +72,7 @@ def design_of(chosen: protocols.Protocol, out: Path, rows: list[dict]) -> Design
     placements = {g: len({(s, p) for s, ps in chosen.scenarios for p in ps
                           if group_of(s, p) == g}) for g in ("reachable", "not reachable")}
     return Design(chosen.equivalence_mm, chosen.assumed_sd_mm, chosen.predictions, placements,
-                  at, min(received, default=None), chosen.base_label or "defaults")
+                  at, min(received, default=None), chosen.point_labels())
 
 
 def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs: str | None
@@ -92,7 +92,7 @@ def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs:
         writer.writeheader()
         writer.writerows(table)
     design = design_of(chosen, out, rows)
-    figures = draw(rows, group_of, out, design.base_label)
+    figures = draw(rows, group_of, out, design.labels)
     text = report(chosen.name, rows, group_of, design)
 
     def with_figures(names: list[str]) -> str:

@@ -31,6 +31,7 @@ from sim.experiments.stats import (
     PAPER_TABLE_I,
     STRATEGIES,
     Grouping,
+    Labels,
     claim_differences,
     pairing,
     sweep_points,
@@ -54,10 +55,10 @@ def _pyplot():
     return plt
 
 
-def draw(rows: list[dict], group_of: Grouping, folder: Path, base: str = "defaults"
+def draw(rows: list[dict], group_of: Grouping, folder: Path, named: Labels | None = None
          ) -> list[Path]:
-    """The figures of `rows` in `folder` (`base` naming the sweep point that changes
-    nothing of the protocol's settings); their paths."""
+    """The figures of `rows` in `folder` (`named`: the sweep points' names); their
+    paths."""
     import matplotlib
 
     plt = _pyplot()
@@ -125,13 +126,13 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path, base: str = "defaul
     fig.savefig(paths[1], dpi=110)
     plt.close(fig)
     if len(sweep_points(done)) > 1:
-        paths.append(_draw_sensitivity(plt, done, group_of, folder / "sensitivity.png", base))
+        paths.append(_draw_sensitivity(plt, done, group_of, folder / "sensitivity.png", named))
     return paths
 
 
-def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path, base: str
-                      ) -> Path:
-    found = claim_differences(rows, group_of, base)
+def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path,
+                      named: Labels | None) -> Path:
+    found = claim_differences(rows, group_of, named)
     labels = list(found)
     fig, axes = plt.subplots(1, len(CLAIMS), sharey=True, figsize=(
         3.2 * len(CLAIMS) + 0.07 * max(len(label) for label in labels),

@@ -73,8 +73,8 @@ class Protocol:
     """The SD of the placements' differences the design's power analysis assumes."""
     predictions: tuple[tuple[str, str], ...] = ()
     """(what, predicted) pairs, written before the run."""
-    base_label: str | None = None
-    """The `label` of the variant that changes nothing of `settings`, if it has one."""
+    labels: tuple[str | None, ...] = ()
+    """Each variant's `label`, None where it has none."""
 
     def sweep_points(self) -> list[dict[str, Any]]:
         """Every variant with every combination of the sweep's values ({} alone without
@@ -84,13 +84,23 @@ class Protocol:
                 for variant in self.variants
                 for values in itertools.product(*(self.sweep[n] for n in names))]
 
+    def point_labels(self) -> dict[tuple[str, ...], str]:
+        """The sweep points' settings (as a trial's) named by their variant's `label`, where
+        the variant has one and the protocol sweeps nothing."""
+        if self.sweep:
+            return {}
+        return {self._settings(variant): label
+                for variant, label in zip(self.variants, self.labels, strict=False) if label}
+
+    def _settings(self, point: dict[str, Any]) -> tuple[str, ...]:
+        return tuple(f"{k}={config.toml_value(v)}" for k, v in {**self.settings,
+                                                                **point}.items())
+
     def trial_specs(self) -> list[TrialSpec]:
         """Every trial, numbered trial by trial (every cell's first trial, then every
         cell's second...), within one by sweep point, scenario, placement, strategy: a
         run cut short holds whole rounds of the cells."""
-        points = [tuple(f"{k}={config.toml_value(v)}" for k, v in {**self.settings,
-                                                                      **point}.items())
-                  for point in self.sweep_points()]
+        points = [self._settings(point) for point in self.sweep_points()]
         cells = [(settings, scenario, placement, strategy) for settings in points
                  for scenario, placements in self.scenarios for placement in placements
                  for strategy in self.strategies]
@@ -140,8 +150,8 @@ def load(path: str | Path) -> Protocol:
                                           for v in sweep.values()):
         raise fail("sweep", "a table of config keys, each with a list of values")
     variants = tuple(_variants(data.get("variants", [{}]), fail))
-    base_label = next((v.get("label") for v in data.get("variants", [])
-                       if isinstance(v, dict) and set(v) == {"label"}), None)
+    labels = tuple(v.get("label") if isinstance(v, dict) else None
+                   for v in data.get("variants", []))
     margins = {}
     for key in ("equivalence_mm", "assumed_sd_mm"):
         value = data.get(key)
@@ -164,7 +174,7 @@ def load(path: str | Path) -> Protocol:
                     strategies=tuple(strategies), settings=settings,
                     scenarios=tuple(_scenarios(data.get("scenarios"), fail)), sweep=sweep,
                     variants=variants, **margins, predictions=tuple(predictions.items()),
-                    base_label=base_label)
+                    labels=labels)
 
 
 def _variants(entries: Any, fail) -> list[dict[str, Any]]:

@@ -233,13 +233,19 @@ def sweep_points(rows: Iterable[dict]) -> list[tuple[str, ...]]:
     return sorted(first, key=first.__getitem__)
 
 
-def point_labels(points: Sequence[tuple[str, ...]], base: str = "defaults") -> list[str]:
-    """Each point by the settings not common to all (`base` where none)."""
+Labels = dict[tuple[str, ...], str]
+"""Names of sweep points by their settings (the protocol's variants' labels)."""
+
+
+def point_labels(points: Sequence[tuple[str, ...]], named: Labels | None = None) -> list[str]:
+    """Each point by its name in `named`, else by the settings not common to all
+    ("defaults" where none)."""
     common = set.intersection(*(set(p) for p in points)) if points else set()
-    return [", ".join(s for s in p if s not in common) or base for p in points]
+    return [(named or {}).get(p) or ", ".join(s for s in p if s not in common) or "defaults"
+            for p in points]
 
 
-def claim_differences(rows: list[dict], group_of: Grouping, base: str = "defaults"
+def claim_differences(rows: list[dict], group_of: Grouping, named: Labels | None = None
                       ) -> dict[str, dict[Claim, Paired | None]]:
     """Each claim's paired difference on reachable targets, by sweep point's label, in the
     protocol's order."""
@@ -247,13 +253,14 @@ def claim_differences(rows: list[dict], group_of: Grouping, base: str = "default
     reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
     return {label: {c: paired(*pairs_of([r for r in reachable if tuple(r["settings"]) == point],
                                         c.metric, c.a, c.b)) for c in CLAIMS}
-            for point, label in zip(points, point_labels(points, base), strict=True)}
+            for point, label in zip(points, point_labels(points, named), strict=True)}
 
 
-def sensitivity(rows: list[dict], group_of: Grouping, base: str = "defaults") -> list[str]:
+def sensitivity(rows: list[dict], group_of: Grouping, named: Labels | None = None
+                ) -> list[str]:
     """How the paper's conclusions (CLAIMS) move over the sweep points, on reachable
     targets: each difference per point, and at how many points each conclusion holds."""
-    found = claim_differences(rows, group_of, base)
+    found = claim_differences(rows, group_of, named)
     if len(found) < 2:
         return []
     lines = ["## Sensitivity: the paper's conclusions, setting by setting", "",
@@ -297,8 +304,8 @@ class Design:
     recorded_at: float | None = None
     """When the run first recorded the protocol (Unix time)."""
     first_result_at: float | None = None
-    base_label: str = "defaults"
-    """The name of the sweep point that changes nothing of the protocol's settings."""
+    labels: Labels | None = None
+    """The sweep points' names, by their settings."""
 
 
 def preface(design: Design, tests: int) -> list[str]:
@@ -332,7 +339,7 @@ def _utc(t: float) -> str:
 
 
 def at_the_placement(rows: list[dict], group_of: Grouping, equivalence_mm: float | None,
-                     base: str = "defaults") -> tuple[list[str], int]:
+                     named: Labels | None = None) -> tuple[list[str], int]:
     """Table I with the placement as the unit: every pair of strategies in every group at
     every sweep point, signed-rank tested, and tested for equivalence within
     +-`equivalence_mm` (the paper finds the strategies the same on targets not reachable;
@@ -341,7 +348,7 @@ def at_the_placement(rows: list[dict], group_of: Grouping, equivalence_mm: float
     the family."""
     points = sweep_points(rows)
     tests = []
-    for point, label in zip(points, point_labels(points, base), strict=True):
+    for point, label in zip(points, point_labels(points, named), strict=True):
         at = [r for r in rows if tuple(r["settings"]) == point]
         for group in GROUPS:
             mine = [r for r in at if group_of(r["scenario"], r["placement"]) == group]
@@ -395,14 +402,16 @@ def report(name: str, rows: list[dict], group_of: Grouping, design: Design = Des
              "B's value minus A's, paired over trials (the same placement and seed), "
              "negative where B comes closer; p: paired t-test, two-sided.", ""]
     placement_table, tested = at_the_placement(rows, group_of, design.equivalence_mm,
-                                               design.base_label)
+                                               design.labels)
     lines += preface(design, tested)
     lines += placement_table
-    lines += sensitivity(rows, group_of, design.base_label)
+    lines += sensitivity(rows, group_of, design.labels)
     for point in points:
         at = [r for r in rows if tuple(r["settings"]) == point]
         if len(points) > 1 or point:
-            lines += [f"## Settings: {', '.join(point) or 'defaults'}", ""]
+            named = (design.labels or {}).get(point)
+            lines += [f"## Settings: {named + ' (' if named else ''}"
+                      f"{', '.join(point) or 'defaults'}{')' if named else ''}", ""]
         groups = {g: [r for r in at if group_of(r["scenario"], r["placement"]) == g]
                   for g in GROUPS}
         unseen = {(r["scenario"], r["placement"]) for r in at

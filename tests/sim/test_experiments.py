@@ -82,6 +82,7 @@ label = "defaults"
         ("controller.rotations=1", "controller.restore_mm=4.0")]
     assert protocols.trial_config(specs[cells]).controller.growth is False
     assert protocols.trial_config(specs[2 * cells]).controller.growth is True
+    assert chosen.point_labels() == {specs[0].settings: "defaults"}  # the labelled variant
 
 
 def test_a_profile_sets_every_trial_under_the_protocols_own_settings(tmp_path):
