@@ -32,7 +32,7 @@ from sim.experiments.stats import (
     STRATEGIES,
     Grouping,
     Labels,
-    claim_differences,
+    claims_at_placements,
     pairing,
     sweep_points,
     values,
@@ -132,7 +132,7 @@ def draw(rows: list[dict], group_of: Grouping, folder: Path, named: Labels | Non
 
 def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path,
                       named: Labels | None) -> Path:
-    found = claim_differences(rows, group_of, named)
+    found = claims_at_placements(rows, group_of, named)
     labels = list(found)
     fig, axes = plt.subplots(1, len(CLAIMS), sharey=True, figsize=(
         3.2 * len(CLAIMS) + 0.07 * max(len(label) for label in labels),
@@ -141,8 +141,8 @@ def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path,
         for y, label in enumerate(labels):
             if (d := found[label][claim]) is None:
                 continue
-            (low, high), mean = d.difference.ci, d.difference.mean
-            ax.errorbar([mean], [y], xerr=[[mean - low], [high - mean]] if d.difference.n > 1
+            (low, high), mean = d.ci, d.mean
+            ax.errorbar([mean], [y], xerr=[[mean - low], [high - mean]] if d.n > 1
                         else None, fmt="o", color="k" if y == 0 else "tab:blue", capsize=3)
         ax.axvline(0.0, color="0.5", lw=0.8)
         if claim.metric == "best_distance_mm":
@@ -154,8 +154,9 @@ def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path,
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(labels)), labels, fontsize=7)
     axes[0].invert_yaxis()
-    fig.suptitle("The paper's conclusions on reachable targets, setting by setting "
-                 "(mean and 95% interval of the paired difference)", fontsize=9)
+    fig.suptitle("The paper's conclusions on reachable targets, setting by setting (mean "
+                 "and 95% t interval over the placements of their mean paired difference)",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")  # the settings' long labels
     plt.close(fig)

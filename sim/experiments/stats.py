@@ -256,6 +256,18 @@ def claim_differences(rows: list[dict], group_of: Grouping, named: Labels | None
             for point, label in zip(points, point_labels(points, named), strict=True)}
 
 
+def claims_at_placements(rows: list[dict], group_of: Grouping, named: Labels | None = None
+                         ) -> dict[str, dict[Claim, AtPlacements | None]]:
+    """Each claim's difference on reachable targets with the placement as the unit, by
+    sweep point's label, in the protocol's order."""
+    points = sweep_points(rows)
+    reachable = [r for r in rows if group_of(r["scenario"], r["placement"]) == "reachable"]
+    return {label: {c: at_placements(by_placement(
+        [r for r in reachable if tuple(r["settings"]) == point], c.metric, c.a, c.b))
+        for c in CLAIMS}
+        for point, label in zip(points, point_labels(points, named), strict=True)}
+
+
 def sensitivity(rows: list[dict], group_of: Grouping, named: Labels | None = None
                 ) -> list[str]:
     """How the paper's conclusions (CLAIMS) move over the sweep points, on reachable
