@@ -17,7 +17,8 @@ def doctor(tmp_path, port: str, ids: tuple[int, ...], baudrate: int
            ) -> subprocess.CompletedProcess:
     path = tmp_path / "motors.toml"
     path.write_text(f'[motors]\nport = "{port}"\nids = {list(ids)}\nbaudrate = {baudrate}\n')
-    return subprocess.run([sys.executable, "-m", "drivers.doctor", "--config", str(path)],
+    return subprocess.run([sys.executable, "-m", "drivers.doctor", "--only", "servos",
+                           "--config", str(path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
 
 
@@ -71,3 +72,43 @@ def test_the_doctor_the_driver_names_runs_as_printed_and_finds_the_fix(tmp_path)
     assert doctor.returncode == 1, doctor.stdout + doctor.stderr
     assert ("answer at [57600] baud, not at motors.baudrate = 1000000: set motors.baudrate = "
             "57600") in doctor.stdout
+
+
+def sensors_doctor(tmp_path, factory: str, sensors_toml: str = "") -> subprocess.CompletedProcess:
+    path = tmp_path / "sensors.toml"
+    path.write_text(f"[sensors]\n{sensors_toml}")
+    return subprocess.run([sys.executable, "-m", "drivers.doctor", "--only", "sensors",
+                           "--config", str(path), "--bus-factory", factory],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+def test_the_doctor_finds_a_sensor_waiting_at_0x29_and_the_move_it_prints_runs(tmp_path):
+    """Sensors 0 and 1 at 0x30 and 0x31, sensor 2 still at 0x29 (emulated VL53L0X): the
+    doctor names it, moves nothing, and prints the --readdress command that, run as
+    printed, moves it."""
+    found = sensors_doctor(tmp_path, "sim.vl53l0x_emulator:bench_three")
+    out = found.stdout
+    assert found.returncode == 1, out + found.stderr
+    assert "sensor 0 at 0x30: a VL53L0X answers" in out and "sensor 1 at 0x31" in out
+    said = re.search(r"sensor 2 is not at 0x32, and a VL53L0X waits at 0x29 there: "
+                     r"`([^`]+)` moves it", out)
+    assert said, out
+    moved = subprocess.run(typed(said[1]), cwd=ROOT, capture_output=True, text=True,
+                           timeout=120)
+    assert moved.returncode == 0, moved.stdout + moved.stderr
+    assert "moved sensor 2 from 0x29 to 0x32" in moved.stdout + moved.stderr
+
+
+def test_the_doctor_checks_the_multiplexer_and_names_a_missing_sensor(tmp_path):
+    muxed = sensors_doctor(tmp_path, "sim.vl53l0x_emulator:bench_mux_three",
+                           "mux_address = 0x70\nmux_channels = [0, 1, 2]\n"
+                           "i2c_addresses = [0x29, 0x29, 0x29]\n")
+    assert muxed.returncode == 0, muxed.stdout + muxed.stderr
+    assert "TCA9548A at 0x70 on I2C bus 1: answers" in muxed.stdout
+    assert "sensor 2 at 0x29 on channel 2 of the TCA9548A at 0x70: a VL53L0X answers" in \
+        muxed.stdout
+    assert "the proximity driver will find sensors [0, 1, 2]" in muxed.stdout
+    missing = sensors_doctor(tmp_path, "sim.vl53l0x_emulator:bench_sensor_1_missing")
+    assert missing.returncode == 1
+    assert "fix: sensor 1 does not answer at 0x31, and no sensor waits at 0x29" in \
+        missing.stdout and "i2cdetect -y 1" in missing.stdout
