@@ -131,22 +131,33 @@ class Motors:
 
 @dataclass(frozen=True)
 class Sensors:
-    """The three VL53L0X time-of-flight sensors around the distal section (paper II.B)."""
+    """The three VL53L0X time-of-flight sensors around the distal section (paper II: three
+    "distributed around the circumference of the distal modular section"; where and how
+    tilted the paper does not say, so those are assumptions)."""
 
     azimuth_deg: tuple[float, ...] = (60.0, 180.0, 300.0)
-    """Where each sensor sits around the distal section, measured like the routes."""
+    """Where each sensor sits around the distal section, measured like the routes.
+    Assumption: evenly, between the routes."""
     tilt_deg: tuple[float, ...] = (30.0, 30.0, 30.0)
-    """Angle between each sensor's optical axis and the tip axis, tilted outward."""
+    """Angle between each sensor's optical axis and the tip axis, tilted outward.
+    Assumption."""
     mount_radius_mm: float = 20.0
+    """Assumption: on the distal plate's rim (40 mm across, paper II)."""
     along_section_mm: float = 84.0
-    """Distance of the sensor ring from the base of the distal section."""
+    """Distance of the sensor ring from the base of the distal section. Assumption: at its
+    tip plate."""
     cone_deg: float = 25.0
+    """The field of view (VL53L0X datasheet, DS11555: 25 degrees)."""
     max_range_mm: float = 2000.0
+    """Paper II and the datasheet: "up to 2 m"."""
     no_target_mm: float = 8190.0
+    """What the device reads with no target in range (the ST API's out-of-range value)."""
     timing_budget_s: float = 0.033
+    """The ST API's default measurement timing budget (UM2039: 33 ms)."""
     noise_mm: float = 1.0
     noise_fraction: float = 0.01
-    """Range noise standard deviation: noise_mm + noise_fraction * range."""
+    """Range noise standard deviation: noise_mm + noise_fraction * range. Assumption, of the
+    order of the datasheet's ranging accuracy (DS11555: +-3% indoors)."""
     i2c_bus: int = 1
     """The bus the sensors share, /dev/i2c-<i2c_bus>."""
     i2c_addresses: tuple[int, ...] = (0x30, 0x31, 0x32)
