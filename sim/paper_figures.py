@@ -53,6 +53,20 @@ def _pyplot():
     return plt
 
 
+def _in_mm(ax) -> None:
+    """A 3D axes' labels."""
+    for axis in "xyz":
+        getattr(ax, f"set_{axis}label")(f"{axis} (mm)", fontsize=7)
+
+
+def _saved(plt, fig, title: str, path: Path) -> Path:
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def figure_4(cfg: Config, path: Path) -> Path:
     """(A) the bending angle at the largest explored bend, kinematic and physical, and the
     mean section curvature, per principal direction; (B) the physical arm's bending angle
@@ -99,18 +113,12 @@ def figure_4(cfg: Config, path: Path) -> Path:
             path_mm = plates[d, :, plate]
             c.plot(path_mm[:, 0], path_mm[:, 1], path_mm[:, 2], lw=0.8,
                    color=f"C{d}", label=f"{deg} deg" if plate == 1 else None)
-    c.set_xlabel("x (mm)", fontsize=7)
-    c.set_ylabel("y (mm)", fontsize=7)
-    c.set_zlabel("z (mm)", fontsize=7)
+    _in_mm(c)
     c.view_init(elev=35, azim=-75)
     c.set_title("(C) each plate's path along each direction", fontsize=9)
     c.legend(fontsize=6, loc="upper left")
-    fig.suptitle("Fig. 4 again (paper IV.A): the principal directions of bending, on this "
-                 "project's arm models, not the paper's arm", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _saved(plt, fig, "Fig. 4 again (paper IV.A): the principal directions of bending, "
+                  "on this project's arm models, not the paper's arm", path)
 
 
 def closest_configurations(cfg: Config) -> list[tuple[str, int, np.ndarray, np.ndarray, float]]:
@@ -149,18 +157,12 @@ def figure_5(cfg: Config, path: Path) -> Path:
                               alpha=0.6 if placements[i].reachable else 0.25)
             ax.plot(body[:, 0], body[:, 1], body[:, 2], color=colour, lw=2)
             ax.text(*target[:3], f"#{i}\n{gap:.0f} mm", fontsize=6)
-        ax.set_xlabel("x (mm)", fontsize=7)
-        ax.set_ylabel("y (mm)", fontsize=7)
-        ax.set_zlabel("z (mm)", fontsize=7)
+        _in_mm(ax)
         ax.set_title(f"{name}: {len(placements)} placements; the arm's closest bend "
                      "(gap beside)", fontsize=9)
         ax.set_box_aspect((1, 1, 1))
-    fig.suptitle("Fig. 5 again (paper IV.B): the placements, built from the paper's "
-                 "description, and the arm model's closest configuration", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _saved(plt, fig, "Fig. 5 again (paper IV.B): the placements, built from the "
+                  "paper's description, and the arm model's closest configuration", path)
 
 
 def observation_classes(cfg: Config, radius_mm: float, r_mm: np.ndarray, z_mm: np.ndarray
@@ -215,13 +217,9 @@ def figure_7(cfg: Config, path: Path) -> Path:
         ax.set_xlabel("x in the plane of route 0 (mm)")
     axes[0].set_ylabel("z (mm)")
     axes[1].legend([Patch(color=c) for c in COLOURS], CLASSES, fontsize=8, loc="upper right")
-    fig.suptitle("Fig. 7 again (paper V): the observation space of the arm model (the arm "
-                 "straight and at its largest explored bend; sensors' cones, 120 mm)",
-                 fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _saved(plt, fig, "Fig. 7 again (paper V): the observation space of the arm model "
+                  "(the arm straight and at its largest explored bend; sensors' cones, "
+                  "120 mm)", path)
 
 
 FIGURES = {4: figure_4, 5: figure_5, 7: figure_7}
