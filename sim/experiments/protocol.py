@@ -5,8 +5,8 @@
     seed = 0                          # trial k of every cell has sim.seed = seed + k
     physics = "kinematic"             # or "mujoco"
     strategies = ["off", "constant", "proportional"]
-    profile = "paper"                 # optional: a named profile (tendril/profiles/) under
-    settings = { "controller.rotations" = 6 }   # launch.py --set for every trial
+    profile = "paper"                 # optional: a named profile (tendril/profiles/), which
+    settings = { "controller.rotations" = 6 }   # settings override; launch.py --set each
 
     [[scenarios]]
     name = "paper_100"

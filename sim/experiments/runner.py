@@ -30,6 +30,7 @@ import zenoh
 from sim.experiments.protocol import Protocol
 from sim.experiments.protocol import load as load_protocol
 from tendril import bus, keys
+from tendril.files import write_atomic
 from tendril.messages import BadPayload, TrialResult, as_dict, decode, encode
 
 RESULTS = "results.jsonl"
@@ -88,8 +89,8 @@ class Runner:
         saved.write_text(protocol.path.read_text())
         recorded = out / RECORDED
         if not recorded.exists():
-            recorded.write_text(json.dumps({"recorded_at": time.time(),
-                                            "protocol": protocol.path.read_text()}) + "\n")
+            write_atomic(recorded, json.dumps({"recorded_at": time.time(),
+                                               "protocol": protocol.path.read_text()}) + "\n")
         self.rows = load_results(out)
         self.pending = deque(s.index for s in self.specs if s.index not in self.rows
                              and s.index % shard[1] == shard[0])
