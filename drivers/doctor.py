@@ -142,9 +142,8 @@ def check_sensors(sensors: config.Sensors, factory: str, readdress: str,
 
 def with_flags(command: str, args: argparse.Namespace) -> str:
     """`command` with this doctor's --config, --set and --bus-factory, to work as printed."""
-    return " ".join([command, *([f"--config {shlex.quote(args.config)}"] if args.config else []),
-                     *(f"--set {shlex.quote(s)}" for s in args.set),
-                     *([f"--bus-factory {args.bus_factory}"]
+    return " ".join([config.command_with(command, args.config, args.set),
+                     *([f"--bus-factory {shlex.quote(args.bus_factory)}"]
                        if args.bus_factory != BUS_FACTORY else [])])
 
 

@@ -68,7 +68,7 @@ from drivers.servo_chain import (
     ServoChain,
     describe_hw_error,
 )
-from tendril import keys
+from tendril import config, keys
 from tendril.agent import Agent, every, on
 from tendril.config import Config
 from tendril.files import DiskError
@@ -127,9 +127,7 @@ class Dynamixel(Agent):
     def own_command(self, command: str) -> str:
         """`command` with this driver's --config and --set, so that it works as printed on
         the servos this driver drives (under the launcher, its run's config.toml)."""
-        return " ".join([command, *([f"--config {shlex.quote(self.args.config)}"]
-                                    if self.args.config else []),
-                         *(f"--set {shlex.quote(s)}" for s in self.args.set)])
+        return config.command_with(command, self.args.config, self.args.set)
 
     def calibrate_command(self) -> str:
         return self.own_command("python -m drivers.dynamixel --calibrate")

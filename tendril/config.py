@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shlex
 import tomllib
 import types
 import typing
@@ -450,6 +451,13 @@ def load_set(path: str | Path | None, items: Sequence[str],
     settings = {**parse_settings(items), **(more or {})}
     cfg = load(path)
     return override(cfg, settings) if settings else cfg
+
+
+def command_with(command: str, path: str | None, items: Sequence[str]) -> str:
+    """`command` with the `--config` and `--set` items that give the same config as
+    `load_set(path, items)`, quoted for a shell: a hint that works as printed."""
+    return " ".join([command, *([f"--config {shlex.quote(path)}"] if path else []),
+                     *(f"--set {shlex.quote(item)}" for item in items)])
 
 
 def value_of(cfg: Config, key: str) -> Any:

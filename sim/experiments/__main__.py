@@ -75,9 +75,10 @@ def design_of(chosen: protocols.Protocol, out: Path, rows: list[dict]) -> Design
                   at, min(received, default=None), chosen.point_labels())
 
 
-def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs: str | None
-                  ) -> str:
-    """results.csv and report.md in `out` (and the report at `docs`); the report's text.
+def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs: str | None,
+                  run_dir: Path | None = None) -> str:
+    """results.csv and report.md in `out` (and the report at `docs`), of the run whose
+    folder is `run_dir` (`out` by default: it holds the run's record); the report's text.
     SciPy and matplotlib are imported here, not by a worker (1-3 s before its first trial)."""
     from sim.experiments.figures import draw
     from sim.experiments.stats import report
@@ -91,7 +92,7 @@ def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs:
         writer = csv.DictWriter(f, fieldnames=list(table[0]))
         writer.writeheader()
         writer.writerows(table)
-    design = design_of(chosen, out, rows)
+    design = design_of(chosen, run_dir or out, rows)
     figures = draw(rows, group_of, out, design.labels)
     text = report(chosen.name, rows, group_of, design)
 
@@ -192,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"the {len(merged)} that have", file=sys.stderr)
         out = Path(args.out) if args.out else folders[0]
         print(write_outputs(out, chosen[0], [r for _, r in sorted(merged.items())],
-                            args.docs))
+                            args.docs, folders[0]))
         return 0
     try:
         chosen = protocols.load(args.protocol)

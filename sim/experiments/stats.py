@@ -130,13 +130,19 @@ def pairing(row: dict) -> tuple:
     return (tuple(row["settings"]), row["scenario"], row["placement"], row["seed"])
 
 
+def paired_trials(rows: Iterable[dict], metric: str, a: str, b: str
+                  ) -> dict[tuple, tuple[float, float]]:
+    """`metric` of strategies `a` and `b` on the same trials (`pairing`), by trial, in
+    order: the trials both ran without failure and measured."""
+    of = {s: {pairing(r): r[metric] for r in rows if r["strategy"] == s and not r["failure"]
+              and r[metric] is not None} for s in (a, b)}
+    return {k: (of[a][k], of[b][k]) for k in sorted(of[a].keys() & of[b].keys())}
+
+
 def pairs_of(rows: Iterable[dict], metric: str, a: str, b: str) -> tuple[list[float], list[float]]:
     """The values of `metric` of strategies `a` and `b` on the same trials, in order."""
-    of = {s: {pairing(r): r[metric] for r in rows if r["strategy"] == s and not r["failure"]}
-          for s in (a, b)}
-    common = sorted(k for k in of[a].keys() & of[b].keys()
-                    if of[a][k] is not None and of[b][k] is not None)
-    return [of[a][k] for k in common], [of[b][k] for k in common]
+    both = paired_trials(rows, metric, a, b).values()
+    return [x for x, _ in both], [y for _, y in both]
 
 
 @dataclass(frozen=True)
@@ -161,11 +167,9 @@ class AtPlacements:
 def by_placement(rows: Iterable[dict], metric: str, a: str, b: str) -> list[float]:
     """B's `metric` minus A's, one per placement (sweep point, scenario, placement): the
     mean over the seeds both ran there, in order."""
-    of = {s: {pairing(r): r[metric] for r in rows if r["strategy"] == s and not r["failure"]
-              and r[metric] is not None} for s in (a, b)}
     placements: dict[tuple, list[float]] = {}
-    for key in sorted(of[a].keys() & of[b].keys()):
-        placements.setdefault(key[:3], []).append(of[b][key] - of[a][key])
+    for key, (first, second) in paired_trials(rows, metric, a, b).items():
+        placements.setdefault(key[:3], []).append(second - first)
     return [statistics.fmean(d) for d in placements.values()]
 
 
