@@ -81,7 +81,7 @@ def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs:
     folder is `run_dir` (`out` by default: it holds the run's record); the report's text.
     SciPy and matplotlib are imported here, not by a worker (1-3 s before its first trial)."""
     from sim.experiments.figures import draw
-    from sim.experiments.stats import report
+    from sim.experiments.stats import report, shared
 
     out.mkdir(parents=True, exist_ok=True)
     with (out / "results.csv").open("w", newline="") as f:
@@ -93,8 +93,9 @@ def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs:
         writer.writeheader()
         writer.writerows(table)
     design = design_of(chosen, run_dir or out, rows)
-    figures = draw(rows, group_of, out, design.labels)
-    text = report(chosen.name, rows, group_of, design)
+    every = shared(rows)
+    figures = draw(every, group_of, out, design.labels)
+    text = report(chosen.name, every, group_of, design)
 
     def with_figures(names: list[str]) -> str:
         return text + "".join(f"\n![{f.stem}]({n})\n" for f, n in zip(figures, names,

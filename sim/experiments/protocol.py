@@ -19,6 +19,8 @@
     label = "defaults"                # at a time (a sensitivity's design), times the sweep
     [[variants]]
     "controller.restore_mm" = 4.0
+    strategies = ["proportional"]     # optional: only these; the others are the first
+                                      # variant's, for settings that reach only these
 
     equivalence_mm = 1.0              # optional: the margin of "the same" (TOST)
     assumed_sd_mm = 1.5               # optional: the placements' SD the power analysis takes
@@ -75,13 +77,20 @@ class Protocol:
     """(what, predicted) pairs, written before the run."""
     labels: tuple[str | None, ...] = ()
     """Each variant's `label`, None where it has none."""
+    variant_strategies: tuple[tuple[ResistModeName, ...] | None, ...] = ()
+    """Each variant's own `strategies`, None where it runs the protocol's."""
 
     def sweep_points(self) -> list[dict[str, Any]]:
         """Every variant with every combination of the sweep's values ({} alone without
         either)."""
+        return [point for point, _ in self._points()]
+
+    def _points(self) -> list[tuple[dict[str, Any], tuple[ResistModeName, ...]]]:
+        """Each sweep point with the strategies it runs."""
         names = list(self.sweep)
-        return [{**variant, **dict(zip(names, values, strict=True))}
-                for variant in self.variants
+        own = self.variant_strategies or (None,) * len(self.variants)
+        return [({**variant, **dict(zip(names, values, strict=True))}, mine or self.strategies)
+                for variant, mine in zip(self.variants, own, strict=True)
                 for values in itertools.product(*(self.sweep[n] for n in names))]
 
     def point_labels(self) -> dict[tuple[str, ...], str]:
@@ -100,10 +109,10 @@ class Protocol:
         """Every trial, numbered trial by trial (every cell's first trial, then every
         cell's second...), within one by sweep point, scenario, placement, strategy: a
         run cut short holds whole rounds of the cells."""
-        points = [self._settings(point) for point in self.sweep_points()]
-        cells = [(settings, scenario, placement, strategy) for settings in points
+        cells = [(self._settings(point), scenario, placement, strategy)
+                 for point, strategies in self._points()
                  for scenario, placements in self.scenarios for placement in placements
-                 for strategy in self.strategies]
+                 for strategy in strategies]
         return [TrialSpec(experiment=self.name, index=n, scenario=scenario,
                           placement=placement, strategy=strategy, seed=self.seed + k,
                           physics=self.physics, settings=settings)
@@ -132,11 +141,8 @@ def load(path: str | Path) -> Protocol:
     physics = data.get("physics", "kinematic")
     if physics not in get_args(PhysicsName):
         raise fail("physics", f"{physics!r}: one of {', '.join(get_args(PhysicsName))}")
-    strategies = data.get("strategies", list(get_args(ResistModeName)))
-    if not isinstance(strategies, list) or not strategies or \
-            any(s not in get_args(ResistModeName) for s in strategies):
-        raise fail("strategies", f"{strategies!r}: a list of "
-                   f"{', '.join(get_args(ResistModeName))}")
+    strategies = _strategies(data.get("strategies", list(get_args(ResistModeName))),
+                             "strategies", fail)
     settings = data.get("settings", {})
     sweep = data.get("sweep", {})
     if not isinstance(settings, dict):
@@ -150,8 +156,13 @@ def load(path: str | Path) -> Protocol:
                                           for v in sweep.values()):
         raise fail("sweep", "a table of config keys, each with a list of values")
     variants = tuple(_variants(data.get("variants", [{}]), fail))
-    labels = tuple(v.get("label") if isinstance(v, dict) else None
-                   for v in data.get("variants", []))
+    labels = tuple(v.get("label") for v in data.get("variants", []))
+    own = tuple(None if "strategies" not in v else
+                _strategies(v["strategies"], f"variants[{i}].strategies", fail)
+                for i, v in enumerate(data.get("variants", [{}])))
+    if own[0] is not None:
+        raise fail("variants[0].strategies", "the first variant runs the protocol's "
+                   "strategies: the others take from it those they do not run")
     margins = {}
     for key in ("equivalence_mm", "assumed_sd_mm"):
         value = data.get(key)
@@ -171,19 +182,28 @@ def load(path: str | Path) -> Protocol:
         except config.ConfigError as e:
             raise ProtocolError(str(e)) from None
     return Protocol(path=path, name=name, trials=trials, seed=seed, physics=physics,
-                    strategies=tuple(strategies), settings=settings,
+                    strategies=strategies, settings=settings,
                     scenarios=tuple(_scenarios(data.get("scenarios"), fail)), sweep=sweep,
                     variants=variants, **margins, predictions=tuple(predictions.items()),
-                    labels=labels)
+                    labels=labels, variant_strategies=own)
+
+
+def _strategies(value: Any, key: str, fail) -> tuple[ResistModeName, ...]:
+    if not isinstance(value, list) or not value or \
+            any(s not in get_args(ResistModeName) for s in value):
+        raise fail(key, f"{value!r}: a list of {', '.join(get_args(ResistModeName))}")
+    return tuple(value)
 
 
 def _variants(entries: Any, fail) -> list[dict[str, Any]]:
-    """Each variant's settings (its `label`, which only names it here, left out)."""
+    """Each variant's settings (its `label` and `strategies`, which are not settings, left
+    out)."""
     if not isinstance(entries, list) or not entries or \
             any(not isinstance(v, dict) for v in entries):
         raise fail("variants", "a list of tables of config keys, e.g. [[variants]] "
                    "\"controller.restore_mm\" = 4.0 (an empty one: `label = \"defaults\"`)")
-    chosen = [{k: v for k, v in entry.items() if k != "label"} for entry in entries]
+    chosen = [{k: v for k, v in entry.items() if k not in ("label", "strategies")}
+              for entry in entries]
     for i, variant in enumerate(chosen):
         if variant in chosen[:i]:
             raise fail(f"variants[{i}]", "the same settings as an earlier variant")

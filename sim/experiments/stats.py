@@ -139,6 +139,22 @@ def paired(first: Sequence[float], second: Sequence[float]) -> Paired | None:
     return Paired(s, p)
 
 
+def shared(rows: list[dict]) -> list[dict]:
+    """`rows` with, at every sweep point, the trials of each strategy it did not run taken
+    from the first sweep point (a variant's `strategies`: its settings reach only those it
+    runs), marked `shared_from` with that point's settings."""
+    points = sweep_points(rows)
+    if len(points) < 2:
+        return rows
+    first = [r for r in rows if tuple(r["settings"]) == points[0]]
+    more = []
+    for point in points[1:]:
+        ran = {r["strategy"] for r in rows if tuple(r["settings"]) == point}
+        more += [{**r, "settings": list(point), "shared_from": r["settings"]}
+                 for r in first if r["strategy"] not in ran]
+    return rows + more
+
+
 def pairing(row: dict) -> tuple:
     """What pairs two strategies' trials: the sweep point, scenario, placement and seed."""
     return (tuple(row["settings"]), row["scenario"], row["placement"], row["seed"])
@@ -243,9 +259,12 @@ Grouping = Callable[[str, int], str | None]
 
 
 def sweep_points(rows: Iterable[dict]) -> list[tuple[str, ...]]:
-    """The settings of the rows' sweep points, in the protocol's order."""
+    """The settings of the rows' sweep points, in the protocol's order (a row `shared`
+    from another point is not of its order)."""
     first: dict[tuple[str, ...], int] = {}
     for r in rows:
+        if "shared_from" in r:
+            continue
         point = tuple(r["settings"])
         first[point] = min(first.get(point, r["index"]), r["index"])
     return sorted(first, key=first.__getitem__)
@@ -420,11 +439,15 @@ def at_the_placement(rows: list[dict], group_of: Grouping, equivalence_mm: float
 def report(name: str, rows: list[dict], group_of: Grouping, design: Design = Design()) -> str:
     """The markdown report of an experiment's rows (sim.experiments.runner), with what its
     protocol stated before the run (`design`)."""
-    failed = [r for r in rows if r["failure"]]
+    failed = [r for r in rows if r["failure"] and "shared_from" not in r]
     points = sweep_points(rows)
     shown, stability = measures(rows)
+    borrowed = sum("shared_from" in r for r in rows)
     lines = [f"# Experiment `{name}`", "",
-             f"{len(rows)} trials, {len(failed)} failed; strategies "
+             f"{len(rows) - borrowed} trials, {len(failed)} failed"
+             + (f" ({borrowed} rows more shared: a variant running only some strategies "
+                "takes the others' trials from the first)" if borrowed else "")
+             + "; strategies "
              f"{', '.join(s for s in STRATEGIES if any(r['strategy'] == s for r in rows))}; "
              f"{len({(r['scenario'], r['placement']) for r in rows})} placements; seeds "
              f"{min(r['seed'] for r in rows)}-{max(r['seed'] for r in rows)}; physics "

@@ -296,6 +296,40 @@ def test_without_growth_the_reaching_holds_the_best_record_s_bend(tmp_path):
     assert steps >= 1 and rest == 0, (grown["ticks"], held["ticks"])
 
 
+def test_a_variant_of_one_strategy_shares_the_others_from_the_first(tmp_path):
+    """The gain series' shape: proportional alone at a tenth of kappa_max, none shared from
+    the first variant. The sharing holds because kappa_max reaches no other strategy: none
+    run at that kappa_max on its own is, field for field, the first variant's none."""
+    gain = SMALL + ('[[variants]]\nlabel = "literal"\n[[variants]]\nlabel = "x10"\n'
+                    'strategies = ["proportional"]\n'
+                    '"robot.kappa_max_per_mm" = [0.00225, 0.0025, 0.0028125]\n')
+    chosen = protocols.load(write(tmp_path, gain))
+    assert [(s.strategy, s.settings[-1]) for s in chosen.trial_specs()] == [
+        ("off", "controller.rotations=1"), ("proportional", "controller.rotations=1"),
+        ("proportional", "robot.kappa_max_per_mm=[0.00225, 0.0025, 0.0028125]")]
+    done = run(chosen.path, tmp_path / "gain", workers=1)
+    assert done.returncode == 0, done.stdout + done.stderr
+    off, literal, strong = results(tmp_path / "gain")
+    assert strong["final_distance_mm"] != literal["final_distance_mm"]  # the gain acts
+    report = (tmp_path / "gain" / "report.md").read_text()
+    assert "3 trials, 0 failed (1 rows more shared" in report, report
+    assert re.search(r"\| x10 \| - \| - \| [-+][\d.]+ \[.*\(n 1\) \|", report), report
+    alone = write(tmp_path, SMALL.replace('["off", "proportional"]', '["off"]').replace(
+        '"controller.rotations" = 1', '"controller.rotations" = 1, '
+        '"robot.kappa_max_per_mm" = [0.00225, 0.0025, 0.0028125]'), "alone.toml")
+    done = run(alone, tmp_path / "alone", workers=1)
+    assert done.returncode == 0, done.stdout + done.stderr
+    [off_alone] = results(tmp_path / "alone")
+    unlike = {"experiment", "settings", "index"}
+    assert {k: v for k, v in off_alone.items() if k not in unlike} == \
+        {k: v for k, v in off.items() if k not in unlike}
+
+
+def test_the_first_variant_runs_every_strategy(tmp_path):
+    with pytest.raises(protocols.ProtocolError, match=r"variants\[0\]\.strategies"):
+        protocols.load(write(tmp_path, SMALL + '[[variants]]\nstrategies = ["off"]\n'))
+
+
 def agents_of(worker: int) -> int | None:
     """The pid of a worker's composed agents, once it runs them."""
     found = subprocess.run(["pgrep", "-P", str(worker), "-f", "tendril.compose"],
