@@ -1,6 +1,6 @@
 """Fit the physical arm's friction to the paper's characterisation, and report the rest.
 
-    python -m sim.fit_physics [--config FILE] [--target-loop-fraction F]
+    python -m sim.fit_physics [--config FILE] [--target-loop-fraction F] [--friction joint|hole]
 
 The paper's characterisation of the arm (Donato et al., section IV.A, Fig. 4) gives three
 facts, measured with gravity, the arm standing upward: a bending angle of "approximately
@@ -9,9 +9,10 @@ arm, and "a low hysteresis while moving back and forth along the same direction"
 first two follow from the robot's geometry (tendon offsets, lengths) and stiffness, which
 the kinematic model shares, so they are reported, not fitted. The third has no figure;
 the stated assumption is a loop at most TARGET_LOOP_FRACTION of the tip's travel wide,
-and `mujoco.bend_friction_nm` (the only parameter that opens the loop) is fitted to it by
-bisection. The other [mujoco] parameters have no counterpart in the paper and stay stated
-assumptions (docs/physics.md).
+and one friction, the other off, is fitted to it by bisection (FRICTIONS): the joints'
+(`mujoco.bend_friction_nm`, the default) or the tendons' in the plates' holes
+(`mujoco.hole_friction`, a capstan). The other [mujoco] parameters have no counterpart in
+the paper and stay stated assumptions (docs/physics.md).
 
 The sweep (`sweep`): a bend along route 0 (direction 0) from straight to the explored
 largest amplitude (controller.amplitude_max_mm) and back, in SWEEP_STEPS steps, each
@@ -25,7 +26,6 @@ Prints each trial, the fitted value, and what the paper's facts come to; exits 0
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -46,8 +46,10 @@ SWEEP_STEPS = 10
 HOLD_S = 1.0
 RAMP_S = 0.1
 BISECTIONS = 10
-MAX_FRICTION_NM = 0.2
-"""The bisection's upper end: a loop far wider than the target."""
+FRICTIONS = {"joint": ("mujoco.bend_friction_nm", "N m", 0.2),
+             "hole": ("mujoco.hole_friction", "", 2.0)}
+"""Each friction that opens the loop: its key, unit and the bisection's upper end (a loop
+far wider than the target)."""
 
 
 @dataclass(frozen=True)
@@ -99,26 +101,30 @@ def sweep(cfg: Config, steps: int = SWEEP_STEPS, hold_s: float = HOLD_S,
                  np.array(legs["up"][1]), np.array(legs["down"][1][::-1]))
 
 
-def with_friction(cfg: Config, friction_nm: float) -> Config:
-    return dataclasses.replace(cfg, mujoco=dataclasses.replace(cfg.mujoco,
-                                                               bend_friction_nm=friction_nm))
+def with_friction(cfg: Config, value: float, friction: str = "joint") -> Config:
+    """`cfg` with `friction` (of FRICTIONS) at `value` and the other off."""
+    others = {key: 0.0 for key, _, _ in FRICTIONS.values()}
+    return config.override(cfg, {**others, FRICTIONS[friction][0]: value})
 
 
-def fit_friction(cfg: Config, loop_fraction: float, report=print) -> tuple[float, Sweep]:
-    """The bend friction whose sweep's loop is `loop_fraction` of the tip's travel, by
-    bisection on [0, MAX_FRICTION_NM] (the loop widens with the friction), and its sweep."""
-    low, high = 0.0, MAX_FRICTION_NM
+def fit_friction(cfg: Config, loop_fraction: float, report=print, friction: str = "joint"
+                 ) -> tuple[float, Sweep]:
+    """The value of `friction` (of FRICTIONS, the other off) whose sweep's loop is
+    `loop_fraction` of the tip's travel, by bisection (the loop widens with the friction),
+    and its sweep."""
+    key, unit, high = FRICTIONS[friction]
+    low = 0.0
     best: tuple[float, Sweep] | None = None
     for trial in range(BISECTIONS):
-        friction = (low + high) / 2
-        s = sweep(with_friction(cfg, friction))
+        value = (low + high) / 2
+        s = sweep(with_friction(cfg, value, friction))
         fraction = s.loop_mm / s.travel_mm
-        report(f"  trial {trial + 1}/{BISECTIONS}: bend friction {friction:.5f} N m -> loop "
+        report(f"  trial {trial + 1}/{BISECTIONS}: {key} {value:.5f} {unit} -> loop "
                f"{s.loop_mm:.2f} mm, {100 * fraction:.2f}% of the travel")
         if best is None or abs(fraction - loop_fraction) < abs(
                 best[1].loop_mm / best[1].travel_mm - loop_fraction):
-            best = (friction, s)
-        low, high = (friction, high) if fraction < loop_fraction else (low, friction)
+            best = (value, s)
+        low, high = (value, high) if fraction < loop_fraction else (low, value)
     assert best is not None
     return best
 
@@ -130,13 +136,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--target-loop-fraction", type=float, default=TARGET_LOOP_FRACTION,
                    metavar="F", help="the hysteresis loop's width as a fraction of the tip's "
                                      f"travel (default: {TARGET_LOOP_FRACTION:g}, an assumption)")
+    p.add_argument("--friction", choices=FRICTIONS, default="joint",
+                   help="which friction opens the loop, the other off: the joints' (default) "
+                        "or the tendons' in the plates' holes (a capstan)")
     args = p.parse_args(argv)
     cfg = config.load(args.config)
-    print(f"fitting mujoco.bend_friction_nm to a loop of {100 * args.target_loop_fraction:g}% "
+    key = FRICTIONS[args.friction][0]
+    print(f"fitting {key} to a loop of {100 * args.target_loop_fraction:g}% "
           f"of the tip's travel ({SWEEP_STEPS} steps up and down, each held {HOLD_S:g} s)")
-    friction, fitted = fit_friction(cfg, args.target_loop_fraction)
-    print(f"\nfitted: mujoco.bend_friction_nm = {friction:.4g}  (config: "
-          f"{cfg.mujoco.bend_friction_nm:g})")
+    value, fitted = fit_friction(cfg, args.target_loop_fraction, friction=args.friction)
+    section, name = key.split(".")
+    print(f"\nfitted: {key} = {value:.4g}  (config: "
+          f"{getattr(getattr(cfg, section), name):g})")
     print(f"hysteresis: loop {fitted.loop_mm:.2f} mm of {fitted.travel_mm:.1f} mm travel; "
           f"bending angle down - up at most "
           f"{np.abs(fitted.bend_down_deg - fitted.bend_up_deg).max():.2f} deg")

@@ -113,22 +113,23 @@ def build_mjcf(cfg: Config, targets: Sequence[Target] = ()) -> str:
             body.append(f'<site name="tip" size="0.001" pos="0 0 {link:.9g}"/>')
     body += closing[::-1]
 
-    tendons, actuators = [], []
+    def spatial(name: str, sites: Sequence[str], more: str = "") -> str:
+        return (f'<spatial name="{name}" width="0.0005"{" " + more if more else ""}>'
+                + "".join(f'<site site="{s}"/>' for s in sites) + "</spatial>")
+
+    tendons, actuators, from_holes = [], [], []
     force = tendon_force_limit_n(cfg)
-    for section in range(r.sections):
-        for k in range(ROUTES):
-            sites = [f"h-1_0_{k}"]
-            for unit in range((section + 1) * r.units_per_section):
-                j = unit // r.units_per_section
-                sites.append(f"h{unit}_{j}_{k}")
-                if unit % r.units_per_section == r.units_per_section - 1 and j < section:
-                    sites.append(f"h{unit}_{j + 1}_{k}")
-            m = ROUTES * section + k
-            tendons.append(f'<spatial name="t{m}" width="0.0005">'
-                           + "".join(f'<site site="{s}"/>' for s in sites) + "</spatial>")
-            actuators.append(f'<position name="a{m}" tendon="t{m}" '
-                             f'kp="{p.tendon_stiffness_n_per_mm / MM:.9g}" dampratio="1" '
-                             f'forcelimited="true" forcerange="{-force:.9g} 0"/>')
+    for m, holes_of in enumerate(tendon_holes(cfg)):
+        sites = [s for hole in holes_of for s in hole]
+        tendons.append(spatial(f"t{m}", sites))
+        actuators.append(f'<position name="a{m}" tendon="t{m}" '
+                         f'kp="{p.tendon_stiffness_n_per_mm / MM:.9g}" dampratio="1" '
+                         f'forcelimited="true" forcerange="{-force:.9g} 0"/>')
+        if p.hole_friction > 0:  # from each hole the tendon slides through to its anchor
+            for h in range(1, len(holes_of) - 1):
+                from_holes.append(spatial(f"t{m}_from{h}",
+                                       [s for hole in holes_of[h:] for s in hole],
+                                       f'frictionloss="0" {friction_solref}'))
     spheres = [f'<geom name="target{i}" type="sphere" size="{t.radius_mm * MM:.9g}" '
                f'pos="{_vec(np.asarray(t.center_mm) * MM)}" contype="0" conaffinity="1" '
                f'group="{TARGETS_GROUP}" rgba="0.9 0.3 0.2 1"/>'
@@ -142,9 +143,50 @@ def build_mjcf(cfg: Config, targets: Sequence[Target] = ()) -> str:
     {"".join(spheres)}
     {"".join(body)}
   </worldbody>
-  <tendon>{"".join(tendons)}</tendon>
+  <tendon>{"".join(tendons + from_holes)}</tendon>
   <actuator>{"".join(actuators)}</actuator>
 </mujoco>"""
+
+
+def tendon_holes(cfg: Config) -> list[list[tuple[str, ...]]]:
+    """Each tendon's (motor order) holes from the base to its anchor, the top plate of its
+    section: a hole is its sites, two where the tendon crosses at a section's top plate
+    from that section's offset to the next one's."""
+    r = cfg.robot
+    paths = []
+    for section in range(r.sections):
+        for k in range(ROUTES):
+            holes: list[tuple[str, ...]] = [(f"h-1_0_{k}",)]
+            for unit in range((section + 1) * r.units_per_section):
+                j = unit // r.units_per_section
+                if unit % r.units_per_section == r.units_per_section - 1 and j < section:
+                    holes.append((f"h{unit}_{j}_{k}", f"h{unit}_{j + 1}_{k}"))
+                else:
+                    holes.append((f"h{unit}_{j}_{k}",))
+            paths.append(holes)
+    return paths
+
+
+class _Holes:
+    """The holes a tendon slides through (all but its first, in the base, and its anchor),
+    as index arrays over every tendon's, for `PhysicalArm._hole_friction`."""
+
+    def __init__(self, model: mujoco.MjModel, cfg: Config) -> None:
+        rows = [(m, h, holes) for m, holes in enumerate(tendon_holes(cfg))
+                for h in range(1, len(holes) - 1)]
+
+        def sites(pick) -> NDArray[np.int64]:
+            return np.array([model.site(pick(holes, h)).id for _, h, holes in rows])
+
+        self.before_last = sites(lambda holes, h: holes[h - 1][-1])
+        self.at_first = sites(lambda holes, h: holes[h][0])
+        self.at_last = sites(lambda holes, h: holes[h][-1])
+        self.after_first = sites(lambda holes, h: holes[h + 1][0])
+        self.tendon = np.array([m for m, _, _ in rows])
+        self.paths = np.array([model.tendon(f"t{m}_from{h}").id for m, h, _ in rows])
+        self.earlier = np.array([[float(m == n and k < h) for n, k, _ in rows]
+                                 for m, h, _ in rows])
+        """(rows, rows) 1 where the column's hole comes before the row's on its tendon."""
 
 
 def cone_rays(half_angle_rad: float, rings: int) -> NDArray[np.float64]:
@@ -166,7 +208,7 @@ class PhysicalArm:
         self.cfg = cfg
         self._build(targets)
         mujoco.mj_forward(self.model, self.data)
-        self.rest_length_m = self.data.ten_length.copy()
+        self.rest_length_m = self.data.ten_length[:cfg.robot.motor_count].copy()
         """(9,) each tendon's path with the arm straight at rest length."""
         self._sensor_frames()
         self.set_pulls(np.zeros(cfg.robot.motor_count))
@@ -188,6 +230,31 @@ class PhysicalArm:
         self._link_m = r.unit_length_mm * MM / lpu
         self._slides = [self.model.joint(f"s{u}").qposadr[0]
                         for u in range(r.sections * r.units_per_section)]
+        self._holes = _Holes(self.model, self.cfg) if self.cfg.mujoco.hole_friction > 0 \
+            else None
+
+    def _hole_friction(self) -> None:
+        """Each tendon's dry friction at each hole it slides through, from its tension now
+        and the angle it wraps there (capstan: T (1 - exp(-mu theta)), T falling from the
+        spool by exp(-mu theta) at each hole before), as the friction loss of its path from
+        that hole to its anchor: the plates can then move along the tendon only against it."""
+        h, mu, xpos = self._holes, self.cfg.mujoco.hole_friction, self.data.site_xpos
+        into = xpos[h.at_first] - xpos[h.before_last]
+        out = xpos[h.after_first] - xpos[h.at_last]
+        cos = np.einsum("ij,ij->i", into, out) / np.sqrt(
+            np.einsum("ij,ij->i", into, into) * np.einsum("ij,ij->i", out, out))
+        wrap = np.arccos(np.clip(cos, -1.0, 1.0))
+        reaching = self.tension_n()[h.tendon] * np.exp(-mu * (h.earlier @ wrap))
+        self.model.tendon_frictionloss[h.paths] = reaching * (1.0 - np.exp(-mu * wrap))
+
+    def _advance(self, steps: int) -> None:
+        """`steps` MuJoCo steps, the holes' friction brought up to date every RAMP_STEPS."""
+        if self._holes is None:
+            mujoco.mj_step(self.model, self.data, nstep=steps)
+            return
+        for done in range(0, steps, RAMP_STEPS):
+            self._hole_friction()
+            mujoco.mj_step(self.model, self.data, nstep=min(RAMP_STEPS, steps - done))
 
     def move_targets(self, targets: Sequence[Target]) -> None:
         """Put the spheres `targets` on the bench instead, the arm's motion going on as it
@@ -238,7 +305,7 @@ class PhysicalArm:
 
     def step(self, dt_s: float) -> None:
         """Advance `dt_s` (rounded to whole MuJoCo steps) with the pulls held."""
-        mujoco.mj_step(self.model, self.data, nstep=self._steps(dt_s))
+        self._advance(self._steps(dt_s))
         self._positions()
 
     def _positions(self) -> None:
@@ -255,7 +322,7 @@ class PhysicalArm:
         for done in range(0, steps, RAMP_STEPS):
             n = min(RAMP_STEPS, steps - done)
             self.data.ctrl[:] = start + (end - start) * ((done + n) / steps)
-            mujoco.mj_step(self.model, self.data, nstep=n)
+            self._advance(n)
         self._positions()
 
     def push(self, force_n: ArrayLike) -> None:
@@ -271,7 +338,7 @@ class PhysicalArm:
 
     def slack(self) -> NDArray[np.bool_]:
         """(9,) tendons whose path is shorter than their spools allow (1 um): no tension."""
-        return self.data.ten_length < self.data.ctrl - 1e-6
+        return self.data.ten_length[:len(self.data.ctrl)] < self.data.ctrl - 1e-6
 
     def clamped(self) -> NDArray[np.bool_]:
         """(sections,) sections whose every unit's spring is at its rest or solid stop

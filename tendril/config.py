@@ -338,6 +338,11 @@ class Mujoco:
     rubber bands, lumped where the arm bends. Fitted by `python -m sim.fit_physics` to a
     loop of the stated width in a slow back-and-forth sweep (the paper's "low
     hysteresis", docs/physics.md)."""
+    hole_friction: float = 0.0
+    """Coefficient of friction of a tendon in a plate's hole (capstan, 0: none): at each
+    hole it passes, a tendon of tension T wrapping angle theta loses T (1 - exp(-mu
+    theta)) to dry friction against sliding through it, so that its tension falls along
+    its length (the dominant non-ideality of tendon-driven continuum arms)."""
     gravity: bool = True
     """Gravity along -z, the arm standing vertically upward as in the paper."""
     impulse_tick: int = -1
@@ -632,7 +637,7 @@ def _checked(cfg: Config, where: str) -> Config:
         if value <= 0:
             raise ConfigError(f"{where}: '{key}' must be positive, got {value}")
     for key in ("bend_damping_nms_per_rad", "axial_damping_ns_per_mm", "bend_friction_nm",
-                "ray_rings"):
+                "hole_friction", "ray_rings"):
         if getattr(cfg.mujoco, key) < 0:
             raise ConfigError(f"{where}: 'mujoco.{key}' must not be negative")
     for key in ("target_jitter_mm", "tendon_jitter_mm"):

@@ -93,7 +93,7 @@ def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs:
         writer.writeheader()
         writer.writerows(table)
     design = design_of(chosen, run_dir or out, rows)
-    every = shared(rows)
+    every = shared(rows, chosen.shares())
     figures = draw(every, group_of, out, design.labels)
     text = report(chosen.name, every, group_of, design)
 

@@ -19,8 +19,9 @@
     label = "defaults"                # at a time (a sensitivity's design), times the sweep
     [[variants]]
     "controller.restore_mm" = 4.0
-    strategies = ["proportional"]     # optional: only these; the others are the first
-                                      # variant's, for settings that reach only these
+    strategies = ["proportional"]     # optional: only these; the others are taken from
+    others_from = "defaults"          # the variant of this label (default: the first),
+                                      # for settings that reach only these
 
     equivalence_mm = 1.0              # optional: the margin of "the same" (TOST)
     assumed_sd_mm = 1.5               # optional: the placements' SD the power analysis takes
@@ -47,6 +48,8 @@ from tendril.messages import PhysicsName, ResistModeName, TrialSpec
 
 KEYS = {"name", "trials", "seed", "physics", "strategies", "profile", "settings", "scenarios",
         "sweep", "variants", "equivalence_mm", "assumed_sd_mm", "predictions"}
+NOT_SETTINGS = ("label", "strategies", "others_from")
+"""A variant's keys that name it or say what it runs, not settings."""
 NAME = re.compile(r"[A-Za-z0-9_-]+")
 """An experiment's name is a key chunk: it prefixes its keys and its trials' arms."""
 
@@ -79,6 +82,9 @@ class Protocol:
     """Each variant's `label`, None where it has none."""
     variant_strategies: tuple[tuple[ResistModeName, ...] | None, ...] = ()
     """Each variant's own `strategies`, None where it runs the protocol's."""
+    others_from: tuple[int, ...] = ()
+    """Each variant's source of the strategies it does not run: the index of an earlier
+    variant (its own for one that runs the protocol's)."""
 
     def sweep_points(self) -> list[dict[str, Any]]:
         """Every variant with every combination of the sweep's values ({} alone without
@@ -92,6 +98,22 @@ class Protocol:
         return [({**variant, **dict(zip(names, values, strict=True))}, mine or self.strategies)
                 for variant, mine in zip(self.variants, own, strict=True)
                 for values in itertools.product(*(self.sweep[n] for n in names))]
+
+    def shares(self) -> dict[tuple[str, ...], tuple[str, ...]]:
+        """Of each sweep point that runs only some strategies, its settings (as a trial's)
+        against those of the point its others are taken from: its variant's `others_from`
+        at the same sweep values."""
+        names = list(self.sweep)
+        found = {}
+        sources = self.others_from or range(len(self.variants))
+        for v, (variant, source) in enumerate(zip(self.variants, sources, strict=True)):
+            if source == v:
+                continue
+            for values in itertools.product(*(self.sweep[n] for n in names)):
+                swept = dict(zip(names, values, strict=True))
+                found[self._settings({**variant, **swept})] = self._settings(
+                    {**self.variants[source], **swept})
+        return found
 
     def point_labels(self) -> dict[tuple[str, ...], str]:
         """The sweep points' settings (as a trial's) named by their variant's `label`, where
@@ -160,9 +182,7 @@ def load(path: str | Path) -> Protocol:
     own = tuple(None if "strategies" not in v else
                 _strategies(v["strategies"], f"variants[{i}].strategies", fail)
                 for i, v in enumerate(data.get("variants", [{}])))
-    if own[0] is not None:
-        raise fail("variants[0].strategies", "the first variant runs the protocol's "
-                   "strategies: the others take from it those they do not run")
+    sources = tuple(_sources(data.get("variants", [{}]), own, fail))
     margins = {}
     for key in ("equivalence_mm", "assumed_sd_mm"):
         value = data.get(key)
@@ -185,7 +205,32 @@ def load(path: str | Path) -> Protocol:
                     strategies=strategies, settings=settings,
                     scenarios=tuple(_scenarios(data.get("scenarios"), fail)), sweep=sweep,
                     variants=variants, **margins, predictions=tuple(predictions.items()),
-                    labels=labels, variant_strategies=own)
+                    labels=labels, variant_strategies=own, others_from=sources)
+
+
+def _sources(entries: list[dict], own: tuple, fail) -> list[int]:
+    """Each variant's `others_from` as the index of an earlier variant that runs the
+    protocol's strategies (its own index where it runs them itself)."""
+    labels = [entry.get("label") for entry in entries]
+    sources = []
+    for i, entry in enumerate(entries):
+        key = f"variants[{i}]"
+        if own[i] is None:
+            if "others_from" in entry:
+                raise fail(f"{key}.others_from", "only for a variant with its own "
+                           "`strategies`")
+            sources.append(i)
+            continue
+        wanted = entry.get("others_from", labels[0])
+        full = [j for j in range(i) if own[j] is None]
+        found = [j for j in full if labels[j] == wanted]
+        if not found:
+            raise fail(f"{key}.others_from" if "others_from" in entry else f"{key}.strategies",
+                       f"{wanted!r}: the label of an earlier variant that runs every "
+                       f"strategy (the first by default); labelled so: "
+                       f"{', '.join(repr(labels[j]) for j in full) or 'none'}")
+        sources.append(found[0])
+    return sources
 
 
 def _strategies(value: Any, key: str, fail) -> tuple[ResistModeName, ...]:
@@ -196,14 +241,12 @@ def _strategies(value: Any, key: str, fail) -> tuple[ResistModeName, ...]:
 
 
 def _variants(entries: Any, fail) -> list[dict[str, Any]]:
-    """Each variant's settings (its `label` and `strategies`, which are not settings, left
-    out)."""
+    """Each variant's settings (NOT_SETTINGS left out)."""
     if not isinstance(entries, list) or not entries or \
             any(not isinstance(v, dict) for v in entries):
         raise fail("variants", "a list of tables of config keys, e.g. [[variants]] "
                    "\"controller.restore_mm\" = 4.0 (an empty one: `label = \"defaults\"`)")
-    chosen = [{k: v for k, v in entry.items() if k not in ("label", "strategies")}
-              for entry in entries]
+    chosen = [{k: v for k, v in entry.items() if k not in NOT_SETTINGS} for entry in entries]
     for i, variant in enumerate(chosen):
         if variant in chosen[:i]:
             raise fail(f"variants[{i}]", "the same settings as an earlier variant")

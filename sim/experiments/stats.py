@@ -139,19 +139,15 @@ def paired(first: Sequence[float], second: Sequence[float]) -> Paired | None:
     return Paired(s, p)
 
 
-def shared(rows: list[dict]) -> list[dict]:
-    """`rows` with, at every sweep point, the trials of each strategy it did not run taken
-    from the first sweep point (a variant's `strategies`: its settings reach only those it
-    runs), marked `shared_from` with that point's settings."""
-    points = sweep_points(rows)
-    if len(points) < 2:
-        return rows
-    first = [r for r in rows if tuple(r["settings"]) == points[0]]
+def shared(rows: list[dict], shares: dict[tuple[str, ...], tuple[str, ...]]) -> list[dict]:
+    """`rows` with, at each sweep point of `shares` (a variant's `strategies`: its settings
+    reach only those it runs), the trials of the strategies it did not run taken from the
+    point `shares` names, marked `shared_from` with that point's settings."""
     more = []
-    for point in points[1:]:
+    for point, source in shares.items():
         ran = {r["strategy"] for r in rows if tuple(r["settings"]) == point}
         more += [{**r, "settings": list(point), "shared_from": r["settings"]}
-                 for r in first if r["strategy"] not in ran]
+                 for r in rows if tuple(r["settings"]) == source and r["strategy"] not in ran]
     return rows + more
 
 
@@ -446,7 +442,7 @@ def report(name: str, rows: list[dict], group_of: Grouping, design: Design = Des
     lines = [f"# Experiment `{name}`", "",
              f"{len(rows) - borrowed} trials, {len(failed)} failed"
              + (f" ({borrowed} rows more shared: a variant running only some strategies "
-                "takes the others' trials from the first)" if borrowed else "")
+                "takes the others' trials from another, its `others_from`)" if borrowed else "")
              + "; strategies "
              f"{', '.join(s for s in STRATEGIES if any(r['strategy'] == s for r in rows))}; "
              f"{len({(r['scenario'], r['placement']) for r in rows})} placements; seeds "

@@ -325,9 +325,26 @@ def test_a_variant_of_one_strategy_shares_the_others_from_the_first(tmp_path):
         {k: v for k, v in off.items() if k not in unlike}
 
 
-def test_the_first_variant_runs_every_strategy(tmp_path):
+def test_a_variant_of_some_strategies_takes_the_others_from_an_earlier_one_of_all(tmp_path):
     with pytest.raises(protocols.ProtocolError, match=r"variants\[0\]\.strategies"):
         protocols.load(write(tmp_path, SMALL + '[[variants]]\nstrategies = ["off"]\n'))
+    with pytest.raises(protocols.ProtocolError, match=r"variants\[2\]\.others_from: 'c'.*"
+                                                      r"labelled so: 'a', 'b'"):
+        protocols.load(write(tmp_path, SMALL + '[[variants]]\nlabel = "a"\n[[variants]]\n'
+                             'label = "b"\n"controller.growth" = false\n[[variants]]\n'
+                             'strategies = ["off"]\nothers_from = "c"\n'
+                             '"controller.contact_mm" = 4.0\n'))
+    chosen = protocols.load(write(tmp_path, SMALL + '[[variants]]\nlabel = "a"\n[[variants]]\n'
+                                  'label = "b"\n"controller.growth" = false\n[[variants]]\n'
+                                  'strategies = ["off"]\nothers_from = "b"\n'
+                                  '"controller.growth" = false\n"controller.contact_mm" = 4.0\n'
+                                  '[sweep]\n"controller.restore_mm" = [2.0, 3.0]\n'))
+    assert chosen.shares() == {
+        ("controller.rotations=1", "controller.growth=false", "controller.contact_mm=4.0",
+         f"controller.restore_mm={mm}"):
+        ("controller.rotations=1", "controller.growth=false", f"controller.restore_mm={mm}")
+        for mm in ("2.0", "3.0")}
+    assert [s.strategy for s in chosen.trial_specs()[-2:]] == ["off", "off"]
 
 
 def agents_of(worker: int) -> int | None:
