@@ -42,24 +42,15 @@ separates selector parameters with `;`):
   at most 5000. To page: ask again with skip increased by the records received, until
   a reply holds fewer than 5000. Its `t` and `tick` are those of the newest record.
 
-The records go, one msgpack frame each (the wire encoding of a KnowledgeRecord), to
-`<run dir>/knowledge.<arm>.msgpack` as they come, flushed every time (fsynced at each
-phase change and at exit). An agent started with `--resume` loads what its predecessor
-stored, then replays its journal, storing no record twice; one started afresh moves a
-file it finds aside (`knowledge.<arm>.<n>.msgpack`), so one file is one episode. A
-damaged stretch of the file costs only the records it touches: loading resynchronises on
-the next whole record (tendril.frames) and warns with the damaged byte range; only a torn
-tail, a last frame cut short by a kill, is cut off the file, with a warning, so that new
-records follow whole ones.
+The records go to `<run dir>/knowledge.<arm>.msgpack` as they come (tendril.knowledge_store:
+a frame each, checksummed, damage skipped when loading), fsynced at each phase change and
+at exit. An agent started with `--resume` loads what its predecessor stored, then replays
+its journal, storing no record twice; one started afresh moves a file it finds aside.
 """
 
 from __future__ import annotations
 
-import functools
-import itertools
-import logging
 import math
-import os
 import time
 from collections import defaultdict, deque
 from collections.abc import Iterable, Sequence
@@ -70,8 +61,7 @@ import zenoh
 
 from tendril import keys
 from tendril.agent import Agent, answers, every, on
-from tendril.files import disk_error, fsync_file
-from tendril.frames import read_frames
+from tendril.knowledge_store import KnowledgeStore
 from tendril.messages import (
     MOTORS,
     BendCmd,
@@ -84,7 +74,6 @@ from tendril.messages import (
     Proximity,
     Pull,
     ResistMode,
-    decode,
     encode,
 )
 
@@ -163,33 +152,6 @@ def window(records: Sequence[KnowledgeRecord], start: int | None, end: int | Non
     return chosen[skip:skip + limit]
 
 
-def knowledge_path(run_dir: Path, arm: str) -> Path:
-    """Where the knowledge base of `arm` is stored in a run folder."""
-    return run_dir / f"knowledge.{arm}.msgpack"
-
-
-def load(path: Path, log: logging.Logger) -> list[KnowledgeRecord]:
-    """The records stored at `path` (none if it does not exist): every whole, valid one,
-    those after a damaged stretch too, each damaged range warned of; a torn tail is cut
-    off the file with a warning, so that new frames follow whole ones (DiskError when it
-    cannot be)."""
-    if not path.exists():
-        return []
-    data = path.read_bytes()
-    frames = read_frames(data, functools.partial(decode, KnowledgeRecord))
-    for start, end in frames.damaged:
-        log.warning("%s: skipped bytes %d-%d (%d bytes): damaged, no whole record; the "
-                    "records after them are kept", path, start, end, end - start)
-    if frames.end < len(data):
-        log.warning("%s: cut off the torn tail at bytes %d-%d (%d bytes): no whole record",
-                    path, frames.end, len(data), len(data) - frames.end)
-        try:
-            os.truncate(path, frames.end)
-        except OSError as e:
-            raise disk_error(e, path, "cut the torn tail off") from None
-    return frames.values
-
-
 # -- the agent ----------------------------------------------------------------------------
 
 class Knowledge(Agent):
@@ -202,14 +164,9 @@ class Knowledge(Agent):
 
     def setup(self) -> None:
         self.heard: defaultdict[str, deque[Message]] = defaultdict(lambda: deque(maxlen=HEARD))
-        self.path = knowledge_path(Path(self.args.run_dir), self.arm)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.args.resume and self.path.exists():
-            aside = next(p for n in itertools.count(1) if not (
-                p := self.path.with_suffix(f".{n}{self.path.suffix}")).exists())
-            self.path.rename(aside)
-            self.log.info("a knowledge base of another episode was there: moved to %s", aside)
-        self.records = load(self.path, self.log)
+        self.base = KnowledgeStore(Path(self.args.run_dir), self.arm, self.log,
+                                   self.args.resume)
+        self.records = self.base.records
         self.stored_before = len(self.records)
         """Records the predecessor stored: the first readings its journal replays."""
         self.realtime_stored = 0
@@ -219,21 +176,13 @@ class Knowledge(Agent):
         self.waiting: list[tuple[zenoh.Query, str | None, int, float]] = []
         """(query, phase, until, deadline) of the `knowledge/best` queries waiting for tick
         `until` to be recorded, oldest first."""
-        self.file = self.path.open("ab")
         if self.records:
-            self.log.info("%d records loaded from %s", len(self.records), self.path)
+            self.log.info("%d records loaded from %s", len(self.records), self.base.path)
 
     def teardown(self) -> None:
         self.pair(force=True)
-        self.sync()
-        self.file.close()
-
-    def sync(self) -> None:
-        """The stored records on the disk itself (at the end of a phase, and at exit)."""
-        try:
-            fsync_file(self.file)
-        except OSError as e:
-            raise disk_error(e, self.path, "store the knowledge base") from None
+        self.base.sync()
+        self.base.close()
 
     # what the arm does, heard as it happens
 
@@ -257,7 +206,7 @@ class Knowledge(Agent):
     @on(keys.PHASE)
     def phase(self, phase: Phase) -> None:
         self.heard[keys.PHASE.expr].append(phase)
-        self.sync()
+        self.base.sync()  # the phase's records on the disk itself
 
     @on(keys.EPISODE_RESULT)
     def over(self, result: EpisodeResult) -> None:
@@ -314,13 +263,8 @@ class Knowledge(Agent):
                     self.publish(keys.KNOWLEDGE_RECORD, record)
 
     def store(self, record: KnowledgeRecord) -> None:
-        self.records.append(record)
+        self.base.append(record)
         self.answer_waiting()
-        try:
-            self.file.write(encode(record))
-            self.file.flush()
-        except OSError as e:
-            raise disk_error(e, self.path, "store the knowledge base") from None
 
     def record_of(self, reading: Proximity) -> KnowledgeRecord:
         """The record of `reading`: it, and what was in effect when it was taken."""

@@ -1,11 +1,14 @@
-"""Reading a file of concatenated msgpack frames, messages appended one after another (the
-knowledge base, the agents' journals), so that damage costs only the frames it touches:
-after bytes that do not unpack, or a frame that is not a valid value, the reader
-resynchronises on the next offset where a frame both unpacks and is valid, and goes on."""
+"""Files of concatenated msgpack frames, messages appended one after another (the
+knowledge base, the agents' journals), so that damage costs only the frames it touches.
+Each frame is sealed with its CRC-32 (`seal`), so that a flipped bit is found, not read
+as another value. After bytes that do not unpack, or a frame that is not a valid value
+or whose checksum disagrees, the reader resynchronises on the next offset where a frame
+both unpacks and is valid, and goes on."""
 
 from __future__ import annotations
 
 import io
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Generic, TypeVar
@@ -20,6 +23,24 @@ bound on what one offset tried in a damaged stretch may read."""
 READ_SIZE = 4096
 """Bytes the unpacker reads at a time: several frames, and little to copy at each offset
 tried in a damaged stretch."""
+
+
+def seal(body: bytes) -> bytes:
+    """`body` as a frame that knows when it is damaged: the msgpack array [CRC-32 of
+    `body`, `body`]."""
+    return msgpack.packb([zlib.crc32(body), body])
+
+
+def unseal(frame: bytes) -> bytes:
+    """The body of a sealed frame; ValueError when it is not one, or its checksum disagrees
+    with it."""
+    try:
+        crc, body = msgpack.unpackb(frame)
+    except Exception as e:  # msgpack raises several unrelated types on garbage
+        raise ValueError(f"not a sealed frame: {e}") from None
+    if not isinstance(body, bytes) or crc != zlib.crc32(body):
+        raise ValueError("not a sealed frame, or its checksum disagrees with it")
+    return body
 
 
 @dataclass

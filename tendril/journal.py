@@ -3,9 +3,10 @@ agent replays it into the state it was in (docs/protocol.md, Recovery).
 
 Each lockstep tick a stage handles, each message it handles at once (an immediate input
 such as `estop`, a message of no tick), and each change of the agents it waits for, is
-appended to `<run dir>/journal/<agent>.<arm>.msgpack` as one msgpack frame before its
-handlers run. A process started with `--resume` reads the frames back and hands them to
-the same handlers in the same order, its publishing muted: a stage is a function of what
+appended to `<run dir>/journal/<agent>.<arm>.msgpack` as one sealed msgpack frame
+(tendril.frames: with its checksum) before its handlers run. A process started with
+`--resume` reads the frames back and hands them to the same handlers in the same order,
+its publishing muted: a stage is a function of what
 it has handled, so it ends in the state its predecessor was in (the simulator's world, the
 exploration's step, the reaching's plan, a latched estop), waits for the members it had
 (they may be resuming too), then sends again what it sent for its newest tick. The first
@@ -27,10 +28,11 @@ from typing import Any
 import msgpack
 
 from tendril.files import disk_error
-from tendril.frames import read_frames
+from tendril.frames import read_frames, seal, unseal
 from tendril.lockstep import Member
 
-VERSION = 2
+VERSION = 3
+"""3: each frame sealed with its checksum (2 had none)."""
 TICK, AT_ONCE, MEMBERS = 0, 1, 2
 
 
@@ -68,10 +70,10 @@ def header(agent: str, arm: str, inputs: list[str], config_text: str) -> dict[st
 
 
 def _parse(frame: bytes) -> dict[str, Any] | Entry:
-    """A frame as a header (a map) or an Entry; ValueError when it is neither, so that a
-    damaged stretch is told from frames (a lone byte is a valid msgpack integer)."""
+    """A sealed frame as a header (a map) or an Entry; ValueError when it is neither, or
+    its checksum disagrees, so that a damaged stretch is told from frames."""
     try:
-        value = msgpack.unpackb(frame)
+        value = msgpack.unpackb(unseal(frame))
     except Exception as e:  # msgpack raises several unrelated types on garbage
         raise ValueError(str(e)) from None
     if isinstance(value, dict) and value.get("journal") == VERSION:
@@ -110,7 +112,7 @@ class Journal:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             file = path.open("wb", buffering=0)
-            file.write(msgpack.packb(head))
+            file.write(seal(msgpack.packb(head)))
         except OSError as e:
             raise disk_error(e, path, "start the journal") from None
         return cls(path, file), replaced
@@ -123,7 +125,11 @@ class Journal:
         if not path.exists():  # killed before it had one: nothing to replay
             return cls.start(path, head)[0], []
         frames = read_frames(path.read_bytes(), _parse)
-        if not frames.values or frames.values[0] != head:
+        if not frames.values:
+            raise JournalError(f"--resume: the journal {path} holds no frame of journal "
+                               f"version {VERSION} (an older tendril's, or not a journal); "
+                               "start a new run (another --run-dir) or start without --resume")
+        if frames.values[0] != head:
             found = frames.values[0] if frames.values else None
             raise JournalError(f"--resume: the journal {path} is not this agent's with this "
                                f"config ({_differs(found, head)}); start a new run (another "
@@ -161,7 +167,7 @@ class Journal:
 
     def _write(self, frame: list) -> None:
         try:
-            self._file.write(msgpack.packb(frame))
+            self._file.write(seal(msgpack.packb(frame)))
         except OSError as e:
             raise disk_error(e, self.path, "write the journal") from None
 

@@ -30,8 +30,6 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from agents.knowledge import knowledge_path
-from agents.knowledge import load as load_records
 from sim.i2c_link import SOCKET_ENV
 from sim.scenarios import ScenarioError, load_scenario
 from sim.twin import SOCKET, TTY
@@ -40,6 +38,8 @@ from tendril import bus, config, episodes, keys, recording, software
 from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, holder
 from tendril.figure import draw_episode
 from tendril.files import DiskError, disk_error, write_atomic
+from tendril.knowledge_store import knowledge_path
+from tendril.knowledge_store import load as load_records
 from tendril.launch_options import (
     LaunchError,
     composition,

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from agents.knowledge import load
 from tendril import keys
 from tendril.files import DiskError, write_atomic
-from tendril.frames import read_frames
+from tendril.frames import read_frames, seal, unseal
+from tendril.knowledge_store import load
 from tendril.messages import KnowledgeHistory, KnowledgeRecord, Log, decode, encode
 from tests.conftest import ROOT, alive, free_endpoint, wait_for
 
@@ -40,7 +40,7 @@ def record(tick: int) -> KnowledgeRecord:
 
 
 def frames() -> list[bytes]:
-    return [encode(record(n)) for n in range(RECORDS)]
+    return [seal(encode(record(n))) for n in range(RECORDS)]
 
 
 def offset(of: list[bytes], n: int) -> int:
@@ -97,7 +97,7 @@ def test_a_damaged_stretch_costs_only_the_frames_it_touches():
     broken[700] += GARBAGE
     broken[1400] = broken[1400][:5] + b"\xc1" * 20 + broken[1400][25:]
     data = b"".join(broken)
-    got = read_frames(data, lambda b: decode(KnowledgeRecord, b))
+    got = read_frames(data, lambda b: decode(KnowledgeRecord, unseal(b)))
     assert [r.tick for r in got.values] == [n for n in range(RECORDS) if n != 1400]
     after_700 = offset(whole, 701)
     assert got.damaged == [(after_700, after_700 + len(GARBAGE)),
@@ -164,7 +164,7 @@ def test_a_disk_that_fills_mid_episode_ends_the_run_cleanly(tmpfs):
     assert code == 1, output
     assert "agents live" in output, output
     kept = read_frames((out / "knowledge.arm0.msgpack").read_bytes(),
-                       lambda b: decode(KnowledgeRecord, b))
+                       lambda b: decode(KnowledgeRecord, unseal(b)))
     assert len(kept.values) > 100 and not kept.damaged  # it filled mid-episode, not at start
     failure = [ln for ln in output.splitlines() if str(disk) in ln and "full" in ln]
     assert failure, output

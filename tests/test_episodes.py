@@ -16,10 +16,10 @@ import time
 
 import pytest
 
-from agents.knowledge import knowledge_path, load
 from sim.world import placed_targets, placement_of
 from tendril import config
 from tendril.figure import episode_figure
+from tendril.knowledge_store import knowledge_path, load
 from tests.conftest import ROOT, alive, cpu_hog, free_endpoint, wait_for
 
 pytestmark = pytest.mark.timeout(600)

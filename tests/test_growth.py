@@ -16,9 +16,9 @@ import math
 
 import pytest
 
-from agents.knowledge import knowledge_path, load
 from agents.surface import PLAN_DIRECTIONS, SensedSurface, held_backbone, sensed_points
 from tendril import config
+from tendril.knowledge_store import knowledge_path, load
 from tests.conftest import sim_episode
 
 pytestmark = pytest.mark.timeout(600)

@@ -13,7 +13,7 @@ from tests.conftest import ROOT
 PACKAGES = ("tendril", "agents", "drivers", "sim", "benchmarks")
 ABOVE = ("agents", "drivers", "sim")
 LAUNCHER = "tendril.launcher"
-"""It imports what it runs: the knowledge file's reader, the scenarios, the twin's paths."""
+"""It imports what it runs: the scenarios, the placed targets, the twin's paths."""
 AGENT_BASE = frozenset({"tendril.agent", "tendril.dispatch", "tendril.runtime", "tendril.wire"})
 """The one circle left: the Agent base makes its Dispatch and serves through its Runtime,
 which import it back (docs: issue "the house", the split of tendril/agent.py)."""

@@ -17,8 +17,8 @@ import msgpack
 import pytest
 import zenoh
 
-from agents.knowledge import load
 from tendril import bus, keys
+from tendril.knowledge_store import load
 from tendril.messages import EpisodeResult, MotorGoal, encode
 from tests.conftest import ROOT, cpu_hog, free_endpoint
 

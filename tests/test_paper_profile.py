@@ -11,8 +11,9 @@ import logging
 
 import pytest
 
-from agents.knowledge import best, knowledge_path, load
+from agents.knowledge import best
 from tendril import config
+from tendril.knowledge_store import knowledge_path, load
 from tests.conftest import sim_episode
 
 pytestmark = pytest.mark.timeout(600)

@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from agents.knowledge import load
 from benchmarks.delay_proxy import DelayProxy, parse_endpoint
 from tendril import bus, keys
+from tendril.knowledge_store import load
 from tendril.lockstep import source_attachment
 from tendril.messages import Pull, encode
 from tests.conftest import (

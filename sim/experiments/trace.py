@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.knowledge import load as load_records
 from sim.experiments.metrics import missing_ticks
 from sim.experiments.protocol import Protocol, trial_config
 from sim.experiments.worker import ROOT, TRIAL_TIMEOUT_S, Observer
 from tendril import bus, kinematics
 from tendril.config import Config
+from tendril.knowledge_store import load as load_records
 from tendril.messages import KnowledgeRecord, SimTruth, Target, TrialSpec
 
 FloatArray = NDArray[np.float64]

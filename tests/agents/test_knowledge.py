@@ -1,7 +1,6 @@
 """The knowledge base (paper III.B (iii)): its pure rules, then the agent through real
 processes: what it stores, what it answers, what survives a kill -9."""
 
-import logging
 import threading
 import time
 
@@ -14,11 +13,11 @@ from agents.knowledge import (
     UNTIL_WAIT_S,
     best,
     in_effect,
-    load,
     pulls_at,
     window,
 )
 from tendril import keys
+from tendril.frames import seal
 from tendril.messages import (
     BendCmd,
     KnowledgeHistory,
@@ -118,23 +117,6 @@ def test_a_history_window_is_ticks_inclusive_then_skip_then_a_page():
     many = [record(n, None) for n in range(HISTORY_PAGE + 7)]
     assert len(window(many, None, None)) == HISTORY_PAGE
     assert len(window(many, None, None, skip=HISTORY_PAGE)) == 7
-
-
-def test_loading_cuts_a_torn_last_frame_and_skips_a_bad_one(tmp_path, caplog):
-    path = tmp_path / "knowledge.arm0.msgpack"
-    log = logging.getLogger("test-knowledge")
-    assert load(path, log) == []
-    frames = [encode(record(n, 100.0 - n)) for n in range(3)]
-    bad = encode(Pull(pull_mm=(0.0,) * 9))  # whole msgpack, but not a record
-    path.write_bytes(frames[0] + bad + frames[1] + frames[2] + frames[2][:17])
-    with caplog.at_level(logging.WARNING):
-        loaded = load(path, log)
-    assert [r.tick for r in loaded] == [0, 1, 2]
-    assert "torn" in caplog.text and "skipped" in caplog.text
-    # the file now ends on a whole frame: what is appended next loads
-    with path.open("ab") as f:
-        f.write(encode(record(3, 50.0)))
-    assert [r.tick for r in load(path, log)] == [0, 1, 2, 3]
 
 
 # ---- the agent, through real processes
@@ -239,7 +221,7 @@ def test_a_killed_agent_resumes_with_everything_it_stored(spawn, client, tmp_pat
     agent.wait(5)
     store = tmp_path / f"knowledge.{ARM}.msgpack"
     with store.open("ab") as f:  # as if it had died mid-write
-        f.write(encode(best_before)[:25])
+        f.write(seal(encode(best_before))[:25])
     agent = start(spawn, client, tmp_path, "--resume")
     assert history(client) == before
     assert ask(client, keys.KNOWLEDGE_BEST, "phase=explore") == best_before

@@ -32,10 +32,10 @@ from rerun.chunk import RrdReader
 from rerun.experimental import ViewerClient
 
 from agents import rerun_bridge as rb
-from agents.knowledge import load
 from agents.rerun_bridge.network import CHAR_WIDTH, ROW_STEP
 from tendril import config, keys, kinematics
 from tendril.cli.agents import list_agents
+from tendril.knowledge_store import load
 from tendril.messages import AgentInfo, MotorState, Proximity, encode
 from tests.conftest import ROOT, free_endpoint, wait_for
 

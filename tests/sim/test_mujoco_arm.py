@@ -192,6 +192,26 @@ def test_a_back_and_forth_sweep_shows_the_friction_loop():
         assert np.abs(s.bend_down_deg - s.bend_up_deg).max() < 1.0
 
 
+def test_friction_in_the_holes_alone_opens_a_loop_that_stops_growing_once_the_tendons_stick():
+    """The tendons' friction in the plates' holes (mujoco.hole_friction, a capstan; the
+    joints' off): at 0.02 the tendons slide through the holes and the loop is narrow; from
+    0.1 they stick, and the loop stays 1-2% of the travel (measured 1.41% at 0.1, 1.45% at
+    0.2, 1.44% at 0.75), narrower than the joints' fitted 3%: the tendons' lengths hold the
+    tip's path, the friction only where the bend sits along the arm. The bending angle
+    follows the pull as without it. Without hole friction the arm has its 9 tendons alone."""
+    assert PhysicalArm(CFG).model.ntendon == 9
+    holes = {mu: physics(friction=False, hole_friction=mu) for mu in (0.02, 0.2)}
+    assert PhysicalArm(holes[0.2]).model.ntendon == 9 + 3 * (1 + 3 + 5)
+    sweeps = {mu: sweep(cfg) for mu, cfg in holes.items()}
+    for mu, s in sweeps.items():
+        print(f"hole friction {mu}: loop {s.loop_mm:.2f} mm of {s.travel_mm:.1f} mm "
+              f"({100 * s.loop_mm / s.travel_mm:.2f}%), bend {s.bend_up_deg[-1]:.1f} deg")
+    stuck = sweeps[0.2]
+    assert 0.01 < stuck.loop_mm / stuck.travel_mm < 0.02
+    assert sweeps[0.02].loop_mm < stuck.loop_mm / 2
+    assert abs(stuck.bend_up_deg[-1] - 60.0) < 3.0 and stuck.linearity_r2 > 0.999
+
+
 POSES = [agonist_pulls(direction, amplitude, CFG.robot)
          for amplitude in (0.0, 4.0, 8.0, CFG.controller.amplitude_max_mm)
          for direction in np.arange(0.0, 2 * math.pi, math.pi / 4)][7:]
