@@ -8,18 +8,31 @@ From the knowledge base, so that it is the same on the simulator and on the real
   them, in the simulator;
 - the distance sensed over the episode, the reaching shaded, the least marked; the final
   true distance of the summary, in the simulator, and why the sensed one stays above it.
+
+    python -m tendril.figure FOLDER [--arm ARM]
+
+draws it from an episode's folder (its config.toml, knowledge base and summary.json, whose
+`targets` are where the simulator put them): the launcher runs it as a process of its own
+for each episode, so that matplotlib's memory is not the launcher's across many episodes.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import logging
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import msgspec
 import numpy as np
 
-from tendril import kinematics
+from tendril import config, kinematics
 from tendril.config import Config
+from tendril.files import DiskError
+from tendril.knowledge_store import knowledge_path, load
 from tendril.messages import KnowledgeRecord, Target
 
 if TYPE_CHECKING:
@@ -109,3 +122,33 @@ def episode_figure(cfg: Config, records: Sequence[KnowledgeRecord],
                  f"{summary.get('backend')}: {outcome}", fontsize=10)
     fig.subplots_adjust(left=0.06, right=0.985, bottom=0.2, top=0.86, wspace=0.3)
     return fig
+
+
+def draw_folder(folder: Path, arm: str) -> Path:
+    """`folder/episode.png` of the episode in `folder`; its path. ValueError, OSError or
+    DiskError naming what is missing or wrong."""
+    summary = json.loads((folder / "summary.json").read_text())
+    targets = msgspec.convert(summary.get("targets", []), tuple[Target, ...])
+    cfg = config.load(folder / "config.toml")
+    records = load(knowledge_path(folder, arm), logging.getLogger("figure"))
+    return draw_episode(folder, cfg, records, targets, summary)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tendril.figure",
+                                description="Draw an episode's figure, <FOLDER>/episode.png, "
+                                            "from its config.toml, knowledge base and "
+                                            "summary.json.")
+    p.add_argument("folder", type=Path, help="the episode's folder")
+    p.add_argument("--arm", default="arm0", help="whose knowledge base (default: arm0)")
+    args = p.parse_args(argv)
+    try:
+        print(draw_folder(args.folder, args.arm))
+    except (OSError, ValueError, DiskError, config.ConfigError, msgspec.ValidationError) as e:
+        print(f"no figure of {args.folder}: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

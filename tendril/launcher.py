@@ -14,7 +14,6 @@ import collections
 import contextlib
 import itertools
 import json
-import logging
 import math
 import os
 import shutil
@@ -36,10 +35,7 @@ from sim.twin import SOCKET, TTY
 from sim.world import placed_targets, placement_of
 from tendril import bus, config, episodes, keys, recording, software
 from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, holder
-from tendril.figure import draw_episode
 from tendril.files import DiskError, disk_error, write_atomic
-from tendril.knowledge_store import knowledge_path
-from tendril.knowledge_store import load as load_records
 from tendril.launch_options import (
     LaunchError,
     composition,
@@ -173,6 +169,8 @@ class Launcher:
         """False once the console is gone (a closed pipe: `| tee` stopped by Ctrl-C)."""
         self.outcomes: list[EpisodeResult] = []
         """The result of every episode run so far."""
+        self.drawings: list[subprocess.Popen] = []
+        """The processes drawing episodes' figures (`_draw`)."""
         self.resuming = args.resume
         """Only the first episode this launcher runs is resumed."""
         self._first_episode_number = self._first_episode() if args.resume else 0
@@ -366,6 +364,7 @@ class Launcher:
             return 1
         finally:
             self._stop_all()
+            self._drawn()
             if self.zygote is not None:
                 self.zygote.close()
                 self.zygote = None
@@ -790,21 +789,28 @@ class Launcher:
         self.summarised = True
         self.outcomes.append(result)
         if not self.args.no_figure:
-            self._draw(summary)
+            self._draw()
         which = f"episode {self.episode.number}" if self.several else "episode"
         done = "FAILED:" if result.failure else "done:"
         self.say(f"tendril: {which} {done} {result.describe().removeprefix('FAILED: ')} -> "
                  f"{self.out / 'summary.json'}")
 
-    def _draw(self, summary: dict) -> None:
-        """episode.png beside the summary (tendril.figure); one that cannot be drawn is
-        said, and the run goes on."""
-        targets = placed_targets(self.cfg, placement_of(self.cfg)) if self.placements else ()
-        records = load_records(knowledge_path(self.out, self.arm), logging.getLogger("figure"))
-        try:
-            draw_episode(self.out, self.cfg, records, targets, summary)
-        except (OSError, ValueError) as e:
-            self.say(f"tendril: no figure of the episode: {e}")
+    def _draw(self) -> None:
+        """episode.png beside the summary, drawn by a process of its own (tendril.figure)
+        while the run goes on; those drawn already are reaped (`_drawn`)."""
+        self._drawn(wait=False)
+        self.drawings.append(subprocess.Popen(
+            [sys.executable, "-m", "tendril.figure", str(self.out), "--arm", self.arm],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+
+    def _drawn(self, wait: bool = True) -> None:
+        """The figures' processes ended (`wait`: all of them, else those done); one that
+        could not draw its figure is said, and the run goes on."""
+        for proc in [p for p in self.drawings if wait or p.poll() is not None]:
+            _, said = proc.communicate()
+            if proc.returncode != 0:
+                self.say(f"tendril: {said.strip() or f'no figure: exit code {proc.returncode}'}")
+            self.drawings.remove(proc)
 
     def _conditions(self) -> dict[str, object]:
         """What an episode's result is a result of, for its summary."""
@@ -819,7 +825,9 @@ class Launcher:
             conditions["replay"] = str(self.replay.path)
         if self.placements:
             conditions |= {"scenario": cfg.sim.scenario, "placement": placement_of(cfg).name,
-                           "placement_index": cfg.sim.placement, "seed": cfg.sim.seed}
+                           "placement_index": cfg.sim.placement, "seed": cfg.sim.seed,
+                           "targets": [as_dict(t) for t in placed_targets(cfg,
+                                                                          placement_of(cfg))]}
         return conditions
 
     def _conditions_line(self) -> str:

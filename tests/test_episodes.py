@@ -20,7 +20,7 @@ from sim.world import placed_targets, placement_of
 from tendril import config
 from tendril.figure import episode_figure
 from tendril.knowledge_store import knowledge_path, load
-from tests.conftest import ROOT, alive, cpu_hog, free_endpoint, wait_for
+from tests.conftest import ROOT, alive, cpu_hog, free_endpoint, rss_mb, wait_for
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -43,6 +43,27 @@ def launch_episodes(*args: str, **kwargs) -> subprocess.CompletedProcess:
 
 def summary(folder) -> dict:
     return json.loads((folder / "summary.json").read_text())
+
+
+def test_the_launcher_s_memory_is_flat_across_twenty_episodes_with_their_figures(tmp_path):
+    """Each episode's figure is drawn by a process of its own (tendril.figure): drawn in
+    the launcher, matplotlib took its RSS from 100 to 121 MB over 20 episodes (60 without
+    figures). After 20 composed episodes the launcher's RSS is within 5 MB of its RSS
+    after 2, and every episode has its figure."""
+    out = tmp_path / "soak"
+    launcher = subprocess.Popen([sys.executable, "launch.py", "--sim", "--listen",
+                                 free_endpoint(), *SHORT, *COMPOSED, "--episodes", "20",
+                                 "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    rss = {}
+    for line in launcher.stdout:
+        if done := re.match(r"tendril: episode (\d+) done", line):
+            rss[int(done[1]) + 1] = rss_mb(launcher.pid)
+    assert launcher.wait(60) == 0 and len(rss) == 20, rss
+    print(f"launcher RSS after 2 episodes {rss[2]:.1f} MB, after 20 {rss[20]:.1f} MB")
+    assert rss[20] - rss[2] < 5.0, rss
+    for n in range(20):
+        assert (out / f"episode-{n:03d}" / "episode.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_each_of_n_episodes_is_the_episode_of_its_placement_run_alone_beside_a_cpu_hog(
