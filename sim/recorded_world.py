@@ -22,6 +22,9 @@ from tendril import keys
 from tendril.messages import MotorGoal, MotorState, Proximity, SimTruth, Target, decode
 from tendril.recording import RecordingError, read
 
+DIVERGED = "the replay diverged"
+"""How the simulator's warning of the first tick whose goal is not the recording's begins:
+"the replay diverged at tick N: ..." (the launcher's summary says so)."""
 READINGS = {keys.MOTOR_STATE.expr: MotorState, keys.SENSOR_PROXIMITY.expr: Proximity,
             keys.SIM_TRUTH.expr: SimTruth}
 
@@ -68,8 +71,9 @@ class RecordedWorld:
         if tick > 0 and self.diverged_at is None and tick - 1 in self.goals \
                 and not np.array_equal(goal_pull_mm, self.goals[tick - 1]):
             self.diverged_at = tick - 1
-            self.log.warning("the goal of tick %d is not the recording's (by up to %.3f mm): "
-                             "from here the behaviours are driven open loop", tick - 1,
+            self.log.warning("%s at tick %d: its goal is not the recording's (by up to %.3f "
+                             "mm); from here the behaviours are driven open loop", DIVERGED,
+                             tick - 1,
                              np.max(np.abs(goal_pull_mm - np.asarray(self.goals[tick - 1]))))
         if tick > self.last_tick:
             raise RecordingEnded(f"recording {self.path} ends at tick {self.last_tick}; the "

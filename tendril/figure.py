@@ -41,22 +41,10 @@ if TYPE_CHECKING:
 FIGURE = "episode.png"
 
 
-def draw_episode(folder: Path, cfg: Config, records: Sequence[KnowledgeRecord],
-                 targets: Sequence[Target], summary: dict) -> Path:
-    """`folder/episode.png` of the episode's `records`; its path. ValueError when there is
-    no record to draw."""
-    import matplotlib.pyplot as plt
-
-    fig = episode_figure(cfg, records, targets, summary)
-    path = folder / FIGURE
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
 def episode_figure(cfg: Config, records: Sequence[KnowledgeRecord],
                    targets: Sequence[Target], summary: dict) -> Figure:
-    """The figure of `draw_episode`, open."""
+    """The figure of an episode's `records` (`folder_figure`), open; ValueError when there
+    is none."""
     if not records:
         raise ValueError("the knowledge base holds no record")
     import matplotlib
@@ -124,14 +112,24 @@ def episode_figure(cfg: Config, records: Sequence[KnowledgeRecord],
     return fig
 
 
-def draw_folder(folder: Path, arm: str) -> Path:
-    """`folder/episode.png` of the episode in `folder`; its path. ValueError, OSError or
-    DiskError naming what is missing or wrong."""
+def folder_figure(folder: Path, arm: str) -> Figure:
+    """The figure of the episode in `folder`, open; ValueError, OSError or DiskError naming
+    what is missing or wrong."""
     summary = json.loads((folder / "summary.json").read_text())
     targets = msgspec.convert(summary.get("targets", []), tuple[Target, ...])
-    cfg = config.load(folder / "config.toml")
     records = load(knowledge_path(folder, arm), logging.getLogger("figure"))
-    return draw_episode(folder, cfg, records, targets, summary)
+    return episode_figure(config.load(folder / "config.toml"), records, targets, summary)
+
+
+def draw_folder(folder: Path, arm: str) -> Path:
+    """`folder/episode.png` of the episode in `folder` (`folder_figure`); its path."""
+    import matplotlib.pyplot as plt
+
+    fig = folder_figure(folder, arm)
+    path = folder / FIGURE
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:

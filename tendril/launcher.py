@@ -16,6 +16,7 @@ import itertools
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -30,6 +31,7 @@ import msgspec
 import zenoh
 
 from sim.i2c_link import SOCKET_ENV
+from sim.recorded_world import DIVERGED
 from sim.scenarios import ScenarioError, load_scenario
 from sim.twin import SOCKET, TTY
 from sim.world import placed_targets, placement_of
@@ -68,6 +70,8 @@ NETWORK = "network.mcap"
 """--record: the recording of the arm's network in the episode's folder."""
 EPISODES = "episodes.jsonl"
 """In the run folder of several episodes, each one's summary as a line of JSON."""
+DIVERGED_AT = re.compile(rf"{DIVERGED} at tick (\d+):")
+"""The simulator's warning that a replay's goals left the recording's, and where."""
 
 
 @dataclass
@@ -260,6 +264,9 @@ class Launcher:
         self.results: list[EpisodeResult] = []
         self.clock = (-1, time.monotonic())
         """The newest lockstep tick, and when it came."""
+        self.diverged_at: int | None = None
+        """--replay: the first tick whose goal was not the recording's, as the simulator
+        said."""
         self.waiting: dict[str, str] = {}
         """Per agent, its newest warning that a tick waits for something."""
         self.lost: list[dict[str, object]] = []
@@ -518,6 +525,8 @@ class Launcher:
             log = decode(Log, sample.payload.to_bytes())
             if log.level == "WARNING" and ": waiting " in log.msg:
                 self.waiting[str(sample.key_expr).rsplit("/", 1)[-1]] = log.msg
+            elif log.level == "WARNING" and (diverged := DIVERGED_AT.match(log.msg)):
+                self.diverged_at = int(diverged[1])
 
     def _on_result(self, sample: zenoh.Sample) -> None:
         try:
@@ -653,7 +662,7 @@ class Launcher:
                 self.say(f"tendril: all {len(self.names)} agents live" if len(self.names) > 1
                          else f"tendril: {next(iter(self.names))} live")
             if len(self.results) >= (1 if self.several else self.args.episodes or math.inf):
-                result = self._estopped(self.results[-1])
+                result = self._no_result(self.results[-1])
                 self._check_result(result)
                 self._summarise(result)
                 return EXIT_EPISODE_FAILED if result.failure else 0
@@ -762,13 +771,21 @@ class Launcher:
         self.say(f"tendril: {child.name} exited with code {code}; restarting in {backoff:.1f} s")
         child.restart_at = now + backoff
 
-    def _estopped(self, result: EpisodeResult) -> EpisodeResult:
-        """An episode an estop stopped is no result about reaching: failed, saying so."""
-        if not self.estops or result.failure:
+    def _no_result(self, result: EpisodeResult) -> EpisodeResult:
+        """An episode an estop stopped, or a replay whose goals left the recording's (its
+        truth, and so its final distance, is the recording's), is no result about
+        reaching: failed, saying so."""
+        if result.failure:
             return result
-        first = self.estops[0]
-        return msgspec.structs.replace(
-            result, failure=f"estopped at tick {first['tick']}: {first['reason']}")
+        if self.estops:
+            first = self.estops[0]
+            return msgspec.structs.replace(
+                result, failure=f"estopped at tick {first['tick']}: {first['reason']}")
+        if self.diverged_at is not None:
+            return msgspec.structs.replace(
+                result, failure=f"replay diverged at tick {self.diverged_at}: the goals from "
+                                "there are not the recording's, whose truth the result is")
+        return result
 
     def _summarise(self, result: EpisodeResult) -> None:
         """summary.json in the episode's folder: the result and what it was a result of;
@@ -778,6 +795,8 @@ class Launcher:
             summary["lost_members"] = self.lost
         if self.estops:
             summary["estops"] = self.estops
+        if self.diverged_at is not None:
+            summary["replay_diverged_at"] = self.diverged_at
         summary["software"] = software.versions()
         write_atomic(self.out / "summary.json", json.dumps(summary, indent=2) + "\n")
         if self.several:

@@ -23,6 +23,7 @@ import pytest
 import zenoh
 
 from tendril import bus, keys
+from tendril.figure import folder_figure
 from tendril.launcher import EXIT_EPISODE_FAILED
 from tendril.messages import Estop, encode
 from tests.conftest import Launch, free_endpoint, wait_for
@@ -236,6 +237,8 @@ def test_an_estop_holds_the_arm_across_a_kill_of_the_arbiter_until_cleared(tmp_p
     assert [e["reason"] for e in summary["estops"]] == ["test"]
     assert 290 <= summary["estops"][0]["tick"] <= held_from, summary["estops"]
     assert "FAILED: estopped at tick" in episode.launcher.output()
+    title = folder_figure(tmp_path / "run", "arm0")._suptitle.get_text()
+    assert re.search(r"estopped at tick \d+: test", title), title
 
 
 def test_a_realtime_simulator_killed_ends_the_run_saying_why(tmp_path):

@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 
 from tendril import keys, recording
+from tendril.figure import folder_figure
+from tendril.launcher import EXIT_EPISODE_FAILED
 from tendril.messages import MotorGoal, decode
 from tests.conftest import ROOT, cpu_hog, free_endpoint
 
@@ -25,11 +27,11 @@ byte as separate processes, tests/test_lockstep.py): the recording holds everyth
 publish, on Zenoh as ever."""
 
 
-def launch(out: Path, *args: str) -> subprocess.CompletedProcess:
+def launch(out: Path, *args: str, code: int = 0) -> subprocess.CompletedProcess:
     run = subprocess.run([sys.executable, "launch.py", "--sim", "--listen", free_endpoint(),
                           "--timeout", "300", "--out", str(out), *SHORT, *args], cwd=ROOT,
                          capture_output=True, text=True, timeout=400)
-    assert run.returncode == 0, run.stdout + run.stderr
+    assert run.returncode == code, run.stdout + run.stderr
     return run
 
 
@@ -70,16 +72,24 @@ def test_the_replayed_readings_drive_the_behaviours_to_the_same_goals_beside_a_c
         {k: v for k, v in recorded.items() if k != "wall_s"}
 
 
-def test_changed_behaviours_get_the_recorded_sensors_and_the_first_new_goal_is_logged(
+def test_changed_behaviours_get_the_recorded_sensors_and_the_replay_fails_saying_where_it_left(
         original, tmp_path):
     """Without resistance (strategy off) the reaching commands other pulls: the simulator
     logs the first tick whose goal is not the recording's; the readings stay the recorded
-    ones, tick by tick."""
-    launch(tmp_path, "--replay", str(original / "network.mcap"), "--strategy", "off")
+    ones, tick by tick. The recording's truth is no result of these goals: the episode
+    fails (exit 3), summary.json and the figure's title saying where the replay left it."""
+    launch(tmp_path, "--replay", str(original / "network.mcap"), "--strategy", "off",
+           code=EXIT_EPISODE_FAILED)
     before, after = per_tick(original, keys.MOTOR_GOAL), per_tick(tmp_path, keys.MOTOR_GOAL)
     first = min(t for t in after if after[t] != before.get(t))
     sim_log = (tmp_path / "logs" / "composed.log").read_text()
-    assert f"sim: the goal of tick {first} is not the recording's" in sim_log
+    assert f"sim: the replay diverged at tick {first}: its goal is not the recording's" in \
+        sim_log
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["replay_diverged_at"] == first
+    assert summary["failure"].startswith(f"replay diverged at tick {first}: "), summary
+    title = folder_figure(tmp_path, "arm0")._suptitle.get_text()
+    assert f"replay diverged at tick {first}" in title, title
     assert all(decode(MotorGoal, next(iter(after[t]))).pull_mm ==
                decode(MotorGoal, next(iter(before[t]))).pull_mm for t in range(first))
     recorded = per_tick(original, keys.SENSOR_PROXIMITY)
