@@ -1,3 +1,4 @@
+# PYTHON_ARGCOMPLETE_OK
 """Network tools in the spirit of the ROS 2 CLI; `tendril VERB --help` says more, with
 examples. `python -m tendril` is the same as `tendril`.
 
@@ -12,8 +13,12 @@ examples. `python -m tendril` is the same as `tendril`.
     tendril record -o bench.mcap     record the arm's keys into an MCAP file
     tendril replay bench.mcap        put a recording's messages on the keys again
     tendril teleop                   steer the bend from the keyboard
+    tendril top                      each agent's CPU, memory, restarts and backlog
+    tendril logs [RUN_DIR] [-f]      every agent's log merged, or followed live
 
---arm, --connect and --config may come before or after the verb.
+--arm, --connect and --config may come before or after the verb. Shell completion of the
+verbs, flags, keys and config keys (argcomplete): eval "$(register-python-argcomplete
+tendril)", in ~/.bashrc to keep it.
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+
+import argcomplete
 
 from tendril import bus, config
 from tendril.cli import (
@@ -30,12 +37,14 @@ from tendril.cli import (
     echo,
     estop,
     hz,
+    logs,
     network_flags,
     pub,
     reader_gone,
     record,
     schema,
     teleop,
+    top,
 )
 from tendril.cli import set as set_verb
 
@@ -46,10 +55,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     network_flags(parser, default=True)
     network = argparse.ArgumentParser(add_help=False)
     network_flags(network, default=False)
-    parser.set_defaults(prepare=lambda args: None, offline=None)
+    parser.set_defaults(prepare=lambda args: None, offline=None, network=True)
     verbs = parser.add_subparsers(dest="command", required=True, metavar="VERB")
-    for verb in (agents, schema, echo, hz, pub, estop, set_verb, record, teleop):
+    for verb in (agents, schema, echo, hz, pub, estop, set_verb, record, teleop, top, logs):
         verb.register(verbs, network)
+    argcomplete.autocomplete(parser)  # answers the shell's completion request, then exits
     args = parser.parse_args(argv)
     try:
         args.cfg = config.load(args.config)
@@ -57,13 +67,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, config.ConfigError) as err:
         print(f"tendril: {err}", file=sys.stderr)
         return 2 if isinstance(err, UsageError) else 1
-    try:
-        session = bus.open_session(args.connect, "client", args.cfg.security)
-    except bus.BusError as err:
-        print(f"tendril: {err}" + (f" ({args.offline})" if args.offline else ""), file=sys.stderr)
-        if not args.offline:
-            return 1
-        session = None
+    session = None
+    if args.network:  # not for a verb that reads files only (`tendril logs RUN_DIR`)
+        try:
+            session = bus.open_session(args.connect, "client", args.cfg.security)
+        except bus.BusError as err:
+            print(f"tendril: {err}" + (f" ({args.offline})" if args.offline else ""),
+                  file=sys.stderr)
+            if not args.offline:
+                return 1
     try:
         return args.run(session, args)
     except KeyboardInterrupt:

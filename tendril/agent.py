@@ -36,6 +36,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from tendril import config, keys
@@ -337,6 +338,10 @@ class Agent:
             zid=str(self.session.zid()),
             tunable=self.tunable,
             command=command_line(),
+            cpu_s=time.process_time(),
+            rss_mb=resident_mb(),
+            behind=self.dispatch.wire.inbox.waiting() if self.dispatch.wire else 0,
+            restarts=self.args.restarts,
         )
 
     # -- lifecycle -------------------------------------------------------------------
@@ -391,6 +396,15 @@ def config_of(args: argparse.Namespace) -> config.Config:
                            {"security.enabled": True} if args.secure else None)
 
 
+def resident_mb() -> float:
+    """The process's resident memory, MB, from /proc (Linux); 0 elsewhere."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return 0.0
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags every agent takes (and the launcher passes on)."""
     parser.add_argument("--arm", help="arm name, the key prefix tendril/<arm>/ (default: arm0)")
@@ -414,6 +428,9 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         help="take part in a running lockstep from this tick (default: tick 0, "
                         "or arbiter.join_ahead_ticks after the newest tick handled when the "
                         "episode has begun); refused if a stage has handled it already")
+    parser.add_argument("--restarts", type=int, default=0, metavar="N",
+                        help="how many times the launcher has started this agent again, for "
+                        "`tendril top` (default: 0)")
     parser.add_argument("--drop", metavar="AGENT:KEY@TICK,...", default="",
                         help="fault injection, for tests of the lockstep's healing: leave out "
                         "the first sending of these messages, as a lossy link would "

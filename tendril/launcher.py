@@ -544,8 +544,9 @@ class Launcher:
         child.starts += 1
         child.was_live = False
         resume = ["--resume"] if child.starts > 1 or self.resuming else []
+        restarts = ["--restarts", str(child.starts - 1)] if child.starts > 1 else []
         episode = ["--run-dir", str(self.out), "--config", str(self.config_path)]
-        argv = [*child.argv, *episode, *resume]
+        argv = [*child.argv, *episode, *resume, *restarts]
         env = {LAUNCHED_ENV: "1", **child.env}
         child.proc = None
         if self.zygote is not None and child.module in FORKED:

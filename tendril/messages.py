@@ -211,6 +211,14 @@ class AgentInfo(Message, kw_only=True):
     """The config keys (`controller.restore_mm`) it takes while it runs (`param/set`)."""
     command: str = ""
     """How it was started, as one would type it again: `python -m MODULE ARGS`."""
+    cpu_s: Finite = 0.0
+    """CPU seconds its process has used (composed agents share a process: the same)."""
+    rss_mb: Finite = 0.0
+    """Its process's resident memory, MB (0 where the system does not say)."""
+    behind: int = 0
+    """Messages that have come for it and wait to be handled: how far it is behind."""
+    restarts: int = 0
+    """How many times its launcher has started it again (`--restarts`)."""
 
 
 class EpisodeBegin(Message, kw_only=True):

@@ -305,6 +305,11 @@ class Inbox:
         with self._lock:
             self._waiting.clear()
 
+    def waiting(self) -> int:
+        """How many messages wait, of every key."""
+        with self._lock:
+            return sum(self._waiting.values())
+
     def overflowed(self) -> dict[str, int]:
         """Per key, how many were not taken since the last call."""
         with self._lock:

@@ -63,6 +63,11 @@ def key_expression(text: str) -> zenoh.KeyExpr:
                          "motor/goal, pull/* or ** (tendril keys lists the keys)") from None
 
 
+def complete_keys(prefix: str, **_: object) -> list[str]:
+    """Shell completion (argcomplete) of a key argument: the protocol's keys."""
+    return [key.expr for key in PROTOCOL if key.expr.startswith(prefix)]
+
+
 def matching(text: str) -> list[keys.Key]:
     """The keys of the protocol that the relative key expression `text` intersects;
     UsageError when there is none."""

@@ -9,7 +9,7 @@ import threading
 import zenoh
 
 from tendril import keys
-from tendril.cli import HELP_FORMAT, message_key, published, reader_gone
+from tendril.cli import HELP_FORMAT, complete_keys, message_key, published, reader_gone
 from tendril.messages import BadPayload, as_dict, decode
 
 HELP = """\
@@ -28,7 +28,8 @@ message's fields}. KEY is relative to tendril/<arm>/ and may be a Zenoh key expr
 def register(verbs: argparse._SubParsersAction, network: argparse.ArgumentParser) -> None:
     e = verbs.add_parser("echo", help="print the decoded messages of a key", parents=[network],
                          description=HELP, formatter_class=HELP_FORMAT)
-    e.add_argument("key", help="relative key expression, e.g. motor/goal or pull/*")
+    key = e.add_argument("key", help="relative key expression, e.g. motor/goal or pull/*")
+    key.completer = complete_keys  # argcomplete: the protocol's keys
     e.add_argument("--count", type=int, help="stop after this many messages")
     e.add_argument("--duration", type=float, help="stop after this many seconds")
     e.set_defaults(run=_echo, prepare=lambda args: published(args.key))

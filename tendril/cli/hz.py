@@ -13,7 +13,7 @@ from collections import Counter, deque
 import zenoh
 
 from tendril import keys
-from tendril.cli import HELP_FORMAT, UsageError, published
+from tendril.cli import HELP_FORMAT, UsageError, complete_keys, published
 from tendril.lockstep import publisher
 
 HELP = """\
@@ -35,7 +35,8 @@ UNNAMED = "?"
 def register(verbs: argparse._SubParsersAction, network: argparse.ArgumentParser) -> None:
     h = verbs.add_parser("hz", help="print the message rate of a key once a second",
                          parents=[network], description=HELP, formatter_class=HELP_FORMAT)
-    h.add_argument("key", help="relative key expression, e.g. sensor/proximity or pull/*")
+    key = h.add_argument("key", help="relative key expression, e.g. sensor/proximity or pull/*")
+    key.completer = complete_keys  # argcomplete: the protocol's keys
     h.add_argument("--window", type=float, default=2.0,
                    help="averaging window in seconds (default: %(default)s)")
     h.add_argument("--count", type=int, help="stop after this many messages")

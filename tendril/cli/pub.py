@@ -11,7 +11,7 @@ import msgspec
 import zenoh
 
 from tendril import keys
-from tendril.cli import HELP_FORMAT, UsageError, key_expression, published
+from tendril.cli import HELP_FORMAT, UsageError, complete_keys, key_expression, published
 from tendril.messages import BadPayload, Message, as_dict, decode, encode
 
 HELP = """\
@@ -32,7 +32,8 @@ publishers (the arbiter's inputs, in lockstep): pub just publishes.
 def register(verbs: argparse._SubParsersAction, network: argparse.ArgumentParser) -> None:
     p = verbs.add_parser("pub", help="publish a message given as JSON", parents=[network],
                          description=HELP, formatter_class=HELP_FORMAT)
-    p.add_argument("key", help="relative concrete key, e.g. phase or pull/wiggle")
+    key = p.add_argument("key", help="relative concrete key, e.g. phase or pull/wiggle")
+    key.completer = complete_keys  # argcomplete: the protocol's keys
     p.add_argument("message", metavar="JSON", help="the message's fields as a JSON object")
     p.add_argument("--count", type=int, default=1,
                    help="how many times to send it, 0 until Ctrl-C (default: %(default)s)")

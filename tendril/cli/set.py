@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import threading
 import time
@@ -31,10 +32,19 @@ not the same episode as the seed's.
 """
 
 
+def complete_config_keys(prefix: str, **_: object) -> list[str]:
+    """Shell completion (argcomplete) of a dotted config key."""
+    defaults = config.Config()
+    return [dotted for section in dataclasses.fields(defaults)
+            for field in dataclasses.fields(getattr(defaults, section.name))
+            if (dotted := f"{section.name}.{field.name}").startswith(prefix)]
+
+
 def register(verbs: argparse._SubParsersAction, network: argparse.ArgumentParser) -> None:
     s = verbs.add_parser("set", help="change a config value while the agents run",
                          parents=[network], description=HELP, formatter_class=HELP_FORMAT)
-    s.add_argument("key", help="dotted config key, e.g. controller.restore_mm")
+    key = s.add_argument("key", help="dotted config key, e.g. controller.restore_mm")
+    key.completer = complete_config_keys  # argcomplete: the config's keys
     s.add_argument("value", help="the new value in TOML (a bare word is a string)")
     s.add_argument("--timeout", type=float, default=2.0,
                    help="seconds to wait for the agents' answers (default: %(default)s)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import subprocess
 import sys
@@ -334,3 +335,20 @@ def test_every_verb_has_help_with_an_example(verb):
     assert "--connect ENDPOINT" in run.stdout and "--arm ARM" in run.stdout
     listing = tendril("--help").stdout
     assert re.search(rf"^    {verb} +\S", listing, re.M), listing
+
+
+@pytest.mark.parametrize(("line", "offered"), [
+    ("tendril ec", {"echo"}), ("tendril echo mot", {"motor/goal", "motor/state"}),
+    ("tendril set controller.rest", {"controller.restore_mm"}),
+    ("tendril logs --si", {"--since"})])
+def test_the_shell_completes_verbs_flags_keys_and_config_keys(tmp_path, line, offered):
+    """argcomplete's protocol, as bash's `complete` drives it (register-python-argcomplete):
+    the line so far in COMP_LINE, the completions written back."""
+    out = tmp_path / "completions"
+    done = subprocess.run([sys.executable, "-m", "tendril"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=30,
+                          env={**os.environ, "_ARGCOMPLETE": "1", "_ARGCOMPLETE_IFS": "\v",
+                               "COMP_LINE": line, "COMP_POINT": str(len(line)),
+                               "_ARGCOMPLETE_STDOUT_FILENAME": str(out)})
+    assert done.returncode == 0, done.stderr
+    assert {c.strip() for c in out.read_text().split("\v")} == offered  # one: "echo "
