@@ -99,20 +99,23 @@ class Protocol:
                 for variant, mine in zip(self.variants, own, strict=True)
                 for values in itertools.product(*(self.sweep[n] for n in names))]
 
-    def shares(self) -> dict[tuple[str, ...], tuple[str, ...]]:
+    def shares(self) -> dict[tuple[str, ...], tuple[tuple[str, ...], tuple[str, ...]]]:
         """Of each sweep point that runs only some strategies, its settings (as a trial's)
-        against those of the point its others are taken from: its variant's `others_from`
-        at the same sweep values."""
+        against (the settings of the point its others are taken from, those strategies):
+        its variant's `others_from` at the same sweep values."""
         names = list(self.sweep)
-        found = {}
         sources = self.others_from or range(len(self.variants))
-        for v, (variant, source) in enumerate(zip(self.variants, sources, strict=True)):
-            if source == v:
+        own = self.variant_strategies or (None,) * len(self.variants)
+        found = {}
+        for v, (variant, source, mine) in enumerate(zip(self.variants, sources, own,
+                                                        strict=True)):
+            if source == v or mine is None:
                 continue
+            others = tuple(s for s in self.strategies if s not in mine)
             for values in itertools.product(*(self.sweep[n] for n in names)):
                 swept = dict(zip(names, values, strict=True))
-                found[self._settings({**variant, **swept})] = self._settings(
-                    {**self.variants[source], **swept})
+                found[self._settings({**variant, **swept})] = (
+                    self._settings({**self.variants[source], **swept}), others)
         return found
 
     def point_labels(self) -> dict[tuple[str, ...], str]:

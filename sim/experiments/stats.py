@@ -139,15 +139,19 @@ def paired(first: Sequence[float], second: Sequence[float]) -> Paired | None:
     return Paired(s, p)
 
 
-def shared(rows: list[dict], shares: dict[tuple[str, ...], tuple[str, ...]]) -> list[dict]:
+Shares = dict[tuple[str, ...], tuple[tuple[str, ...], tuple[str, ...]]]
+"""A point's settings -> (the settings of the point it takes trials from, of which
+strategies): sim.experiments.protocol.Protocol.shares."""
+
+
+def shared(rows: list[dict], shares: Shares) -> list[dict]:
     """`rows` with, at each sweep point of `shares` (a variant's `strategies`: its settings
-    reach only those it runs), the trials of the strategies it did not run taken from the
+    reach only those it runs), the trials of the strategies it does not run taken from the
     point `shares` names, marked `shared_from` with that point's settings."""
     more = []
-    for point, source in shares.items():
-        ran = {r["strategy"] for r in rows if tuple(r["settings"]) == point}
+    for point, (source, strategies) in shares.items():
         more += [{**r, "settings": list(point), "shared_from": r["settings"]}
-                 for r in rows if tuple(r["settings"]) == source and r["strategy"] not in ran]
+                 for r in rows if tuple(r["settings"]) == source and r["strategy"] in strategies]
     return rows + more
 
 

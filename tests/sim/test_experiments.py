@@ -342,8 +342,8 @@ def test_a_variant_of_some_strategies_takes_the_others_from_an_earlier_one_of_al
     assert chosen.shares() == {
         ("controller.rotations=1", "controller.growth=false", "controller.contact_mm=4.0",
          f"controller.restore_mm={mm}"):
-        ("controller.rotations=1", "controller.growth=false", f"controller.restore_mm={mm}")
-        for mm in ("2.0", "3.0")}
+        (("controller.rotations=1", "controller.growth=false", f"controller.restore_mm={mm}"),
+         ("proportional",)) for mm in ("2.0", "3.0")}
     assert [s.strategy for s in chosen.trial_specs()[-2:]] == ["off", "off"]
 
 
