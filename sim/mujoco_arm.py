@@ -19,8 +19,12 @@ at a section's top plate it crosses from that section's offset to the next one's
 tendril.kinematics (K1). One position actuator per tendon sets its length to the taut
 rest length minus the pull, and can only pull: force in [-F, 0], F the servo's torque at
 motors.current_limit_ma on motors.spool_radius_mm (sim.servo_model's XM430-W210-R torque
-constant). The targets are fixed rigid spheres the arm's links collide with; the three
-VL53L0X are bundles of rays that see only the targets (`ranges_mm`).
+constant). With `mujoco.hole_friction` the tendons rub in the holes: each has, beside
+its actuated path, its path from every hole it slides through to its anchor, whose dry
+friction loss is that hole's capstan loss, set as the tension and the wrap change
+(`PhysicalArm._hole_friction`). The targets are fixed rigid spheres the arm's links
+collide with; the three VL53L0X are bundles of rays that see only the targets
+(`ranges_mm`).
 """
 
 from __future__ import annotations
