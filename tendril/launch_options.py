@@ -21,8 +21,11 @@ MODULES = {
     "dynamixel": "drivers.dynamixel",
     "proximity": "drivers.proximity",
     "rerun_bridge": "agents.rerun_bridge",
+    "foxglove_bridge": "agents.foxglove_bridge",
     **{name: f"agents.{name}" for name in BEHAVIOURS},
 }
+BRIDGES = ("rerun_bridge", "foxglove_bridge")
+"""The views of the network, composed with no other (`--compose all` leaves them out)."""
 
 
 class LaunchError(RuntimeError):
@@ -132,6 +135,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="the web viewer's HTTP port for --rerun serve (default: 9090); the page "
                    "and the gRPC server listen on --rerun-url's host: 127.0.0.1 this machine "
                    "only, 0.0.0.0 (the URL printed names this machine) other machines too")
+    p.add_argument("--foxglove", action="store_true",
+                   help="also run the Foxglove bridge: a Foxglove WebSocket server that Foxglove "
+                   "or Lichtblick open live (Open connection, ws://127.0.0.1:8765): every key, "
+                   "the arm in 3D, the tunable keys as parameters, estop")
+    p.add_argument("--foxglove-port", type=int, metavar="PORT",
+                   help="the Foxglove bridge's port (default: 8765)")
     p.add_argument("--record", action="store_true",
                    help="record every message of the arm's keys into <out>/network.mcap (MCAP, "
                    "which Foxglove and Rerun open), with the run's config, for `--replay` or "
@@ -149,9 +158,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def select(mode: str, only: str | None, without: str | None, add: str) -> dict[str, str]:
+def select(mode: str, only: str | None, without: str | None, add: str,
+           foxglove: bool = False) -> dict[str, str]:
     """name -> module of the agents this launcher runs."""
-    names = list(MODES[mode])
+    names = [*MODES[mode], *(["foxglove_bridge"] if foxglove else [])]
     for flag, given in (("--only", only), ("--without", without)):
         unknown = sorted(set(split_names(given)) - set(MODULES))
         if unknown:
@@ -178,7 +188,7 @@ def composition(given: str, agents: dict[str, str], last: str | None, secure: bo
                           "which the secure router's access control cannot tell apart; run "
                           "without --compose in secure mode")
     if names == ["all"]:
-        names = [n for n in agents if n != "rerun_bridge"]
+        names = [n for n in agents if n not in BRIDGES]
     if unknown := sorted(set(names) - set(agents)):
         raise LaunchError(f"--compose: {', '.join(unknown)} not among the agents of this "
                           f"launcher ({', '.join(agents)})")

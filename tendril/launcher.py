@@ -131,7 +131,7 @@ class Launcher:
         self.root = Path(args.out or Path("runs") / run_id)
         """The run folder; with several episodes each has its folder in it (`episode`)."""
         self.agents = select("emulate" if self.emulate else args.mode, args.only, args.without,
-                             args.add)
+                             args.add, args.foxglove)
         self.names = set(self.agents)
         self.several = args.episodes != 1 and bool({"sim", "proximity"} & self.names)
         """Episodes one after another, each in its folder: a launcher that runs the arm or
@@ -147,6 +147,9 @@ class Launcher:
             self.settings["sim.placement"] = index
         self.arm = args.arm or base.network.arm
         self.secure = base.security.enabled
+        if self.secure and args.foxglove:
+            raise LaunchError("--foxglove: the Foxglove bridge is no identity of secure mode's "
+                              "access control (docs/security.md); run it without --secure")
         self.listen = args.listen or ("tls" if self.secure else "tcp") + "/127.0.0.1:7447"
         self.endpoint = args.connect or _local(self.listen)
         lockstep_sim = args.mode == "sim" and base.sim.lockstep
@@ -292,7 +295,9 @@ class Launcher:
             bridge += ["--rerun-url", self.args.rerun_url]
         if self.args.rerun_web_port:
             bridge += ["--web-port", str(self.args.rerun_web_port)]
-        own = {"rerun_bridge": bridge}  # flags for one agent only
+        own = {"rerun_bridge": bridge,  # flags for one agent only
+               "foxglove_bridge": ["--port", str(self.args.foxglove_port)]
+               if self.args.foxglove_port else []}
         env = {}
         if self.emulate:
             own["proximity"] = ["--bus-factory", "sim.i2c_link:connect"]

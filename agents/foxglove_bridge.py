@@ -1,0 +1,276 @@
+"""The Foxglove bridge: the arm's network live in Foxglove or Lichtblick (docs/protocol.md,
+Agents), on the Foxglove SDK's WebSocket server (subprotocol `foxglove.sdk.v1`).
+
+- Every key of the arm is a channel of JSON messages with its message's JSON schema:
+  the protocol's keys from the start, a wildcard's (`pull/<behaviour>`, `log/<agent>`)
+  once heard. A payload that does not decode is dropped and counted, as in every agent.
+- `scene`: the arm in 3D (foxglove.SceneUpdate, in metres, frame `base`): the backbone
+  and the targets of `sim/truth` (on hardware the arm model's backbone from `motor/state`),
+  and the three sensors' rays out to their range, from the model's sensor poses at the
+  motors' pulls and `sensor/proximity`.
+- The live agents' tunable keys are the server's parameters: one set from a client goes
+  out as `param/set`, which the agent that takes it answers (`param/changed`) and logs.
+- `estop` is a channel a client may publish to: an Estop as JSON, put on the arm's `estop`.
+
+Everything it serves, the scene too, also goes to `<run dir>/foxglove.mcap` (the SDK's MCAP
+writer), a recording that Foxglove and Lichtblick open with the arm in 3D.
+
+As the Rerun bridge it stays out of the loop's way: Zenoh keeps what comes in a ring that
+the main thread drains every FLUSH_S, and what a client sends waits for that round too.
+Opt-in: `launch.py --foxglove`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import foxglove
+import msgspec
+import numpy as np
+import zenoh
+from foxglove import Capability, Parameter
+from foxglove.messages import (
+    Color,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Point3,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    SpherePrimitive,
+    Vector3,
+)
+
+from tendril import config, keys, kinematics
+from tendril.agent import Agent, every
+from tendril.cli import message_key
+from tendril.cli.agents import list_agents
+from tendril.messages import (
+    BadPayload,
+    Estop,
+    Message,
+    MotorState,
+    ParamChanged,
+    ParamSet,
+    Proximity,
+    SimTruth,
+    decode,
+)
+
+FLUSH_S = 0.1
+"""How often the main thread takes what has come: the scene is drawn as often."""
+QUEUE_MAX = 20_000
+"""Messages that may wait for the main thread; when more come, Zenoh lets the oldest go."""
+DEFAULT_PORT = 8765
+"""The Foxglove WebSocket protocol's usual port."""
+RECORDING = "foxglove.mcap"
+"""In the run folder: everything served, as MCAP."""
+SCENE = "scene"
+SHAPED = (keys.SIM_TRUTH.expr, keys.MOTOR_STATE.expr, keys.SENSOR_PROXIMITY.expr)
+"""The keys the scene is drawn from."""
+FRAME = "base"
+M_PER_MM = 1e-3
+ARM, MODEL, TARGET, RAY = (Color(r=1.0, g=0.55, b=0.1, a=1.0), Color(r=0.2, g=0.5, b=1.0, a=1.0),
+                           Color(r=0.9, g=0.3, b=0.2, a=0.6), Color(r=0.2, g=0.8, b=0.3, a=1.0))
+
+
+def schema_of(message: type[Message]) -> dict[str, Any]:
+    """The JSON schema of `message`'s JSON (msgspec's), its object at the top, as Foxglove
+    takes it (msgspec puts a reference there)."""
+    found = msgspec.json.schema(message)
+    defs = found["$defs"]
+    return {**defs[found["$ref"].rsplit("/", 1)[-1]], "$defs": defs}
+
+
+def points(mm: np.ndarray) -> list[Point3]:
+    return [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in np.asarray(mm) * M_PER_MM]
+
+
+class FoxgloveBridge(Agent):
+    """Serve the arm's whole network to Foxglove: channels, the 3D scene, parameters, estop."""
+
+    publishes = (keys.ESTOP, keys.PARAM_SET)
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--host", default="127.0.0.1",
+                            help="where the server listens: 127.0.0.1 this machine only, "
+                            "0.0.0.0 other machines too (default: %(default)s)")
+        parser.add_argument("--port", type=int, default=DEFAULT_PORT,
+                            help="the server's port (default: %(default)s)")
+
+    server = None
+    recording = None
+
+    def setup(self) -> None:
+        self.prefix_len = len(keys.prefix(self.arm)) + 1
+        self.inbox = self.session.declare_subscriber(f"{keys.prefix(self.arm)}/**",
+                                                     zenoh.handlers.RingChannel(QUEUE_MAX))
+        self.channels: dict[str, foxglove.Channel] = {
+            key.expr: foxglove.Channel(key.expr, schema=schema_of(key.message))
+            for key in keys.ALL if not key.queryable and "*" not in key.expr}
+        self.scene = foxglove.channels.SceneUpdateChannel(SCENE)
+        self.asked: deque[ParamSet | tuple[str | None, bytes]] = deque()
+        """What clients sent, for the main thread: parameters set, and (topic, data) of a
+        message on a client channel."""
+        self.client_topics: dict[int, str] = {}
+        self.values: dict[str, Any] = {}
+        """The tunable keys' values as the agents last said (`param/changed`)."""
+        self.newest: dict[str, Any] = {}
+        """The newest message of each key the scene is drawn from (SHAPED)."""
+        self.lock = threading.Lock()
+        path = Path(self.args.run_dir) / RECORDING
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.recording = foxglove.open_mcap(path, allow_overwrite=True)
+        self.server = foxglove.start_server(
+            name=f"tendril {self.arm}", host=self.args.host, port=self.args.port,
+            capabilities=[Capability.Parameters, Capability.ClientPublish],
+            supported_encodings=["json"], server_listener=_Listener(self))
+        self.log.info("Foxglove: open ws://%s:%d in Foxglove or Lichtblick (Open connection, "
+                      "Foxglove WebSocket)", self.args.host, self.server.port)
+
+    def teardown(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+        if self.recording is not None:
+            self.recording.close()
+
+    # what clients ask, on the server's threads: kept for the main thread
+
+    def parameters(self) -> list[Parameter]:
+        tunable = sorted({k for a in list_agents(self.session, self.arm) for k in a.tunable})
+        with self.lock:
+            return [Parameter(k, value=self.values.get(k, _plain(config.value_of(self.cfg, k))))
+                    for k in tunable]
+
+    def ask(self, what: ParamSet | tuple[str | None, bytes]) -> None:
+        with self.lock:
+            self.asked.append(what)
+
+    # the main thread
+
+    @every(FLUSH_S)
+    def drain(self) -> None:
+        with self.lock:
+            asked, self.asked = list(self.asked), deque()
+        for what in asked:
+            if isinstance(what, ParamSet):
+                self.publish(keys.PARAM_SET, what)
+            else:
+                self.client_message(*what)
+        for _ in range(QUEUE_MAX):
+            if (sample := self.inbox.try_recv()) is None:
+                break
+            self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
+        self.draw()
+
+    def client_message(self, topic: str | None, data: bytes) -> None:
+        """A client's message: an Estop as JSON on `estop` goes on the arm's; anything else
+        is dropped and counted."""
+        if topic != keys.ESTOP.expr:
+            self.drop(f"client/{topic}", "a client's message on a channel that takes none "
+                      f"(only {keys.ESTOP.expr} does)")
+            return
+        try:
+            self.publish(keys.ESTOP, msgspec.json.decode(data, type=Estop))
+        except (msgspec.ValidationError, msgspec.DecodeError) as e:
+            self.drop(keys.ESTOP.expr, f"a client's estop that is not an Estop: {e}")
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        found = message_key(key)
+        if found is None or found.queryable:
+            return
+        if len(payload) > self.cfg.network.max_payload_bytes:
+            self.drop(key, f"{len(payload)} bytes, above network.max_payload_bytes; not read")
+            return
+        try:
+            msg = decode(found.message, payload)
+        except BadPayload as e:
+            self.drop(key, str(e))
+            return
+        if key in SHAPED:
+            self.newest[key] = msg
+        elif isinstance(msg, ParamChanged) and not msg.refused:
+            with self.lock:
+                self.values[msg.key] = _plain(config.parse_value(msg.value))
+        channel = self.channels.get(key)
+        if channel is None:
+            channel = self.channels[key] = foxglove.Channel(key, schema=schema_of(found.message))
+        channel.log(msgspec.json.encode(msg))
+
+    def draw(self) -> None:
+        """The scene of the newest truth, motors' state and reading."""
+        truth: SimTruth | None = self.newest.get(keys.SIM_TRUTH.expr)
+        state: MotorState | None = self.newest.get(keys.MOTOR_STATE.expr)
+        reading: Proximity | None = self.newest.get(keys.SENSOR_PROXIMITY.expr)
+        lines, spheres = [], []
+        if truth is not None:
+            lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.004,
+                                       points=points(truth.backbone_mm), color=ARM))
+            spheres += [_sphere(t.center_mm, 2 * t.radius_mm) for t in truth.targets]
+        if state is not None:
+            model = kinematics.forward(state.pull_mm, self.cfg.robot, self.cfg.sensors)
+            if truth is None:
+                lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip,
+                                           thickness=0.004, points=points(model.backbone_mm),
+                                           color=MODEL))
+            if reading is not None:
+                rays = [(o, o + a * r) for o, a, r in zip(
+                    model.sensor_origin_mm, model.sensor_axis, reading.range_mm, strict=True)
+                    if r is not None]
+                if rays:
+                    lines.append(LinePrimitive(type=LinePrimitiveLineType.LineList,
+                                               thickness=0.002, color=RAY,
+                                               points=points(np.vstack([np.vstack(r)
+                                                                        for r in rays]))))
+        if lines or spheres:
+            self.scene.log(SceneUpdate(entities=[SceneEntity(
+                frame_id=FRAME, id="arm", lines=lines, spheres=spheres)]))
+
+
+def _sphere(center_mm: Any, diameter_mm: float) -> SpherePrimitive:
+    d = diameter_mm * M_PER_MM
+    c = np.asarray(center_mm) * M_PER_MM
+    return SpherePrimitive(pose=Pose(position=Vector3(x=float(c[0]), y=float(c[1]),
+                                                      z=float(c[2])),
+                                     orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                           size=Vector3(x=d, y=d, z=d), color=TARGET)
+
+
+def _plain(value: Any) -> Any:
+    """A config value as a Foxglove parameter takes it: a list for a tuple."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+class _Listener(foxglove.ServerListener):
+    """The server's callbacks, on its threads, handed to the bridge."""
+
+    def __init__(self, bridge: FoxgloveBridge) -> None:
+        self.bridge = bridge
+
+    def on_get_parameters(self, client, param_names, request_id=None) -> list[Parameter]:
+        found = self.bridge.parameters()
+        return [p for p in found if not param_names or p.name in param_names]
+
+    def on_set_parameters(self, client, parameters, request_id=None) -> list[Parameter]:
+        for p in parameters:
+            self.bridge.ask(ParamSet(key=p.name, value=config.toml_value(_plain(p.get_value()))))
+        return parameters
+
+    def on_client_advertise(self, client, channel) -> None:
+        self.bridge.client_topics[channel.id] = channel.topic
+
+    def on_client_unadvertise(self, client, client_channel_id) -> None:
+        self.bridge.client_topics.pop(client_channel_id, None)
+
+    def on_message_data(self, client, client_channel_id, data) -> None:
+        self.bridge.ask((self.bridge.client_topics.get(client_channel_id), bytes(data)))
+
+
+if __name__ == "__main__":
+    FoxgloveBridge.main()
