@@ -26,7 +26,7 @@ import argparse
 import threading
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import foxglove
 import msgspec
@@ -104,21 +104,15 @@ class FoxgloveBridge(Agent):
         parser.add_argument("--port", type=int, default=DEFAULT_PORT,
                             help="the server's port (default: %(default)s)")
 
-    server = None
     recording = None
 
     def setup(self) -> None:
         self.prefix_len = len(keys.prefix(self.arm)) + 1
         self.inbox = self.session.declare_subscriber(f"{keys.prefix(self.arm)}/**",
                                                      zenoh.handlers.RingChannel(QUEUE_MAX))
-        self.channels: dict[str, foxglove.Channel] = {
-            key.expr: foxglove.Channel(key.expr, schema=schema_of(key.message))
-            for key in keys.ALL if not key.queryable and "*" not in key.expr}
-        self.scene = foxglove.channels.SceneUpdateChannel(SCENE)
         self.asked: deque[ParamSet | tuple[str | None, bytes]] = deque()
         """What clients sent, for the main thread: parameters set, and (topic, data) of a
         message on a client channel."""
-        self.client_topics: dict[int, str] = {}
         self.values: dict[str, Any] = {}
         """The tunable keys' values as the agents last said (`param/changed`)."""
         self.newest: dict[str, Any] = {}
@@ -127,16 +121,12 @@ class FoxgloveBridge(Agent):
         path = Path(self.args.run_dir) / RECORDING
         path.parent.mkdir(parents=True, exist_ok=True)
         self.recording = foxglove.open_mcap(path, allow_overwrite=True)
-        self.server = foxglove.start_server(
-            name=f"tendril {self.arm}", host=self.args.host, port=self.args.port,
-            capabilities=[Capability.Parameters, Capability.ClientPublish],
-            supported_encodings=["json"], server_listener=_Listener(self))
+        self.served = _Served.on(self.args.host, self.args.port, self.arm)
+        self.served.listener.bridge = self
         self.log.info("Foxglove: open ws://%s:%d in Foxglove or Lichtblick (Open connection, "
-                      "Foxglove WebSocket)", self.args.host, self.server.port)
+                      "Foxglove WebSocket)", self.args.host, self.served.server.port)
 
     def teardown(self) -> None:
-        if self.server is not None:
-            self.server.stop()
         if self.recording is not None:
             self.recording.close()
 
@@ -198,10 +188,7 @@ class FoxgloveBridge(Agent):
         elif isinstance(msg, ParamChanged) and not msg.refused:
             with self.lock:
                 self.values[msg.key] = _plain(config.parse_value(msg.value))
-        channel = self.channels.get(key)
-        if channel is None:
-            channel = self.channels[key] = foxglove.Channel(key, schema=schema_of(found.message))
-        channel.log(msgspec.json.encode(msg))
+        self.served.channel(key, found.message).log(msgspec.json.encode(msg))
 
     def draw(self) -> None:
         """The scene of the newest truth, motors' state and reading."""
@@ -229,7 +216,7 @@ class FoxgloveBridge(Agent):
                                                points=points(np.vstack([np.vstack(r)
                                                                         for r in rays]))))
         if lines or spheres:
-            self.scene.log(SceneUpdate(entities=[SceneEntity(
+            self.served.scene.log(SceneUpdate(entities=[SceneEntity(
                 frame_id=FRAME, id="arm", lines=lines, spheres=spheres)]))
 
 
@@ -247,29 +234,64 @@ def _plain(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
-class _Listener(foxglove.ServerListener):
-    """The server's callbacks, on its threads, handed to the bridge."""
+class _Served:
+    """The server and its channels: one per process and port, kept from episode to episode
+    (each episode's bridge takes it over), so that a client stays connected across
+    `--episodes`; stopped when the process ends."""
 
-    def __init__(self, bridge: FoxgloveBridge) -> None:
-        self.bridge = bridge
+    served: ClassVar[dict[tuple[str, int], _Served]] = {}
+
+    def __init__(self, host: str, port: int, arm: str) -> None:
+        self.listener = _Listener()
+        self.channels = {key.expr: foxglove.Channel(key.expr, schema=schema_of(key.message))
+                         for key in keys.ALL if not key.queryable and "*" not in key.expr}
+        self.scene = foxglove.channels.SceneUpdateChannel(SCENE)
+        self.server = foxglove.start_server(
+            name=f"tendril {arm}", host=host, port=port, server_listener=self.listener,
+            capabilities=[Capability.Parameters, Capability.ClientPublish],
+            supported_encodings=["json"])
+
+    @classmethod
+    def on(cls, host: str, port: int, arm: str) -> _Served:
+        if (host, port) not in cls.served:
+            cls.served[(host, port)] = cls(host, port, arm)
+        return cls.served[(host, port)]
+
+    def channel(self, key: str, message: type[Message]) -> foxglove.Channel:
+        """The channel of the concrete relative `key` (a wildcard's, made when first heard)."""
+        if key not in self.channels:
+            self.channels[key] = foxglove.Channel(key, schema=schema_of(message))
+        return self.channels[key]
+
+
+class _Listener(foxglove.ServerListener):
+    """The server's callbacks, on its threads, handed to the episode's bridge (none between
+    episodes: a client's request then is let go)."""
+
+    def __init__(self) -> None:
+        self.bridge: FoxgloveBridge | None = None
+        self.client_topics: dict[int, str] = {}
 
     def on_get_parameters(self, client, param_names, request_id=None) -> list[Parameter]:
-        found = self.bridge.parameters()
+        found = self.bridge.parameters() if self.bridge else []
         return [p for p in found if not param_names or p.name in param_names]
 
     def on_set_parameters(self, client, parameters, request_id=None) -> list[Parameter]:
         for p in parameters:
-            self.bridge.ask(ParamSet(key=p.name, value=config.toml_value(_plain(p.get_value()))))
+            if self.bridge:
+                self.bridge.ask(ParamSet(key=p.name,
+                                         value=config.toml_value(_plain(p.get_value()))))
         return parameters
 
     def on_client_advertise(self, client, channel) -> None:
-        self.bridge.client_topics[channel.id] = channel.topic
+        self.client_topics[channel.id] = channel.topic
 
     def on_client_unadvertise(self, client, client_channel_id) -> None:
-        self.bridge.client_topics.pop(client_channel_id, None)
+        self.client_topics.pop(client_channel_id, None)
 
     def on_message_data(self, client, client_channel_id, data) -> None:
-        self.bridge.ask((self.bridge.client_topics.get(client_channel_id), bytes(data)))
+        if self.bridge:
+            self.bridge.ask((self.client_topics.get(client_channel_id), bytes(data)))
 
 
 if __name__ == "__main__":

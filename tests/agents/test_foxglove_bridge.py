@@ -45,6 +45,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def watch(probe: Path, port: int, seconds: float, **more: object) -> list[dict]:
+    """The probe's events, connected to the bridge on `port` for `seconds`."""
+    ask = {"url": f"ws://127.0.0.1:{port}", "subprotocol": SUBPROTOCOL, "seconds": seconds,
+           **more}
+    seen = subprocess.run(["node", str(probe), json.dumps(ask)], cwd=probe.parent,
+                          capture_output=True, text=True, timeout=seconds + 60)
+    assert seen.returncode == 0, seen.stderr
+    events = [json.loads(line) for line in seen.stdout.splitlines()]
+    assert events[-1] == {"done": True} and not [e for e in events if "error" in e], events
+    return events
+
+
 def test_a_foxglove_client_sees_every_key_the_arm_in_3d_sets_a_parameter_and_estops(
         probe, tmp_path):
     port, out = free_port(), tmp_path / "run"
@@ -53,14 +65,8 @@ def test_a_foxglove_client_sees_every_key_the_arm_in_3d_sets_a_parameter_and_est
                       "--set", "controller.rotations=6")
     try:
         launcher.wait_line("agents live", timeout_s=60)
-        ask = {"url": f"ws://127.0.0.1:{port}", "subprotocol": SUBPROTOCOL, "seconds": 6,
-               "set": {"name": "controller.restore_mm", "value": 3.5},
-               "estop": "from a Foxglove client"}
-        seen = subprocess.run(["node", str(probe), json.dumps(ask)], cwd=probe.parent,
-                              capture_output=True, text=True, timeout=60)
-        assert seen.returncode == 0, seen.stderr
-        events = [json.loads(line) for line in seen.stdout.splitlines()]
-        assert events[-1] == {"done": True} and not [e for e in events if "error" in e], events
+        events = watch(probe, port, 6, set={"name": "controller.restore_mm", "value": 3.5},
+                       estop="from a Foxglove client")
         code = launcher.wait(120)
     finally:
         launcher.stop()
@@ -91,3 +97,20 @@ def test_a_foxglove_client_sees_every_key_the_arm_in_3d_sets_a_parameter_and_est
     assert topics["sim/truth"].encoding == "jsonschema"
     assert json.loads(topics["sim/truth"].data)["title"] == "SimTruth"
     assert scenes > 10
+
+
+def test_one_client_watches_every_episode_of_a_run(probe, tmp_path):
+    """The server stays up from episode to episode (`--episodes 2`): a client connected
+    before the first is sent the scene and the result of both."""
+    port = free_port()
+    launcher = Launch("--sim", "--listen", free_endpoint(), "--out", str(tmp_path / "run"),
+                      "--without", "rerun_bridge", "--foxglove", "--foxglove-port", str(port),
+                      "--episodes", "2", "--set", "controller.rotations=2")
+    try:
+        launcher.wait_line("Foxglove: open ws://", timeout_s=60)
+        events = watch(probe, port, 90, until={"topic": "episode/result", "count": 2})
+        assert launcher.wait(60) == 0, launcher.output()
+    finally:
+        launcher.stop()
+    counts = next(e["counts"] for e in events if "counts" in e)
+    assert counts["episode/result"] == 2 and counts["scene"] > 20, counts
