@@ -4,10 +4,8 @@ Agents), on the Foxglove SDK's WebSocket server (subprotocol `foxglove.sdk.v1`).
 - Every key of the arm is a channel of JSON messages with its message's JSON schema:
   the protocol's keys from the start, a wildcard's (`pull/<behaviour>`, `log/<agent>`)
   once heard. A payload that does not decode is dropped and counted, as in every agent.
-- `scene`: the arm in 3D (foxglove.SceneUpdate, in metres, frame `base`): the backbone
-  and the targets of `sim/truth` (on hardware the arm model's backbone from `motor/state`),
-  and the three sensors' rays out to their range, from the model's sensor poses at the
-  motors' pulls and `sensor/proximity`.
+- `scene`: the arm in 3D (tendril.scene: the backbone, the targets, the sensors' rays),
+  drawn anew every round.
 - The live agents' tunable keys are the server's parameters: one set from a client goes
   out as `param/set`, which the agent that takes it answers (`param/changed`) and logs.
 - `estop` is a channel a client may publish to: an Estop as JSON, put on the arm's `estop`.
@@ -30,37 +28,15 @@ from typing import Any, ClassVar
 
 import foxglove
 import msgspec
-import numpy as np
 import zenoh
 from foxglove import Capability, Parameter
-from foxglove.messages import (
-    Color,
-    LinePrimitive,
-    LinePrimitiveLineType,
-    Point3,
-    Pose,
-    Quaternion,
-    SceneEntity,
-    SceneUpdate,
-    SpherePrimitive,
-    Vector3,
-)
 
-from tendril import config, keys, kinematics
+from tendril import config, keys, scene
 from tendril.agent import Agent, every
 from tendril.cli import message_key
 from tendril.cli.agents import list_agents
-from tendril.messages import (
-    BadPayload,
-    Estop,
-    Message,
-    MotorState,
-    ParamChanged,
-    ParamSet,
-    Proximity,
-    SimTruth,
-    decode,
-)
+from tendril.messages import BadPayload, Estop, Message, ParamChanged, ParamSet, decode
+from tendril.scene import Scene
 
 FLUSH_S = 0.1
 """How often the main thread takes what has come: the scene is drawn as often."""
@@ -70,25 +46,12 @@ DEFAULT_PORT = 8765
 """The Foxglove WebSocket protocol's usual port."""
 RECORDING = "foxglove.mcap"
 """In the run folder: everything served, as MCAP."""
-SCENE = "scene"
-SHAPED = (keys.SIM_TRUTH.expr, keys.MOTOR_STATE.expr, keys.SENSOR_PROXIMITY.expr)
-"""The keys the scene is drawn from."""
-FRAME = "base"
-M_PER_MM = 1e-3
-ARM, MODEL, TARGET, RAY = (Color(r=1.0, g=0.55, b=0.1, a=1.0), Color(r=0.2, g=0.5, b=1.0, a=1.0),
-                           Color(r=0.9, g=0.3, b=0.2, a=0.6), Color(r=0.2, g=0.8, b=0.3, a=1.0))
-
-
 def schema_of(message: type[Message]) -> dict[str, Any]:
     """The JSON schema of `message`'s JSON (msgspec's), its object at the top, as Foxglove
     takes it (msgspec puts a reference there)."""
     found = msgspec.json.schema(message)
     defs = found["$defs"]
     return {**defs[found["$ref"].rsplit("/", 1)[-1]], "$defs": defs}
-
-
-def points(mm: np.ndarray) -> list[Point3]:
-    return [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in np.asarray(mm) * M_PER_MM]
 
 
 class FoxgloveBridge(Agent):
@@ -115,8 +78,7 @@ class FoxgloveBridge(Agent):
         message on a client channel."""
         self.values: dict[str, Any] = {}
         """The tunable keys' values as the agents last said (`param/changed`)."""
-        self.newest: dict[str, Any] = {}
-        """The newest message of each key the scene is drawn from (SHAPED)."""
+        self.scene = Scene(self.cfg)
         self.lock = threading.Lock()
         path = Path(self.args.run_dir) / RECORDING
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -157,7 +119,8 @@ class FoxgloveBridge(Agent):
             if (sample := self.inbox.try_recv()) is None:
                 break
             self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
-        self.draw()
+        if (update := self.scene.update()) is not None:
+            self.served.scene.log(update)
 
     def client_message(self, topic: str | None, data: bytes) -> None:
         """A client's message: an Estop as JSON on `estop` goes on the arm's; anything else
@@ -183,50 +146,11 @@ class FoxgloveBridge(Agent):
         except BadPayload as e:
             self.drop(key, str(e))
             return
-        if key in SHAPED:
-            self.newest[key] = msg
-        elif isinstance(msg, ParamChanged) and not msg.refused:
+        self.scene.take(key, msg)
+        if isinstance(msg, ParamChanged) and not msg.refused:
             with self.lock:
                 self.values[msg.key] = _plain(config.parse_value(msg.value))
         self.served.channel(key, found.message).log(msgspec.json.encode(msg))
-
-    def draw(self) -> None:
-        """The scene of the newest truth, motors' state and reading."""
-        truth: SimTruth | None = self.newest.get(keys.SIM_TRUTH.expr)
-        state: MotorState | None = self.newest.get(keys.MOTOR_STATE.expr)
-        reading: Proximity | None = self.newest.get(keys.SENSOR_PROXIMITY.expr)
-        lines, spheres = [], []
-        if truth is not None:
-            lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.004,
-                                       points=points(truth.backbone_mm), color=ARM))
-            spheres += [_sphere(t.center_mm, 2 * t.radius_mm) for t in truth.targets]
-        if state is not None:
-            model = kinematics.forward(state.pull_mm, self.cfg.robot, self.cfg.sensors)
-            if truth is None:
-                lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip,
-                                           thickness=0.004, points=points(model.backbone_mm),
-                                           color=MODEL))
-            if reading is not None:
-                rays = [(o, o + a * r) for o, a, r in zip(
-                    model.sensor_origin_mm, model.sensor_axis, reading.range_mm, strict=True)
-                    if r is not None]
-                if rays:
-                    lines.append(LinePrimitive(type=LinePrimitiveLineType.LineList,
-                                               thickness=0.002, color=RAY,
-                                               points=points(np.vstack([np.vstack(r)
-                                                                        for r in rays]))))
-        if lines or spheres:
-            self.served.scene.log(SceneUpdate(entities=[SceneEntity(
-                frame_id=FRAME, id="arm", lines=lines, spheres=spheres)]))
-
-
-def _sphere(center_mm: Any, diameter_mm: float) -> SpherePrimitive:
-    d = diameter_mm * M_PER_MM
-    c = np.asarray(center_mm) * M_PER_MM
-    return SpherePrimitive(pose=Pose(position=Vector3(x=float(c[0]), y=float(c[1]),
-                                                      z=float(c[2])),
-                                     orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
-                           size=Vector3(x=d, y=d, z=d), color=TARGET)
 
 
 def _plain(value: Any) -> Any:
@@ -245,7 +169,7 @@ class _Served:
         self.listener = _Listener()
         self.channels = {key.expr: foxglove.Channel(key.expr, schema=schema_of(key.message))
                          for key in keys.ALL if not key.queryable and "*" not in key.expr}
-        self.scene = foxglove.channels.SceneUpdateChannel(SCENE)
+        self.scene = foxglove.channels.SceneUpdateChannel(scene.TOPIC)
         self.server = foxglove.start_server(
             name=f"tendril {arm}", host=host, port=port, server_listener=self.listener,
             capabilities=[Capability.Parameters, Capability.ClientPublish],

@@ -418,7 +418,7 @@ class Launcher:
         if self.several:
             self.say(f"tendril: episode {self.episode.number}: {self._conditions_line()} in "
                      f"{self.out}")
-        recorder = recording.Recorder(self.session, self.arm, self.out / NETWORK,
+        recorder = recording.Recorder(self.session, self.arm, self.out / NETWORK, self.cfg,
                                       config_text=config.dump(self.cfg)) \
             if self.args.record else None
         try:

@@ -8,6 +8,9 @@ A recording holds every message put on the arm's keys, as heard, with its time:
   the same msgpack bytes, as it came (message encoding `msgpack`, no schema): every
   recorded message is replayed byte for byte as it was sent;
 - `log_time`: when the recorder heard it (wall clock, ns); `publish_time`: the same;
+- `scene`, the arm in 3D (tendril.scene, Foxglove's protobuf SceneUpdate) at each
+  `sim/truth` (on hardware each `motor/state`), so that Foxglove and Lichtblick show the
+  arm in their 3D panel; it is not a key, and is not replayed;
 - the metadata record `tendril` (the arm), and, from a launcher (`launch.py --record`),
   the run's config.toml as an attachment, for replaying with the same settings.
 """
@@ -27,17 +30,20 @@ from typing import TypeVar
 
 import msgspec
 import zenoh
+from foxglove.messages import SceneUpdate
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import McapReader, NonSeekingReader, make_reader
 from mcap.writer import Writer
 
-from tendril import keys
+from tendril import keys, scene
 from tendril.agent import Fatal
+from tendril.config import Config
 from tendril.files import DiskError, disk_error
-from tendril.messages import BadPayload, decode
+from tendril.messages import BadPayload, Message, decode
 
 JSON = "json"
 MSGPACK = "msgpack"
+PROTOBUF = "protobuf"
 CONFIG = "config.toml"
 """The attachment holding the run's config."""
 METADATA = "tendril"
@@ -85,9 +91,11 @@ class Recorder:
     MCAP file at `path`, until `close`. Samples are handed to a writing thread, so that
     Zenoh's thread never waits on the disk."""
 
-    def __init__(self, session: zenoh.Session, arm: str, path: Path,
+    def __init__(self, session: zenoh.Session, arm: str, path: Path, cfg: Config,
                  exprs: Iterable[str] = ("**",), config_text: str | None = None) -> None:
         self.path = path
+        self._scene = scene.Scene(cfg)
+        self._scene_channel: int | None = None
         self.counts: Counter[str] = Counter()
         """Messages written, per key."""
         self.raw: Counter[str] = Counter()
@@ -142,23 +150,35 @@ class Recorder:
                 self.failure = disk_error(e, self.path, "write")
 
     def _write(self, log_time_ns: int, key: str, payload: bytes) -> None:
-        data = self._valid_json(key, payload)
+        msg = self._valid(key, payload)
+        data = as_json(payload) if msg is not None else None
         encoding = JSON if data is not None else MSGPACK
         self._writer.add_message(self._channel(key, encoding), log_time_ns,
                                  data if data is not None else payload, log_time_ns)
         self.raw[key] += data is None
         self.counts[key] += 1
+        if msg is not None and self._scene.take(key, msg) and \
+                (update := self._scene.update()) is not None:
+            self._writer.add_message(self._scene_id(), log_time_ns, update.encode(),
+                                     log_time_ns)
 
-    def _valid_json(self, key: str, payload: bytes) -> bytes | None:
-        """The JSON of a valid message of `key`, else None."""
+    def _valid(self, key: str, payload: bytes) -> Message | None:
+        """The valid message of `key` that `payload` holds, else None."""
         declared = keys.for_key(key)
         if declared is None:
             return None
         try:
-            decode(declared.message, payload)
+            return decode(declared.message, payload)
         except BadPayload:
             return None
-        return as_json(payload)
+
+    def _scene_id(self) -> int:
+        if self._scene_channel is None:
+            schema = SceneUpdate.get_schema()
+            self._scene_channel = self._writer.register_channel(
+                scene.TOPIC, PROTOBUF, self._writer.register_schema(schema.name, PROTOBUF,
+                                                                     schema.data))
+        return self._scene_channel
 
     def _channel(self, key: str, encoding: str) -> int:
         if (key, encoding) not in self._channels:
@@ -204,6 +224,8 @@ def read(path: Path, exprs: Iterable[str] | None = None) -> Iterator[Recorded]:
                               key=lambda m: m[2].log_time)
         for _, channel, message in messages:
             key = channel.topic
+            if channel.message_encoding not in (JSON, MSGPACK):  # the scene: not a key's
+                continue
             if wanted is not None and not any(w.intersects(zenoh.KeyExpr(key)) for w in wanted):
                 continue
             payload = as_msgpack(message.data) if channel.message_encoding == JSON \

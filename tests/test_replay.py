@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from tendril import keys, recording
 from tendril.figure import folder_figure
@@ -125,3 +126,23 @@ def test_a_replay_that_cannot_be_is_refused_before_any_agent_starts(tmp_path):
                              timeout=60)
         assert run.returncode == 1 and says in run.stderr and run.stdout == "", run.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_the_recording_shows_the_arm_in_3d_for_foxglove(original):
+    """Beside every key's channel, `scene`: Foxglove's SceneUpdate (protobuf, its schema
+    recorded) at each sim/truth, the arm's backbone, the target and the rays in it; read by
+    the mcap library, and left out of what is replayed."""
+    with (original / "network.mcap").open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.topic: (c, summary.schemas[c.schema_id]) for c in summary.channels.values()}
+        scenes = [m.data for _, _, m in reader.iter_messages(topics=["scene"])]
+    channel, schema = topics["scene"]
+    assert (channel.message_encoding, schema.name, schema.encoding) == (
+        "protobuf", "foxglove.SceneUpdate", "protobuf")
+    assert b"google/protobuf" in schema.data or b"foxglove" in schema.data
+    truths = list(recording.read(original / "network.mcap", [keys.SIM_TRUTH.expr]))
+    # one a truth (a copy sent again too), and one at tick 0's motors' state if it came first
+    assert len(truths) <= len(scenes) <= len(truths) + 1 and len(truths) > 400
+    assert b"arm" in scenes[-1] and b"base" in scenes[-1]
+    assert "scene" not in {m.key for m in recording.read(original / "network.mcap")}

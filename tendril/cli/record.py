@@ -71,7 +71,8 @@ def _record(session: zenoh.Session, args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGHUP):  # kill, timeout, systemd, a closed terminal
         signal.signal(sig, _interrupt)
     try:
-        recorder = recording.Recorder(session, args.arm, args.out, args.keys or ("**",))
+        recorder = recording.Recorder(session, args.arm, args.out, args.cfg,
+                                      args.keys or ("**",))
         print(f"recording arm {args.arm} into {args.out}; Ctrl-C stops", flush=True)
         try:
             time.sleep(args.duration) if args.duration else _until_interrupted()
