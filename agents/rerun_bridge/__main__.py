@@ -110,7 +110,6 @@ class RerunBridge(Agent):
         if not self.logging_on:
             self.log.info("rerun off: logging nothing")
             return
-        self.page = None
         self.prefix_len = len(keys.prefix(self.arm)) + 1
         self.changed = threading.Event()
         """Set when an agent came or went."""
@@ -139,7 +138,7 @@ class RerunBridge(Agent):
         from agents.rerun_bridge.recorder import Recorder
         from agents.rerun_bridge.viewer import open_recording
 
-        self.rec, self.page = open_recording(self.args, self.arm, self.log)
+        self.rec = open_recording(self.args, self.arm, self.log)
         self.recorder = Recorder(self.rec, self.cfg, max(self.args.shape_every, 1))
 
     @property
@@ -224,8 +223,6 @@ class RerunBridge(Agent):
         normal_priority()
         self.drain()
         self.recorder.close()
-        if self.page is not None:
-            self.page.terminate()
         try:
             self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         except RuntimeError as e:  # the file has it all; a viewer that went away has not

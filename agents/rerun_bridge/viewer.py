@@ -1,8 +1,10 @@
 """Where the recording goes: `<run dir>/recording.rrd`, and a viewer as `--rerun` says.
 
-`spawn` and `serve` host the recording's gRPC server in the bridge, and `serve` the web
-viewer's page beside it, both on the host of `--rerun-url`: 127.0.0.1 by default, this
-machine only. A browser's web viewer reads the gRPC server from the page's origin, which
+`spawn` hosts the recording's gRPC server in the bridge. `serve` starts the Rerun CLI
+serving the web viewer's page and a gRPC server beside it, once per process: it stays up
+from episode to episode of `--episodes`, each episode's recording sent to it, a recording
+of its own in the viewer. Both listen on the host of `--rerun-url`: 127.0.0.1 by default,
+this machine only. A browser's web viewer reads the gRPC server from the page's origin, which
 Rerun's server allows for localhost and 127.0.0.1 only (CORS): serving other machines
 (`--rerun-url rerun+http://0.0.0.0:9876/proxy`, or this machine's name or address), the
 page and the gRPC URL are named by the same host, whose page origin the server allows.
@@ -19,6 +21,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 import urllib.parse
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -36,6 +39,13 @@ EVERY_INTERFACE = "0.0.0.0"
 ALLOWED_HOSTS = ("localhost", LOOPBACK)
 """Hosts of the page origins Rerun's gRPC server allows without being told (re_grpc_server's
 DEFAULT_CORS_PATTERNS, with rerun.io)."""
+
+
+SERVED: dict[tuple[str, int, int], subprocess.Popen] = {}
+"""The web viewers this process serves, by (bind, gRPC port, page port): kept across
+episodes, each dying with the process."""
+SERVER_START_S = 10.0
+"""How long the Rerun CLI may take to listen for the recording."""
 
 
 class Address(NamedTuple):
@@ -56,10 +66,9 @@ def serving_address(url_host: str | None) -> Address:
 
 
 def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger
-                   ) -> tuple[rr.RecordingStream, subprocess.Popen | None]:
-    """The recording, saved to the run folder and shown as `--rerun` says, and the web
-    viewer's page server (`serve`). A viewer that cannot be had leaves the file alone, with
-    an error line."""
+                   ) -> rr.RecordingStream:
+    """The recording, saved to the run folder and shown as `--rerun` says. A viewer that
+    cannot be had leaves the file alone, with an error line."""
     run_dir = Path(args.run_dir)
     rec = rr.RecordingStream(APP_ID, recording_id=f"{arm}-{run_dir.resolve().name}")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -69,11 +78,9 @@ def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger
             break
         path = run_dir / f"recording.{n}.rrd"
     sinks: list[Any] = [rr.FileSink(str(path))]
-    page = None
     try:
         if args.rerun != "save":
-            more, page = viewer(args, log)
-            sinks += more
+            sinks += viewer(args, log)
     except OSError as e:  # the viewer is an extra: the file goes on without it
         log.error("no Rerun viewer (%s, %s): %s; saving only", args.rerun, args.rerun_url, e)
     rec.set_sinks(*sinks)
@@ -81,7 +88,7 @@ def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger
     rec.send_recording_name(f"tendril {arm} {run_dir.name}")
     rec.send_blueprint(blueprint())
     log.info("recording to %s", path)
-    return rec, page
+    return rec
 
 
 def claim(bind: str, port: int) -> None:
@@ -94,12 +101,11 @@ def claim(bind: str, port: int) -> None:
         probe.listen()
 
 
-def viewer(args: argparse.Namespace, log: logging.Logger
-           ) -> tuple[list[Any], subprocess.Popen | None]:
-    """The sinks of the chosen viewer, and the web viewer's page server; OSError when there
-    can be none. `spawn` and `serve` host a gRPC server that the native viewer started here
-    (when there is a display, else the web viewer is served) or browsers connect to, and
-    that never holds up the exit; `connect` sends to a running viewer."""
+def viewer(args: argparse.Namespace, log: logging.Logger) -> list[Any]:
+    """The sinks of the chosen viewer; OSError when there can be none. `spawn` hosts a gRPC
+    server that the native viewer started here connects to (with no display, the web
+    viewer is served instead), and that never holds up the exit; `serve` sends to the web
+    viewer this process serves (`served`); `connect` sends to a running viewer."""
     mode, url = args.rerun, args.rerun_url
     parts = urllib.parse.urlsplit(url)
     port = parts.port or GRPC_PORT
@@ -109,34 +115,64 @@ def viewer(args: argparse.Namespace, log: logging.Logger
         mode = "serve"
     if mode == "connect":
         socket.create_connection((parts.hostname, port), timeout=1.0).close()
-        return [rr.GrpcSink(url)], None
+        return [rr.GrpcSink(url)]
     at = serving_address(parts.hostname)
-    for taken in (port, args.web_port) if mode == "serve" else (port,):
-        claim(at.bind, taken)  # the servers would only log that the port is taken
-    if mode == "spawn":
-        here = LOOPBACK if at.bind == EVERY_INTERFACE else at.bind
-        local = f"rerun+http://{here}:{port}/proxy"
-        subprocess.Popen([rerun_cli(), "--connect", local], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL, start_new_session=True)
-        log.info("native viewer started, connected to %s", local)
-        return [rr.GrpcServerSink(bind_ip=at.bind, port=port)], None
+    here = LOOPBACK if at.bind == EVERY_INTERFACE else at.bind
+    local = f"rerun+http://{here}:{port}/proxy"
+    if mode == "serve":
+        served(at, port, args.web_port, log)
+        return [rr.GrpcSink(local)]
+    claim(at.bind, port)  # the server would only log that the port is taken
+    subprocess.Popen([rerun_cli(), "--connect", local], stdout=subprocess.DEVNULL,
+                     stderr=subprocess.DEVNULL, start_new_session=True)
+    log.info("native viewer started, connected to %s", local)
+    return [rr.GrpcServerSink(bind_ip=at.bind, port=port)]
+
+
+def served(at: Address, port: int, web_port: int, log: logging.Logger) -> None:
+    """The web viewer this process serves on `at` (gRPC `port`, page `web_port`): started,
+    and listening, the first time (OSError when a port is taken or it does not come up);
+    kept after. Its URL is said each time."""
+    key = (at.bind, port, web_port)
     grpc = f"rerun+http://{at.host}:{port}/proxy"
-    origin = f"http://{at.host}:{args.web_port}"
-    page = web_page(at.bind, args.web_port, grpc)
-    log.info("web viewer: %s/?url=%s (native: rerun %s)", origin,
-             urllib.parse.quote(grpc, safe=""), grpc)
-    allowed = [] if at.host in ALLOWED_HOSTS else [origin]
-    return [rr.GrpcServerSink(bind_ip=at.bind, port=port, cors_allow_origin=allowed)], page
+    origin = f"http://{at.host}:{web_port}"
+    kept = key in SERVED and SERVED[key].poll() is None
+    if not kept:
+        for taken in (port, web_port):
+            claim(at.bind, taken)  # the CLI would only log that the port is taken
+        SERVED[key] = web_viewer(at.bind, port, web_port,
+                                 [] if at.host in ALLOWED_HOSTS else [origin])
+        listening(LOOPBACK if at.bind == EVERY_INTERFACE else at.bind, port, SERVED[key])
+    log.info("web viewer: %s/?url=%s (native: rerun %s)%s", origin,
+             urllib.parse.quote(grpc, safe=""), grpc,
+             "; the same as the episode before's" if kept else "")
 
 
-def web_page(bind: str, port: int, grpc: str) -> subprocess.Popen:
-    """The web viewer's page (HTML, JS, Wasm) on `bind`:`port`, served by the Rerun CLI (the
-    SDK's `serve_web_viewer` listens on every interface), a child that dies with the
-    bridge. Given `grpc`, it serves only the page, no gRPC server of its own."""
-    return subprocess.Popen([rerun_cli(), "--serve-web", "--bind", bind, "--web-viewer-port",
-                             str(port), grpc], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL,
+def web_viewer(bind: str, port: int, web_port: int, allowed: list[str]) -> subprocess.Popen:
+    """The Rerun CLI serving the web viewer's page (HTML, JS, Wasm) on `bind`:`web_port`, and
+    on `bind`:`port` the gRPC server the recordings are sent to and the page reads
+    (admitting the page origins `allowed` beyond the local ones); a child that dies with
+    the bridge."""
+    cors = [a for origin in allowed for a in ("--cors-allow-origin", origin)]
+    return subprocess.Popen([rerun_cli(), "--serve-web", "--bind", bind, "--port", str(port),
+                             "--web-viewer-port", str(web_port), *cors],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             preexec_fn=lambda: die_with_parent(signal.SIGTERM))
+
+
+def listening(host: str, port: int, server: subprocess.Popen) -> None:
+    """Once `server` accepts connections on `host`:`port`; OSError when it exits first or
+    takes more than SERVER_START_S (a recording sent before would wait for it)."""
+    end = time.monotonic() + SERVER_START_S
+    while True:
+        try:
+            socket.create_connection((host, port), timeout=0.5).close()
+            return
+        except OSError:
+            if server.poll() is not None or time.monotonic() > end:
+                raise OSError(f"the Rerun CLI serving the web viewer did not listen on "
+                              f"{host}:{port}") from None
+            time.sleep(0.05)
 
 
 def rerun_cli() -> str:

@@ -202,6 +202,22 @@ def test_the_printed_url_opens_the_live_recording_served_on_the_loopback(launch,
     assert listening(grpc) == listening(web) == {"127.0.0.1"}
 
 
+def test_one_served_viewer_shows_every_episode_of_a_run(launch, tmp_path):
+    """`--episodes` with `--rerun serve`: the web viewer stays up from episode to episode
+    (the second says it is the same), and the browser that opens it once is sent each
+    episode's recording, a recording of its own (named by its episode's folder)."""
+    grpc, web = free_port(), free_port()
+    launcher = launch("--sim", "--episodes", "0", "--compose", "all", "--listen",
+                      free_endpoint(), "--out", str(tmp_path / "run"), "--rerun", "serve",
+                      "--rerun-url", f"rerun+http://127.0.0.1:{grpc}/proxy",
+                      "--rerun-web-port", str(web), "--set", "controller.rotations=1")
+    launcher.wait_line("the same as the episode before's", 120)
+    url = printed_url(launcher.lines)
+    streamed = recording_streamed(url, tmp_path / "chromium", b"episode-001")
+    assert b"episode-000" in streamed  # the first episode's recording, too
+    assert "Address already in use" not in launcher.output()
+
+
 def test_serving_other_machines_names_this_host_in_both_urls(spawn, router, tmp_path):
     """`--rerun-url rerun+http://0.0.0.0:<port>/proxy`: every interface, the URLs named by
     the host name, whose page origin the gRPC server allows."""
