@@ -46,6 +46,8 @@ DEFAULT_PORT = 8765
 """The Foxglove WebSocket protocol's usual port."""
 RECORDING = "foxglove.mcap"
 """In the run folder: everything served, as MCAP."""
+
+
 def schema_of(message: type[Message]) -> dict[str, Any]:
     """The JSON schema of `message`'s JSON (msgspec's), its object at the top, as Foxglove
     takes it (msgspec puts a reference there)."""
@@ -58,6 +60,7 @@ class FoxgloveBridge(Agent):
     """Serve the arm's whole network to Foxglove: channels, the 3D scene, parameters, estop."""
 
     publishes = (keys.ESTOP, keys.PARAM_SET)
+    recording = None
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -66,8 +69,6 @@ class FoxgloveBridge(Agent):
                             "0.0.0.0 other machines too (default: %(default)s)")
         parser.add_argument("--port", type=int, default=DEFAULT_PORT,
                             help="the server's port (default: %(default)s)")
-
-    recording = None
 
     def setup(self) -> None:
         self.prefix_len = len(keys.prefix(self.arm)) + 1
@@ -95,10 +96,18 @@ class FoxgloveBridge(Agent):
     # what clients ask, on the server's threads: kept for the main thread
 
     def parameters(self) -> list[Parameter]:
+        """The live agents' tunable keys with their values (a key this config has not, of
+        another version's agent, left out)."""
         tunable = sorted({k for a in list_agents(self.session, self.arm) for k in a.tunable})
+        found = []
         with self.lock:
-            return [Parameter(k, value=self.values.get(k, _plain(config.value_of(self.cfg, k))))
-                    for k in tunable]
+            for k in tunable:
+                try:
+                    value = self.values.get(k, _plain(config.value_of(self.cfg, k)))
+                except config.ConfigError:
+                    continue
+                found.append(Parameter(k, value=value))
+        return found
 
     def ask(self, what: ParamSet | tuple[str | None, bytes]) -> None:
         with self.lock:

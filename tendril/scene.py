@@ -29,7 +29,6 @@ from tendril.messages import Message, MotorState, Proximity, SimTruth
 
 TOPIC = "scene"
 FRAME = "base"
-SCHEMA = "foxglove.SceneUpdate"
 SHAPED = (keys.SIM_TRUTH.expr, keys.MOTOR_STATE.expr, keys.SENSOR_PROXIMITY.expr)
 """The keys the scene is drawn from."""
 M_PER_MM = 1e-3
