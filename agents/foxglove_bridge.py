@@ -5,7 +5,7 @@ Agents), on the Foxglove SDK's WebSocket server (subprotocol `foxglove.sdk.v1`).
   the protocol's keys from the start, a wildcard's (`pull/<behaviour>`, `log/<agent>`)
   once heard. A payload that does not decode is dropped and counted, as in every agent.
 - `scene`: the arm in 3D (tendril.scene: the backbone, the targets, the sensors' rays),
-  drawn anew every round.
+  drawn anew every round, and `tf`, its frame `base` in `world`.
 - The live agents' tunable keys are the server's parameters: one set from a client goes
   out as `param/set`, which the agent that takes it answers (`param/changed`) and logs.
 - `estop` is a channel a client may publish to: an Estop as JSON, put on the arm's `estop`.
@@ -90,6 +90,7 @@ class FoxgloveBridge(Agent):
                       "Foxglove WebSocket)", self.args.host, self.served.server.port)
 
     def teardown(self) -> None:
+        self.drain()  # what came since the last round: the episode's result, say
         if self.recording is not None:
             self.recording.close()
 
@@ -130,6 +131,7 @@ class FoxgloveBridge(Agent):
             self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
         if (update := self.scene.update()) is not None:
             self.served.scene.log(update)
+            self.served.transforms.log(scene.BASE)
 
     def client_message(self, topic: str | None, data: bytes) -> None:
         """A client's message: an Estop as JSON on `estop` goes on the arm's; anything else
@@ -179,6 +181,7 @@ class _Served:
         self.channels = {key.expr: foxglove.Channel(key.expr, schema=schema_of(key.message))
                          for key in keys.ALL if not key.queryable and "*" not in key.expr}
         self.scene = foxglove.channels.SceneUpdateChannel(scene.TOPIC)
+        self.transforms = foxglove.channels.FrameTransformChannel(scene.TRANSFORMS)
         self.server = foxglove.start_server(
             name=f"tendril {arm}", host=host, port=port, server_listener=self.listener,
             capabilities=[Capability.Parameters, Capability.ClientPublish],

@@ -26,6 +26,8 @@ MODULES = {
 }
 BRIDGES = ("rerun_bridge", "foxglove_bridge")
 """The views of the network, composed with no other (`--compose all` leaves them out)."""
+NOT_SECURE = ("foxglove_bridge",)
+"""Agents secure mode does not run: no identity of its access control (docs/security.md)."""
 
 
 class LaunchError(RuntimeError):

@@ -39,6 +39,7 @@ from tendril import bus, config, episodes, keys, recording, software
 from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, holder
 from tendril.files import DiskError, disk_error, write_atomic
 from tendril.launch_options import (
+    NOT_SECURE,
     LaunchError,
     composition,
     is_int,
@@ -147,9 +148,9 @@ class Launcher:
             self.settings["sim.placement"] = index
         self.arm = args.arm or base.network.arm
         self.secure = base.security.enabled
-        if self.secure and args.foxglove:
-            raise LaunchError("--foxglove: the Foxglove bridge is no identity of secure mode's "
-                              "access control (docs/security.md); run it without --secure")
+        if self.secure and (refused := sorted(set(NOT_SECURE) & set(self.agents))):
+            raise LaunchError(f"{', '.join(refused)}: no identity of secure mode's access "
+                              "control (docs/security.md); run it without --secure")
         self.listen = args.listen or ("tls" if self.secure else "tcp") + "/127.0.0.1:7447"
         self.endpoint = args.connect or _local(self.listen)
         lockstep_sim = args.mode == "sim" and base.sim.lockstep

@@ -8,9 +8,10 @@ A recording holds every message put on the arm's keys, as heard, with its time:
   the same msgpack bytes, as it came (message encoding `msgpack`, no schema): every
   recorded message is replayed byte for byte as it was sent;
 - `log_time`: when the recorder heard it (wall clock, ns); `publish_time`: the same;
-- `scene`, the arm in 3D (tendril.scene, Foxglove's protobuf SceneUpdate) at each
-  `sim/truth` (on hardware each `motor/state`), so that Foxglove and Lichtblick show the
-  arm in their 3D panel; it is not a key, and is not replayed;
+- `scene`, the arm in 3D (tendril.scene, Foxglove's protobuf SceneUpdate), and `tf`, its
+  frame in the world (FrameTransform), at each `sim/truth` (on hardware each
+  `motor/state`), so that Foxglove and Lichtblick show the arm in their 3D panel; they are
+  not keys, and are not replayed;
 - the metadata record `tendril` (the arm), and, from a launcher (`launch.py --record`),
   the run's config.toml as an attachment, for replaying with the same settings.
 """
@@ -30,7 +31,7 @@ from typing import TypeVar
 
 import msgspec
 import zenoh
-from foxglove.messages import SceneUpdate
+from foxglove.messages import FrameTransform, SceneUpdate
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import McapReader, NonSeekingReader, make_reader
 from mcap.writer import Writer
@@ -95,7 +96,7 @@ class Recorder:
                  exprs: Iterable[str] = ("**",), config_text: str | None = None) -> None:
         self.path = path
         self._scene = scene.Scene(cfg)
-        self._scene_channel: int | None = None
+        self._scene_channels: tuple[int, int] | None = None
         self.counts: Counter[str] = Counter()
         """Messages written, per key."""
         self.raw: Counter[str] = Counter()
@@ -159,8 +160,9 @@ class Recorder:
         self.counts[key] += 1
         if msg is not None and self._scene.take(key, msg) and \
                 (update := self._scene.update()) is not None:
-            self._writer.add_message(self._scene_id(), log_time_ns, update.encode(),
-                                     log_time_ns)
+            drawn, placed = self._scene_ids()
+            self._writer.add_message(drawn, log_time_ns, update.encode(), log_time_ns)
+            self._writer.add_message(placed, log_time_ns, scene.BASE.encode(), log_time_ns)
 
     def _valid(self, key: str, payload: bytes) -> Message | None:
         """The valid message of `key` that `payload` holds, else None."""
@@ -172,13 +174,15 @@ class Recorder:
         except BadPayload:
             return None
 
-    def _scene_id(self) -> int:
-        if self._scene_channel is None:
-            schema = SceneUpdate.get_schema()
-            self._scene_channel = self._writer.register_channel(
-                scene.TOPIC, PROTOBUF, self._writer.register_schema(schema.name, PROTOBUF,
-                                                                     schema.data))
-        return self._scene_channel
+    def _scene_ids(self) -> tuple[int, int]:
+        """The channels of the scene and of its frame's transform, registered the first time."""
+        if self._scene_channels is None:
+            self._scene_channels = tuple(
+                self._writer.register_channel(topic, PROTOBUF, self._writer.register_schema(
+                    schema.name, PROTOBUF, schema.data))
+                for topic, schema in ((scene.TOPIC, SceneUpdate.get_schema()),
+                                      (scene.TRANSFORMS, FrameTransform.get_schema())))
+        return self._scene_channels
 
     def _channel(self, key: str, encoding: str) -> int:
         if (key, encoding) not in self._channels:

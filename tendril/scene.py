@@ -1,5 +1,6 @@
-"""The arm in 3D as Foxglove's scene (foxglove.SceneUpdate, in metres, frame `base`), for the
-Foxglove bridge's live `scene` channel and the recordings' (docs/protocol.md, Recordings):
+"""The arm in 3D as Foxglove's scene (foxglove.SceneUpdate, in metres, frame `base`, which
+`BASE` places in `world`: foxglove.FrameTransform on `tf`), for the Foxglove bridge's live
+channels and the recordings' (docs/protocol.md, Recordings):
 the backbone and the targets of `sim/truth` (on hardware the arm model's backbone at the
 motors' pulls), and the sensors' rays out to their range, from the model's sensor poses
 and `sensor/proximity`."""
@@ -12,6 +13,7 @@ from typing import Any
 import numpy as np
 from foxglove.messages import (
     Color,
+    FrameTransform,
     LinePrimitive,
     LinePrimitiveLineType,
     Point3,
@@ -29,6 +31,11 @@ from tendril.messages import Message, MotorState, Proximity, SimTruth
 
 TOPIC = "scene"
 FRAME = "base"
+TRANSFORMS = "tf"
+BASE = FrameTransform(parent_frame_id="world", child_frame_id=FRAME,
+                      translation=Vector3(x=0.0, y=0.0, z=0.0),
+                      rotation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+"""The arm's base at the world's origin, its z up: the frame a 3D panel follows."""
 SHAPED = (keys.SIM_TRUTH.expr, keys.MOTOR_STATE.expr, keys.SENSOR_PROXIMITY.expr)
 """The keys the scene is drawn from."""
 M_PER_MM = 1e-3

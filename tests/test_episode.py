@@ -30,7 +30,7 @@ def test_the_default_episode_reaches_the_target_with_proportional_resistance(tmp
     assert set(summary) == {"t", "tick", "strategy", "reached", "best_sensed_mm",
                             "final_distance_mm", "ticks", "wall_s", "failure", "episode",
                             "mode", "backend", "lockstep", "arm", "scenario",
-                            "placement", "placement_index", "seed", "software"}
+                            "placement", "placement_index", "seed", "targets", "software"}
     assert {"python", "numpy", "scipy", "mujoco"} <= set(summary["software"])  # the builds
     assert summary["software"]["numpy"][0].isdigit()
     assert (summary["scenario"], summary["placement"], summary["seed"]) == (

@@ -15,6 +15,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
+from tendril.frames import read_frames, unseal
 from tests import netns
 from tests.conftest import ROOT, Launch, free_endpoint
 
@@ -40,10 +41,8 @@ def summary(out: Path) -> dict:
 
 def records(data: bytes) -> list[dict]:
     """The whole records of a knowledge file's bytes (a torn tail, still being written, is
-    left out)."""
-    unpacker = msgpack.Unpacker(raw=False)
-    unpacker.feed(data)
-    return list(unpacker)
+    left out), each frame unsealed (tendril.frames)."""
+    return read_frames(data, lambda frame: msgpack.unpackb(unseal(frame))).values
 
 
 def newest_tick(knowledge: Path) -> int:

@@ -145,4 +145,5 @@ def test_the_recording_shows_the_arm_in_3d_for_foxglove(original):
     # one a truth (a copy sent again too), and one at tick 0's motors' state if it came first
     assert len(truths) <= len(scenes) <= len(truths) + 1 and len(truths) > 400
     assert b"arm" in scenes[-1] and b"base" in scenes[-1]
+    assert topics["tf"][1].name == "foxglove.FrameTransform"
     assert "scene" not in {m.key for m in recording.read(original / "network.mcap")}

@@ -21,7 +21,7 @@ from tendril import bus, keys, security
 from tendril.agent import Agent, _marked
 from tendril.cli.agents import list_agents
 from tendril.config import Security
-from tendril.launch_options import MODULES
+from tendril.launch_options import MODULES, NOT_SECURE
 from tendril.lockstep import source_attachment
 from tendril.messages import AgentInfo, EpisodeResult, Estop, MotorGoal, Pull, encode
 from tests.conftest import (
@@ -107,8 +107,12 @@ def test_init_keeps_keys_and_passwords_private_and_kept_on_a_second_run(lab, tmp
 
 
 def test_the_roles_are_what_each_agent_publishes():
-    """The ACL's table of roles is the agents' own declared outputs (no drift)."""
+    """The ACL's table of roles is the agents' own declared outputs (no drift), for every
+    agent secure mode runs."""
     for name, package in MODULES.items():
+        if name in NOT_SECURE:
+            assert name not in security.ROLES
+            continue
         package_main = f"{package}.__main__"  # python -m sim, python -m agents.rerun_bridge
         module = package_main if importlib.util.find_spec(package).submodule_search_locations \
             else package

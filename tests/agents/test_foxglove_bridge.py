@@ -74,6 +74,7 @@ def test_a_foxglove_client_sees_every_key_the_arm_in_3d_sets_a_parameter_and_est
     assert {"motor/state", "motor/goal", "sensor/proximity", "sim/truth", "bend/cmd", "phase",
             "estop", "param/set", "scene"} <= set(channels), sorted(channels)
     assert channels["scene"]["schemaName"] == "foxglove.SceneUpdate"
+    assert channels["tf"]["schemaName"] == "foxglove.FrameTransform"
     assert channels["motor/state"] == {"channel": "motor/state", "schemaName": "MotorState",
                                        "encoding": "json", "schemaEncoding": "jsonschema"}
     messages = {e["message"]: e for e in events if "message" in e}
@@ -100,12 +101,14 @@ def test_a_foxglove_client_sees_every_key_the_arm_in_3d_sets_a_parameter_and_est
 
 
 def test_one_client_watches_every_episode_of_a_run(probe, tmp_path):
-    """The server stays up from episode to episode (`--episodes 2`): a client connected
-    before the first is sent the scene and the result of both."""
+    """The server stays up from episode to episode (`--episodes 4`): a client connected
+    while the run begins is sent the scene and two episodes' results while a later one runs
+    (it may connect after the first result on a loaded machine; the last result may go out
+    as the process ends, too late for a client)."""
     port = free_port()
     launcher = Launch("--sim", "--listen", free_endpoint(), "--out", str(tmp_path / "run"),
                       "--without", "rerun_bridge", "--foxglove", "--foxglove-port", str(port),
-                      "--episodes", "2", "--set", "controller.rotations=2")
+                      "--episodes", "4", "--set", "controller.rotations=1")
     try:
         launcher.wait_line("Foxglove: open ws://", timeout_s=60)
         events = watch(probe, port, 90, until={"topic": "episode/result", "count": 2})
