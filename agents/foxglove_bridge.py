@@ -33,7 +33,6 @@ from foxglove import Capability, Parameter
 
 from tendril import config, keys, scene
 from tendril.agent import Agent, every
-from tendril.cli import message_key
 from tendril.cli.agents import list_agents
 from tendril.messages import BadPayload, Estop, Message, ParamChanged, ParamSet, decode
 from tendril.scene import Scene
@@ -146,7 +145,7 @@ class FoxgloveBridge(Agent):
             self.drop(keys.ESTOP.expr, f"a client's estop that is not an Estop: {e}")
 
     def deliver(self, key: str, payload: bytes) -> None:
-        found = message_key(key)
+        found = keys.for_key(key)
         if found is None or found.queryable:
             return
         if len(payload) > self.cfg.network.max_payload_bytes:

@@ -6,12 +6,12 @@ such as `estop`, a message of no tick), and each change of the agents it waits f
 appended to `<run dir>/journal/<agent>.<arm>.msgpack` as one sealed msgpack frame
 (tendril.frames: with its checksum) before its handlers run. A process started with
 `--resume` reads the frames back and hands them to the same handlers in the same order,
-its publishing muted: a stage is a function of what
-it has handled, so it ends in the state its predecessor was in (the simulator's world, the
-exploration's step, the reaching's plan, a latched estop), waits for the members it had
-(they may be resuming too), then sends again what it sent for its newest tick. The first
-frame is a header naming the agent, its inputs and the
-config: a journal is resumed only by the same agent, with the same inputs and config.
+its publishing muted: a stage is a function of what it has handled, so it ends in the
+state its predecessor was in (the simulator's world, the exploration's step, the
+reaching's plan, a latched estop), waits for the members it had (they may be resuming
+too), then sends again what it sent for its newest tick. The first frame is a header
+naming the agent, its inputs and the config: a journal is resumed only by the same agent,
+with the same inputs and config.
 
 A frame is one write(), not fsynced: it survives the process being killed, not the machine
 losing power (the run folder holds an episode, not a database).
@@ -129,8 +129,7 @@ class Journal:
             raise JournalError(f"--resume: the journal {path} holds no frame of journal "
                                f"version {VERSION} (an older tendril's, or not a journal); "
                                "start a new run (another --run-dir) or start without --resume")
-        if frames.values[0] != head:
-            found = frames.values[0] if frames.values else None
+        if (found := frames.values[0]) != head:
             raise JournalError(f"--resume: the journal {path} is not this agent's with this "
                                f"config ({_differs(found, head)}); start a new run (another "
                                f"--run-dir) or start without --resume")

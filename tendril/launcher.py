@@ -850,10 +850,10 @@ class Launcher:
         if self.replay is not None:  # the truth, and so final_distance_mm, is the recording's
             conditions["replay"] = str(self.replay.path)
         if self.placements:
-            conditions |= {"scenario": cfg.sim.scenario, "placement": placement_of(cfg).name,
+            placement = placement_of(cfg)
+            conditions |= {"scenario": cfg.sim.scenario, "placement": placement.name,
                            "placement_index": cfg.sim.placement, "seed": cfg.sim.seed,
-                           "targets": [as_dict(t) for t in placed_targets(cfg,
-                                                                          placement_of(cfg))]}
+                           "targets": [as_dict(t) for t in placed_targets(cfg, placement)]}
         return conditions
 
     def _conditions_line(self) -> str:

@@ -54,6 +54,11 @@ class Address(NamedTuple):
     bind: str
     host: str
 
+    @property
+    def local(self) -> str:
+        """The address this machine reaches the server on."""
+        return LOOPBACK if self.bind == EVERY_INTERFACE else self.bind
+
 
 def serving_address(url_host: str | None) -> Address:
     """Where `spawn` and `serve` listen, from `--rerun-url`'s host: 0.0.0.0 every interface,
@@ -117,8 +122,7 @@ def viewer(args: argparse.Namespace, log: logging.Logger) -> list[Any]:
         socket.create_connection((parts.hostname, port), timeout=1.0).close()
         return [rr.GrpcSink(url)]
     at = serving_address(parts.hostname)
-    here = LOOPBACK if at.bind == EVERY_INTERFACE else at.bind
-    local = f"rerun+http://{here}:{port}/proxy"
+    local = f"rerun+http://{at.local}:{port}/proxy"
     if mode == "serve":
         served(at, port, args.web_port, log)
         return [rr.GrpcSink(local)]
@@ -142,7 +146,7 @@ def served(at: Address, port: int, web_port: int, log: logging.Logger) -> None:
             claim(at.bind, taken)  # the CLI would only log that the port is taken
         SERVED[key] = web_viewer(at.bind, port, web_port,
                                  [] if at.host in ALLOWED_HOSTS else [origin])
-        listening(LOOPBACK if at.bind == EVERY_INTERFACE else at.bind, port, SERVED[key])
+        listening(at.local, port, SERVED[key])
     log.info("web viewer: %s/?url=%s (native: rerun %s)%s", origin,
              urllib.parse.quote(grpc, safe=""), grpc,
              "; the same as the episode before's" if kept else "")

@@ -91,12 +91,15 @@ class Protocol:
         either)."""
         return [point for point, _ in self._points()]
 
+    def _own(self) -> tuple[tuple[ResistModeName, ...] | None, ...]:
+        """Each variant's own strategies, None where it runs the protocol's."""
+        return self.variant_strategies or (None,) * len(self.variants)
+
     def _points(self) -> list[tuple[dict[str, Any], tuple[ResistModeName, ...]]]:
         """Each sweep point with the strategies it runs."""
         names = list(self.sweep)
-        own = self.variant_strategies or (None,) * len(self.variants)
         return [({**variant, **dict(zip(names, values, strict=True))}, mine or self.strategies)
-                for variant, mine in zip(self.variants, own, strict=True)
+                for variant, mine in zip(self.variants, self._own(), strict=True)
                 for values in itertools.product(*(self.sweep[n] for n in names))]
 
     def shares(self) -> dict[tuple[str, ...], tuple[tuple[str, ...], tuple[str, ...]]]:
@@ -105,11 +108,10 @@ class Protocol:
         its variant's `others_from` at the same sweep values."""
         names = list(self.sweep)
         sources = self.others_from or range(len(self.variants))
-        own = self.variant_strategies or (None,) * len(self.variants)
         found = {}
-        for v, (variant, source, mine) in enumerate(zip(self.variants, sources, own,
+        for v, (variant, source, mine) in enumerate(zip(self.variants, sources, self._own(),
                                                         strict=True)):
-            if source == v or mine is None:
+            if source == v:  # it runs every strategy itself
                 continue
             others = tuple(s for s in self.strategies if s not in mine)
             for values in itertools.product(*(self.sweep[n] for n in names)):
