@@ -232,7 +232,9 @@ def test_a_wiggle_stopped_with_ctrl_c_leaves_and_the_episode_goes_on_without_it(
              "", "--add", "mylab.wiggle", "--out", str(tmp_path / "second")], mylab)
         wiggle_log = tmp_path / "second" / "logs" / "wiggle.log"
         joined = join_tick_when_logged(wiggle_log)
-        clock.reaches(joined + 50)
+        # clock tick n comes after the step on tick n-1's goal, which held Wiggle's pull of
+        # n-1: at joined + 51 it has surely taken part in ticks joined..joined + 50
+        clock.reaches(joined + 51)
         second.send_signal(signal.SIGINT)
         assert second.wait(30) == 0, second.communicate()[0]
         summary = ended(launcher, out)
