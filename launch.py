@@ -9,6 +9,6 @@ if __name__ == "__main__":
     # the zygote imports what the agents import while the launcher imports its own
     zygote = Zygote() if {"--sim", "--hardware"} & set(sys.argv) and \
         not {"-h", "--help"} & set(sys.argv) else None
-    from tendril.launcher import main
+    from launcher.run import main
 
     sys.exit(main(zygote=zygote))

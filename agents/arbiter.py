@@ -1,14 +1,5 @@
-"""The arbiter: every behaviour's tendon pulls composed into one safe motor goal.
-
-Behaviour-based control sums the contributions of its behaviours (pull/bend,
-pull/resist, and any pull/<name> a user adds): the goal is their sum, clipped to
-[0, motors.max_pull_mm] (tendons only pull), and no tendon's goal moves faster
-than `arbiter.max_rate_mm_per_s` (`tendril.servo.limited`, the rule the simulator and the
-servo driver apply again to every goal they take). An estop holds the last goal until an
-operator clears it (`tendril estop --clear`), also across a restart of the arbiter (its
-journal); the simulator and the drivers hold on their own too. In lockstep the arbiter
-waits each tick for every live contributor.
-"""
+"""The arbiter: every behaviour's tendon pulls composed into one safe motor goal, as
+behaviour-based control sums its behaviours' contributions (docs/protocol.md, Agents)."""
 
 from __future__ import annotations
 
@@ -40,6 +31,9 @@ class Arbiter(Agent):
 
     @on(keys.ESTOP, immediate=True)
     def stop_motion(self, msg: Estop) -> None:
+        """An estop holds the last goal until an operator clears it (`tendril estop
+        --clear`), also across a restart of the arbiter (its journal); the simulator and
+        the drivers hold on their own too."""
         if not msg.clear:
             self.latch.engage(msg.reason)
             self.log.warning("estop: %s; holding the goal until it is cleared", msg.reason)
@@ -48,6 +42,11 @@ class Arbiter(Agent):
 
     @each_tick(keys.PULL_ANY, out=keys.MOTOR_GOAL)
     def compose(self, pulls: dict[str, Pull]) -> MotorGoal:
+        """The contributions are pull/bend, pull/resist and any pull/<name> a user adds; the
+        goal is their sum in [0, motors.max_pull_mm] (tendons only pull), and no tendon's
+        goal moves faster than `arbiter.max_rate_mm_per_s`, the rule the simulator and the
+        servo driver apply again to every goal they take. In lockstep it waits each tick for
+        every live contributor."""
         if not self.latch.engaged:
             step_mm = self.cfg.arbiter.max_rate_mm_per_s * self.elapsed_s()
             self.goal_mm = composed(self.goal_mm, [np.asarray(p.pull_mm) for p in pulls.values()],

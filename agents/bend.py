@@ -1,18 +1,5 @@
-"""Primitive behaviour (i), bending in a principal direction (paper III.A).
-
-"A triad of radially arranged flexible actuators can generate six principal
-directions of bending ... activating a single tendon in the proximal modular
-section, as well as, the corresponding tendons of the remaining distal modular
-sections that share a common actuation route, or ... two adjacent tendons."
-
-A command (direction, amplitude) shortens, in every section, the segments of the
-routes facing the direction, by `amplitude * (cos(direction - beta_k) - min_k cos(...))
-/ 1.5`: the pure bend of that direction with no antagonist pulled. At a route's angle
-that is one tendon; at the bisector of two routes, those two, equally; in between
-it blends continuously. Distal sections shorten in proportion to their tendon
-offset, so that every section bends through the same angle, and the routing model
-turns segment shortenings into motor pulls (`tendril.kinematics`).
-"""
+"""Primitive behaviour (i), bending in a principal direction (paper III.A): a command
+(direction, amplitude) becomes the agonist pulls of that bend, in every section."""
 
 from __future__ import annotations
 
@@ -33,7 +20,10 @@ tendon (1 - (-1/2)) and of two (1/2 - (-1)): the amplitude is the largest shorte
 
 def bend_pattern(direction_rad: ArrayLike, route_angle_rad: Sequence[float]) -> np.ndarray:
     """(..., 3) shortenings of the three routes that bend toward `direction_rad` with a bend
-    vector of length 1 (`bend_vector`), no route lengthened and one left as it is."""
+    vector of length 1 (`bend_vector`), no route lengthened and one left as it is:
+    `(cos(direction - beta_k) - min_k cos(direction - beta_k)) / PEAK`, the pure bend of that
+    direction with no antagonist pulled. At a route's angle that is one tendon; at the
+    bisector of two routes, those two, equally; in between it blends continuously."""
     cosines = np.cos(np.asarray(direction_rad)[..., None] - np.asarray(route_angle_rad))
     return (cosines - cosines.min(axis=-1, keepdims=True)) / PEAK
 
@@ -50,7 +40,8 @@ def agonist_shortening(direction_rad: ArrayLike, amplitude_mm: ArrayLike, robot:
                        ) -> np.ndarray:
     """(..., S, 3) segment shortenings of the bend `direction_rad` whose proximal agonist
     segment shortens by `amplitude_mm` at the principal directions; the two broadcast
-    together to the leading shape."""
+    together to the leading shape. Distal sections shorten in proportion to their tendon
+    offset, so that every section bends through the same angle."""
     scale = np.asarray(robot.tendon_offset_mm) / robot.tendon_offset_mm[0]
     pattern = bend_pattern(direction_rad, robot.route_angle_rad)
     amplitude = np.maximum(amplitude_mm, 0.0)[..., None, None]
@@ -108,6 +99,12 @@ class Bend(Agent):
 
     @on(keys.BEND_CMD, out=keys.pull("bend"))
     def bend(self, cmd: BendCmd) -> Pull:
+        """The bend's agonists, every section's: "A triad of radially arranged flexible
+        actuators can generate six principal directions of bending ... activating a single
+        tendon in the proximal modular section, as well as, the corresponding tendons of the
+        remaining distal modular sections that share a common actuation route, or ... two
+        adjacent tendons." The routing model turns segment shortenings into motor pulls
+        (`tendril.kinematics`)."""
         return Pull(pull_mm=agonist_pulls(cmd.direction_rad, cmd.amplitude_mm, self.cfg.robot))
 
 

@@ -1,15 +1,5 @@
 """Abstract behaviour (i), circular shift: the exploration phase, after plants'
-circumnutation (paper III.B(i), III.C(i), IV.C).
-
-"A circular shift of bending is applied from actuators in a counter clockwise
-direction, with an increasing amplitude. Specifically, the amplitude of the
-bending is gradually increased after one complete rotation in 100 steps." The
-resistance to bending stays disabled. Each step is held `controller.step_s` seconds of
-the readings' clock (simulated or wall time), whatever the sensors' rate. The phase ends
-when the schedule is done,
-or, with `controller.early_stop`, once the sensed distance has risen clearly past
-a minimum.
-"""
+circumnutation (paper III.B(i), III.C(i), IV.C)."""
 
 from __future__ import annotations
 
@@ -49,6 +39,14 @@ class Circumnutation(Agent):
 
     @on(keys.SENSOR_PROXIMITY)
     def circular_shift(self, reading: Proximity) -> None:
+        """The exploration's step at this reading: "A circular shift of bending is applied
+        from actuators in a counter clockwise direction, with an increasing amplitude.
+        Specifically, the amplitude of the bending is gradually increased after one complete
+        rotation in 100 steps." The resistance to bending stays disabled. Each step is held
+        `controller.step_s` seconds of the readings' clock (simulated or wall time), whatever
+        the sensors' rate. The phase ends when the schedule is done, or, with
+        `controller.early_stop`, once the sensed distance has risen clearly past a minimum
+        (`passed_minimum`)."""
         if not self.exploring:
             return
         c = self.cfg.controller

@@ -1,22 +1,6 @@
 """The Foxglove bridge: the arm's network live in Foxglove or Lichtblick (docs/protocol.md,
-Agents), on the Foxglove SDK's WebSocket server (subprotocol `foxglove.sdk.v1`).
-
-- Every key of the arm is a channel of JSON messages with its message's JSON schema:
-  the protocol's keys from the start, a wildcard's (`pull/<behaviour>`, `log/<agent>`)
-  once heard. A payload that does not decode is dropped and counted, as in every agent.
-- `scene`: the arm in 3D (tendril.scene: the backbone, the targets, the sensors' rays),
-  drawn anew every round, and `tf`, its frame `base` in `world`.
-- The live agents' tunable keys are the server's parameters: one set from a client goes
-  out as `param/set`, which the agent that takes it answers (`param/changed`) and logs.
-- `estop` is a channel a client may publish to: an Estop as JSON, put on the arm's `estop`.
-
-Everything it serves, the scene too, also goes to `<run dir>/foxglove.mcap` (the SDK's MCAP
-writer), a recording that Foxglove and Lichtblick open with the arm in 3D.
-
-As the Rerun bridge it stays out of the loop's way: Zenoh keeps what comes in a ring that
-the main thread drains every FLUSH_S, and what a client sends waits for that round too.
-Opt-in: `launch.py --foxglove`.
-"""
+Agents), on the Foxglove SDK's WebSocket server (subprotocol `foxglove.sdk.v1`), and
+recorded to `<run dir>/foxglove.mcap`. Opt-in: `launch.py --foxglove`."""
 
 from __future__ import annotations
 
@@ -38,13 +22,16 @@ from tendril.messages import BadPayload, Estop, Message, ParamChanged, ParamSet,
 from tendril.scene import Scene
 
 FLUSH_S = 0.1
-"""How often the main thread takes what has come: the scene is drawn as often."""
+"""How often the main thread takes what has come: the scene is drawn as often. As the Rerun
+bridge it stays out of the loop's way: Zenoh keeps what comes in a ring, and what a client
+sends waits for that round too."""
 QUEUE_MAX = 20_000
 """Messages that may wait for the main thread; when more come, Zenoh lets the oldest go."""
 DEFAULT_PORT = 8765
 """The Foxglove WebSocket protocol's usual port."""
 RECORDING = "foxglove.mcap"
-"""In the run folder: everything served, as MCAP."""
+"""In the run folder: everything served, the scene too, as MCAP (the SDK's writer), a
+recording that Foxglove and Lichtblick open with the arm in 3D."""
 
 
 def schema_of(message: type[Message]) -> dict[str, Any]:
@@ -97,7 +84,9 @@ class FoxgloveBridge(Agent):
 
     def parameters(self) -> list[Parameter]:
         """The live agents' tunable keys with their values (a key this config has not, of
-        another version's agent, left out)."""
+        another version's agent, left out): the server's parameters. One set from a client
+        goes out as `param/set`, which the agent that takes it answers (`param/changed`)
+        and logs."""
         tunable = sorted({k for a in list_agents(self.session, self.arm) for k in a.tunable})
         found = []
         with self.lock:
@@ -117,6 +106,9 @@ class FoxgloveBridge(Agent):
 
     @every(FLUSH_S)
     def drain(self) -> None:
+        """A round: what clients sent, what came on the arm's keys, and `scene`, the arm in
+        3D (tendril.scene: the backbone, the targets, the sensors' rays) drawn anew, with
+        `tf`, its frame `base` in `world`."""
         with self.lock:
             asked, self.asked = list(self.asked), deque()
         for what in asked:
@@ -133,8 +125,8 @@ class FoxgloveBridge(Agent):
             self.served.transforms.log(scene.BASE)
 
     def client_message(self, topic: str | None, data: bytes) -> None:
-        """A client's message: an Estop as JSON on `estop` goes on the arm's; anything else
-        is dropped and counted."""
+        """A client's message: an Estop as JSON on `estop`, the one channel a client may
+        publish to, goes on the arm's; anything else is dropped and counted."""
         if topic != keys.ESTOP.expr:
             self.drop(f"client/{topic}", "a client's message on a channel that takes none "
                       f"(only {keys.ESTOP.expr} does)")
@@ -145,6 +137,8 @@ class FoxgloveBridge(Agent):
             self.drop(keys.ESTOP.expr, f"a client's estop that is not an Estop: {e}")
 
     def deliver(self, key: str, payload: bytes) -> None:
+        """A message of the arm to its channel; a payload that does not decode, or above
+        network.max_payload_bytes, is dropped and counted, as in every agent."""
         found = keys.for_key(key)
         if found is None or found.queryable:
             return
@@ -193,7 +187,9 @@ class _Served:
         return cls.served[(host, port)]
 
     def channel(self, key: str, message: type[Message]) -> foxglove.Channel:
-        """The channel of the concrete relative `key` (a wildcard's, made when first heard)."""
+        """The channel of the concrete relative `key`, JSON messages with its message's JSON
+        schema: the protocol's keys' from the start, a wildcard's (`pull/<behaviour>`,
+        `log/<agent>`) made when first heard."""
         if key not in self.channels:
             self.channels[key] = foxglove.Channel(key, schema=schema_of(message))
         return self.channels[key]

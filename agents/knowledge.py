@@ -1,52 +1,6 @@
-"""The knowledge base: the paper's abstract behaviour III.B (iii), "learning from history".
-
-    "as the system moves, its bending configuration, resistance to bending
-    configuration, and sensory data is stored over time, forming a knowledge base"
-
-and what the Control Architecture (III.C) does with it: in the exploration phase "the
-traversed configurations and respective distance to the target are saved in a
-knowledge base"; in the reaching phase "the controller searches through its knowledge
-base to find the configuration that has the least distance with the external stimulus".
-
-Every `sensor/proximity` reading becomes one KnowledgeRecord: the reading's ranges and
-their least valid one (`Proximity.sensed_mm`), with the bend command (`bend/cmd`), the
-resistance mode (`resist/mode`), each behaviour's pull (`pull/*`), the motors' pulls
-(`motor/state`) and the phase (`phase`) in effect when it was taken (`in_effect`). In
-lockstep the agent handles a tick once it has all of it (tendril.lockstep), the reading
-after the other messages of its tick (the handlers' order below), so the record of tick
-n is the same whatever order the messages came in; a tick the simulator sends again is
-stored once. A realtime reading (tick -1) is stored once the motors' state of its time
-has come: each `t` there is when the value was measured (the reading's, the middle of its
-measurement; the motors', when the servos were read), so the record takes the commands
-sent by the reading's `t` and the motor pulls interpolated to it (`pulls_at`), not those
-of a bus cycle before (at 57600 baud the newest state is some 50 ms old, 3 degrees of
-circumnutation). With no state of that time within PAIR_WAIT_S of readings after it (the
-servo driver stopped), it is stored with the newest. Each record is published as stored,
-on `knowledge/record`; in lockstep the simulator waits for it before it steps, so the
-world moves on only once the tick is in the knowledge base, and a knowledge agent that is
-killed is waited for and resumes (docs/protocol.md, Recovery): no tick goes unrecorded.
-
-Queryables (replies on the concrete key; a caller's time-out should exceed UNTIL_WAIT_S; Zenoh 1.x
-separates selector parameters with `;`):
-
-- `knowledge/best?phase=P;until=N` (both optional): the record of least `sensed_mm`, the
-  earliest of equals, among the records of phase P and of tick <= N. Until the newest
-  record has reached tick N the query waits for it (at most WAITING_MAX at once, each up
-  to UNTIL_WAIT_S, none on a thread of its own), so that a caller
-  asking as exploration ends gets every record up to that tick; after that it replies an
-  error starting "not recorded yet", never a best of fewer records. With no sensed
-  record it replies an error starting "no target sensed yet"; a bad parameter is an
-  error too.
-- `knowledge/history?from=A;to=B;skip=K` (all optional): KnowledgeHistory of the
-  records of ticks A to B inclusive, in the order stored, without the first K of them,
-  at most 5000. To page: ask again with skip increased by the records received, until
-  a reply holds fewer than 5000. Its `t` and `tick` are those of the newest record.
-
-The records go to `<run dir>/knowledge.<arm>.msgpack` as they come (tendril.knowledge_store:
-a frame each, checksummed, damage skipped when loading), fsynced at each phase change and
-at exit. An agent started with `--resume` loads what its predecessor stored, then replays
-its journal, storing no record twice; one started afresh moves a file it finds aside.
-"""
+"""The knowledge base: the paper's abstract behaviour III.B (iii), "learning from history":
+every reading stored with the configuration behind it, and the best of them found for the
+reaching phase (docs/protocol.md, Keys)."""
 
 from __future__ import annotations
 
@@ -76,6 +30,7 @@ from tendril.messages import (
     ResistMode,
     encode,
 )
+from tendril.throttle import worth_a_line
 
 UNTIL_WAIT_S = 10.0
 """How long `knowledge/best?until=N` waits for tick N to be recorded: long enough for a
@@ -92,6 +47,9 @@ HEARD = 64
 PAIR_WAIT_S = 0.5
 """How long after a realtime reading a motors' state of its time may come: ten bus cycles
 at 57600 baud; after that the reading is stored with the newest state."""
+LOG_UNPAIRED_EVERY = 1000
+"""Readings stored without a motors' state of their time: the first logged, then one line
+every this many."""
 NO_TARGET = "no target sensed yet"
 NOT_RECORDED = "not recorded yet"
 
@@ -163,6 +121,11 @@ class Knowledge(Agent):
     """The tick of the episode's result, in lockstep; -1 before it."""
 
     def setup(self) -> None:
+        """The records go to `<run dir>/knowledge.<arm>.msgpack` as they come
+        (tendril.knowledge_store: a frame each, checksummed, damage skipped when loading),
+        fsynced at each phase change and at exit. An agent started with `--resume` loads
+        what its predecessor stored, then replays its journal, storing no record twice; one
+        started afresh moves a file it finds aside."""
         self.heard: defaultdict[str, deque[Message]] = defaultdict(lambda: deque(maxlen=HEARD))
         self.base = KnowledgeStore(Path(self.args.run_dir), self.arm, self.log,
                                    self.args.resume)
@@ -219,10 +182,22 @@ class Knowledge(Agent):
 
     @on(keys.SENSOR_PROXIMITY, out=keys.KNOWLEDGE_RECORD)
     def sense(self, reading: Proximity) -> KnowledgeRecord | None:
-        """Store the reading with the configuration behind it, once. In lockstep a tick
-        is stored once (a copy, or a tick replayed after a restart, is not stored again),
-        and none from the tick of the episode's result on. On the wall clock the reading
-        waits for the motors' state of its time (`pair`)."""
+        """Store the reading with the configuration behind it, once: "as the system moves,
+        its bending configuration, resistance to bending configuration, and sensory data is
+        stored over time, forming a knowledge base"; in the exploration phase "the traversed
+        configurations and respective distance to the target are saved in a knowledge base"
+        (III.C).
+
+        In lockstep the agent handles a tick once it has all of it (tendril.lockstep), the
+        reading after the other messages of its tick (the handlers' order above), so the
+        record of tick n is the same whatever order the messages came in. Each record is
+        published as stored, on `knowledge/record`; in lockstep the simulator waits for it
+        before it steps, so the world moves on only once the tick is in the knowledge base,
+        and a knowledge agent that is killed is waited for and resumes (docs/protocol.md,
+        Recovery): no tick goes unrecorded. A tick is stored once (a copy, or a tick
+        replayed after a restart, is not stored again), and none from the tick of the
+        episode's result on. On the wall clock (tick -1) the reading waits for the motors'
+        state of its time (`pair`)."""
         if 0 <= self.ended_at <= reading.tick:
             return None
         if reading.tick < 0:
@@ -239,7 +214,15 @@ class Knowledge(Agent):
         those PAIR_WAIT_S apart from the newest reading (older, or of a clock gone wrong),
         or all when `force`d, with what there is. Everything used is in the messages, so
         a resumed agent's replay pairs them alike and skips as many as its predecessor
-        stored."""
+        stored.
+
+        Each `t` is when the value was measured (the reading's, the middle of its
+        measurement; the motors', when the servos were read), so the record takes the
+        commands sent by the reading's `t` and the motor pulls interpolated to it
+        (`pulls_at`), not those of a bus cycle before (at 57600 baud the newest state is
+        some 50 ms old, 3 degrees of circumnutation). With no state of its time within
+        PAIR_WAIT_S of readings after it (the servo driver stopped), a reading is stored
+        with the newest state."""
         states = self.heard.get(keys.MOTOR_STATE.expr, ())
         while self.unpaired:
             reading = self.unpaired[0]
@@ -249,7 +232,7 @@ class Knowledge(Agent):
             self.unpaired.popleft()
             if states and states[-1].t < reading.t and not force:
                 self.unpaired_stored += 1
-                if self.unpaired_stored in (1, 1000) or self.unpaired_stored % 10_000 == 0:
+                if worth_a_line(self.unpaired_stored, 1, LOG_UNPAIRED_EVERY):
                     self.log.warning(
                         "reading of t %.3f stored with the newest motors' state, of t %.3f: "
                         "none of its time came within %.1f s (%d so far); is the servo "
@@ -267,7 +250,11 @@ class Knowledge(Agent):
         self.answer_waiting()
 
     def record_of(self, reading: Proximity) -> KnowledgeRecord:
-        """The record of `reading`: it, and what was in effect when it was taken."""
+        """The record of `reading`: it, and what was in effect when it was taken
+        (`in_effect`). The reading's ranges and their least valid one
+        (`Proximity.sensed_mm`), with the bend command (`bend/cmd`), the resistance mode
+        (`resist/mode`), each behaviour's pull (`pull/*`), the motors' pulls (`motor/state`)
+        and the phase (`phase`)."""
 
         def heard(key: str, same_tick: bool = False):
             return in_effect(self.heard.get(key, ()), reading.tick, same_tick=same_tick,
@@ -302,6 +289,13 @@ class Knowledge(Agent):
 
     @answers(keys.KNOWLEDGE_BEST)
     def answer_best(self, query: zenoh.Query) -> None:
+        """`knowledge/best?phase=P;until=N` (both optional; Zenoh 1.x separates selector
+        parameters with `;`): the `best` record of phase P and tick <= N, replied on the
+        concrete key. Until the newest record has reached tick N the query waits for it (at
+        most WAITING_MAX at once, each up to UNTIL_WAIT_S, none on a thread of its own), so
+        that a caller asking as exploration ends gets every record up to that tick; a
+        caller's time-out should exceed UNTIL_WAIT_S. With no sensed record it replies an
+        error starting NO_TARGET; a bad parameter is an error too."""
         phase = query.parameters.get("phase")
         until = _int_parameter(query, "until")
         if until is None or self.recorded(until):
@@ -346,6 +340,11 @@ class Knowledge(Agent):
 
     @answers(keys.KNOWLEDGE_HISTORY)
     def answer_history(self, query: zenoh.Query) -> None:
+        """`knowledge/history?from=A;to=B;skip=K` (all optional): KnowledgeHistory of the
+        records of ticks A to B inclusive, in the order stored, without the first K of them,
+        at most HISTORY_PAGE (`window`); its `t` and `tick` are those of the newest record.
+        To page: ask again with skip increased by the records received, until a reply holds
+        fewer than HISTORY_PAGE."""
         start, end = _int_parameter(query, "from"), _int_parameter(query, "to")
         skip = _int_parameter(query, "skip") or 0
         if skip < 0:

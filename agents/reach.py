@@ -1,30 +1,6 @@
-"""Reaching, after plants' tropism: the reaching phase (paper III.C(ii), IV.D).
-
-"After the exploratory phase has completed, the controller searches through its
-knowledge base to find the configuration that has the least distance with the
-external stimulus. Then it applies the corresponding bending configuration ...
-we also investigate the effect on the curvature by activating the resistance to
-the bending." Here: ask `knowledge/best`, switch the resistance to the chosen
-strategy, and move the bend smoothly to the goal (`controller.reach_goal`). With
-"best_record", the paper's, the goal is the best configuration: the one the arm was in
-when it sensed best (its motor pulls, read back as a bend), not the command of that
-moment, which the servos were still following (`controller.read_back`; the paper
-applies that command: the paper profile, tendril/profiles/paper.toml); then grow toward
-the surface the exploration sensed, a step at a time to the neighbouring bend whose body
-the arm model brings nearest it, until it touches or a sensor senses contact
-(`controller.growth`; the paper's text names no such step). With "sensed_surface", the
-default and beyond the paper (agents/surface.py), it is the least bend, held against
-the resistance, that touches the surface the whole exploration sensed (the records from
-`knowledge/history`), held ARRIVE_TICKS, with no growth after it. Then report the
-episode. On the wall clock the ticks are counted on the readings' time (`Pacer`).
-
-The best configuration is taken from the knowledge agent only: from the session whose
-Zenoh id the knowledge agent's own info gives (`agents/knowledge/info`, an answer whose
-`zid` is the id of the session that sent it), compared with each reply's `replier_id`.
-Any other answer is left out and said. No answer at all, or none from the knowledge
-agent, is asked again; after KNOWLEDGE_ATTEMPTS the episode ends as failed ("knowledge
-unavailable"), which is not a result about reaching: a missing answer is an error.
-"""
+"""Reaching, after plants' tropism: the reaching phase (paper III.C(ii), IV.D). The best
+configuration the knowledge agent knows is reached against the chosen strategy's
+resistance, and the episode reported."""
 
 from __future__ import annotations
 
@@ -179,7 +155,15 @@ class Reach(Agent):
 
     def reaching(self, explored_until: int) -> Plan:
         """One command per tick; each `yield` of a command returns the next sensor
-        reading, each of an ask its replies."""
+        reading, each of an ask its replies.
+
+        "After the exploratory phase has completed, the controller searches through its
+        knowledge base to find the configuration that has the least distance with the
+        external stimulus. Then it applies the corresponding bending configuration ... we
+        also investigate the effect on the curvature by activating the resistance to the
+        bending." Here: ask `knowledge/best`, switch the resistance to the chosen strategy,
+        move the bend smoothly to the goal (`goal`), then report the episode. On the wall
+        clock the ticks are counted on the readings' time (`Pacer`)."""
         c = self.cfg.controller
         reading = yield  # primed by begin()
         try:
@@ -218,9 +202,14 @@ class Reach(Agent):
         self.report(best, reading)
 
     def goal(self, best: KnowledgeRecord, points_mm: np.ndarray) -> BendCmd | None:
-        """The bend to reach (`controller.reach_goal`): the one the arm was in when it
-        sensed best (read back, or as stored: `controller.read_back`), or the least that
-        touches the sensed surface (agents/surface.py)."""
+        """The bend to reach (`controller.reach_goal`). With "best_record", the paper's, the
+        one the arm was in when it sensed best (its motor pulls, read back as a bend), not
+        the command of that moment, which the servos were still following
+        (`controller.read_back`; the paper applies that command: the paper profile,
+        tendril/profiles/paper.toml); growth (`grow`) follows. With "sensed_surface", the
+        default and beyond the paper (agents/surface.py), the least bend, held against the
+        resistance, that touches the surface the whole exploration sensed (the records from
+        `knowledge/history`), held ARRIVE_TICKS, with no growth after it."""
         c = self.cfg.controller
         if c.reach_goal == "best_record":
             direction, amplitude = bend_of(np.asarray(best.motor_pull_mm), self.cfg.robot) \
@@ -244,7 +233,8 @@ class Reach(Agent):
         one step at a time to the neighbouring bend (a growth step of amplitude, or a
         plan direction round) whose body, held against the resistance, the arm model
         brings closest to it; until it touches, no neighbour comes closer, or a sensor
-        senses contact. The bend it stops at."""
+        senses contact (`controller.growth`; the paper's text names no such step). The bend
+        it stops at."""
         c = self.cfg.controller
         turn = 2.0 * math.pi / PLAN_DIRECTIONS
         bend = (goal.direction_rad, goal.amplitude_mm)
@@ -300,7 +290,10 @@ class Reach(Agent):
     def ask_knowledge(self, selector: str, parse: Callable[[zenoh.Reply], T]) -> Asking[T]:
         """The knowledge agent's answer to `selector`, as `parse` takes it, asked up to
         KNOWLEDGE_ATTEMPTS times, RETRY_S apart; KnowledgeUnavailable when it gave none to
-        take."""
+        take. Only the answer of the knowledge agent's session counts (`knowledge_zid`,
+        compared with each reply's `replier_id`); any other is left out and said. Without
+        one the episode ends as failed ("knowledge unavailable"), which is not a result
+        about reaching: a missing answer is an error."""
         why = ""
         for attempt in range(1, KNOWLEDGE_ATTEMPTS + 1):
             after_s = RETRY_S if attempt > 1 else 0.0

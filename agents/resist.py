@@ -1,20 +1,6 @@
 """Primitive behaviour (ii), resistance to bending, and abstract behaviour (ii),
-enabling/disabling it (paper III.A-B, Fig. 2).
-
-"For each configuration in (i), there will always be an antagonistic tendon
-configuration available whose activation will tend to bend the system in a
-direction opposite to (i)." The antagonist configuration of a section is the bending
-primitive's pattern of the opposite direction (`agents.bend.bend_pattern`): at the six
-principal directions the routes the bend leaves unpulled, equally; in between, a blend
-that may share a route with the agonists, so that the restoring bend is exactly
-opposite to the agonists' and the bend keeps its direction. Its length, the restoring
-length, is set in one of two modes: constant, `restore_mm`, or proportional,
-`alpha_j * agonist`, with agonist the section's bend amplitude (the length of its bend
-vector, the largest agonist shortening at a principal direction),
-`alpha_j = clip(kappa_j / kappa_max_j, 0, 1)` and kappa_j the curvature of section j
-from its own tendon lengths, equation (1) (docs/protocol.md, Conventions). With alpha = 0 nothing
-is restored; with alpha = 1 the section shortens instead of bending.
-"""
+enabling/disabling it (paper III.A-B, Fig. 2): the antagonists of the current bend pulled,
+by a constant or a proportional restoring length."""
 
 from __future__ import annotations
 
@@ -38,7 +24,15 @@ def antagonist_shortening(agonist: np.ndarray, mode: ResistModeName, restore_mm:
     (..., S, 3): each bent section's restoring length times the pattern of its opposite
     direction, alpha (..., S).
 
-    A section that is not bent has no antagonists and is left alone."""
+    The antagonist configuration of a section is the bending primitive's pattern of the
+    opposite direction (`agents.bend.bend_pattern`): at the six principal directions the
+    routes the bend leaves unpulled, equally; in between, a blend that may share a route
+    with the agonists, so that the restoring bend is exactly opposite to the agonists' and
+    the bend keeps its direction. The restoring length is `restore_mm` when constant, and
+    `alpha_j * agonist` when proportional, with agonist the section's bend amplitude (the
+    length of its bend vector, the largest agonist shortening at a principal direction).
+    With alpha = 0 nothing is restored; with alpha = 1 the section shortens instead of
+    bending. A section that is not bent has no antagonists and is left alone."""
     bend = bend_vector(agonist, route_angle_rad)
     amplitude = np.hypot(bend[..., 0], bend[..., 1])
     if mode == "constant":
@@ -54,7 +48,9 @@ def antagonist_shortening(agonist: np.ndarray, mode: ResistModeName, restore_mm:
 def antagonist_pulls(agonist_pull_mm: np.ndarray, present_pull_mm: np.ndarray,
                      mode: ResistModeName, restore_mm: float, robot: Robot) -> np.ndarray:
     """(..., 9) antagonist motor pulls for the agonist pulls of pull/bend, alpha from the
-    present pulls (the arm's proprioception)."""
+    present pulls (the arm's proprioception): `alpha_j = clip(kappa_j / kappa_max_j, 0, 1)`,
+    kappa_j the curvature of section j from its own tendon lengths, equation (1)
+    (docs/protocol.md, Conventions)."""
     length = robot.section_length_mm
     agonist = length - kinematics.segment_lengths(agonist_pull_mm, robot)
     alpha = kinematics.alpha(present_pull_mm, robot)
@@ -93,6 +89,10 @@ class Resist(Agent):
 
     @each_tick(keys.pull("bend"), keys.MOTOR_STATE, out=keys.pull("resist"))
     def restore(self, bend: Pull, state: MotorState) -> Pull:
+        """The antagonists of the tick's bend: "For each configuration in (i), there will
+        always be an antagonistic tendon configuration available whose activation will tend
+        to bend the system in a direction opposite to (i)." The mode comes on `resist/mode`,
+        alpha from `motor/state`."""
         pulls = antagonist_pulls(np.asarray(bend.pull_mm), np.asarray(state.pull_mm),
                                  self.mode, self.restore_mm, self.cfg.robot)
         return Pull(pull_mm=pulls)

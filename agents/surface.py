@@ -1,18 +1,7 @@
-"""Where the stimulus was sensed, and the least bend that touches it: a reaching goal
-from the whole knowledge base (`controller.reach_goal = "sensed_surface"`), beyond the
-paper.
-
-The paper's reaching phase (III.C(ii)) applies the one configuration of least sensed
-distance. At the edge of the workspace that record can stand 5-11 mm from the target,
-and held against the resistance it stands further off, while another bend would touch
-it (docs/sweep.md). Every explored reading says more than its distance. A VL53L0X range
-is that of the nearest surface inside the sensor's field of view (`sensors.cone_deg`),
-so the point that far along the sensor's axis, placed by the arm model at the record's
-motor pulls, lies on the target's surface or in front of it, never inside it: the
-sensed surface. The goal is the least bend, at rest against the reaching strategy's
-resistance (`agents.resist.resisted_pulls`), whose body, a tube around the backbone,
-reaches a sensed point; when none does, the bend that comes closest.
-"""
+"""Where the stimulus was sensed, and the least bend that touches it: a reaching goal from the
+whole knowledge base (`controller.reach_goal = "sensed_surface"`), beyond the paper, whose
+reaching phase (III.C(ii)) applies the one configuration of least sensed distance
+(docs/sweep.md)."""
 
 from __future__ import annotations
 
@@ -45,7 +34,11 @@ def sensed_points(records: Sequence[KnowledgeRecord], robot: Robot, sensors: Sen
                   ) -> np.ndarray:
     """(N, 3) the sensed surface: for every valid range of `records`, the point that far
     along its sensor's optical axis, the sensors placed by the arm model at the record's
-    motor pulls."""
+    motor pulls.
+
+    Every explored reading says more than its distance. A VL53L0X range is that of the
+    nearest surface inside the sensor's field of view (`sensors.cone_deg`), so the point
+    lies on the target's surface or in front of it, never inside it."""
     if not records:
         return np.empty((0, 3))
     pulls = np.array([r.motor_pull_mm for r in records], float)
@@ -137,7 +130,11 @@ def touching_bend(points_mm: np.ndarray, cfg: Config, among: Bodies | None = Non
                   ) -> Touch | None:
     """The least bend that touches the sensed points: among `bodies` (those of `cfg`
     unless given), the least amplitude whose body reaches a point, the least clearance of
-    those; with none that reaches, the least clearance. None without points."""
+    those; with none that reaches, the least clearance. None without points.
+
+    At the edge of the workspace the record of least sensed distance can stand 5-11 mm
+    from the target, and held against the resistance it stands further off, while another
+    bend would touch it (docs/sweep.md)."""
     if len(points_mm) == 0:
         return None
     direction, amplitude, body = among if among is not None else bodies(cfg)

@@ -1,18 +1,5 @@
 """Tele-operation: bend the arm by hand from the keyboard, for trying the real arm on the
-bench (`tendril teleop`).
-
-It stands in for the controller's behaviours: it publishes `bend/cmd` (source `teleop`)
-several times a second, which the bend behaviour turns into agonist pulls and the arbiter
-into goals, clipped and rate-limited as every goal is. Run the arm without circumnutation,
-knowledge and reach, so that nothing else commands a bend:
-
-    python launch.py --hardware --only dynamixel,proximity,bend,arbiter,rerun_bridge
-    tendril teleop                   (in a second terminal)
-
-Keys: left/right (or a/d) turn the bending direction by 15 degrees, up/down (w/s) change
-the amplitude by 0.5 mm within [0, controller.reach_amplitude_max_mm], space straightens,
-q or Ctrl-C leaves, straight. Each change is printed on its line, with what was sent.
-"""
+bench; `tendril teleop --help` (tendril/cli/teleop.py) says how to run it."""
 
 from __future__ import annotations
 
@@ -40,8 +27,8 @@ KEYS = {"\x1b[D": "left", "a": "left", "\x1b[C": "right", "d": "right", "\x1b[A"
 
 class Teleop(Agent):
     """The bend a person steers with the keyboard, from a terminal: left/right or a/d turn
-    it by 15 degrees, up/down or w/s change its amplitude by 0.5 mm, space straightens, q
-    leaves (straight)."""
+    it by 15 degrees, up/down or w/s change its amplitude by 0.5 mm within [0,
+    controller.reach_amplitude_max_mm], space straightens, q or Ctrl-C leaves (straight)."""
 
     publishes = (keys.BEND_CMD,)
     direction_rad = 0.0
@@ -54,7 +41,8 @@ class Teleop(Agent):
         self.say("teleop: arrows or a/d w/s steer, space straightens, q leaves")
 
     def press(self, key: str) -> None:
-        """One key from the keyboard's thread; the bend is sent by `send`, on the agent's."""
+        """One key from the keyboard's thread; each change is printed on its line, and the
+        bend is sent by `send`, on the agent's."""
         top = self.cfg.controller.reach_amplitude_max_mm
         if key == "left":
             self.direction_rad = (self.direction_rad + TURN_RAD) % (2 * math.pi)
@@ -75,6 +63,10 @@ class Teleop(Agent):
 
     @every(SEND_S, out=keys.BEND_CMD)
     def send(self) -> BendCmd:
+        """The bend, standing in for the controller's behaviours: the bend behaviour turns
+        it into agonist pulls and the arbiter into goals, clipped and rate-limited as every
+        goal is; so nothing else may command a bend (no circumnutation, knowledge or
+        reach)."""
         return BendCmd(t=self.now(), direction_rad=self.direction_rad,
                        amplitude_mm=self.amplitude_mm, source=SOURCE)
 

@@ -1,23 +1,7 @@
-"""Every speed and memory figure of tendril, each beside its baseline in the same run.
+"""Every speed and memory figure of tendril, each beside its baseline in the same run
+(docs/benchmarks.md says what each row measures, and holds the latest table).
 
-    python -m benchmarks [--runs N] [--hops N] [--skip-suite] [--skip-defence]
-                         [--markdown FILE]
-
-One table (docs/benchmarks.md holds the latest): the Agent base's hop against raw
-zenoh-python's, the realtime chain against a raw chain of the same processes, lockstep
-ticks per second against the raw zenoh-python replay of the same processes and messages
-per tick (benchmarks/traffic.py, recorded from the default episode and replayed in turns
-with it) and against the same agents composed in one process, with and without the Rerun
-bridge and with 1, 4 and 8 extra user agents, and with one behind a link delayed 0, 1, 5
-and 20 ms each way (benchmarks/delay_proxy.py); the kinematics, one pull vector against a
-batch; the experiments' trials per minute of the default trial; memory per agent; the time
-from the launcher's start to tick 0; the ticks' rate with each of a stranger's attacks on
-against off (benchmarks/defence.py), and in secure mode with an admitted identity's flood
-on against off (benchmarks/flood.py). Each row says its target and by how much it is
-missed. Absolute figures move with the machine's load, which the table's head reports;
-the ratios, measured side by side, hold. A report, not a test: it exits 0 whatever the
-figures.
-"""
+A report, not a test: it exits 0 whatever the figures."""
 
 from __future__ import annotations
 
@@ -46,6 +30,10 @@ RSS_TARGET_MB = 80.0
 
 @dataclass(frozen=True)
 class Row:
+    """One figure of the table, beside its baseline of the same run, with its target and by
+    how much it is missed. Absolute figures move with the machine's load, which the table's
+    head reports (`machine`); the ratios, measured side by side, hold."""
+
     figure: str
     value: float
     unit: str

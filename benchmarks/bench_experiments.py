@@ -1,14 +1,6 @@
-"""Benchmark of the experiments' runner: trials per minute on this machine, with one
-worker and with several side by side, on the same small protocol.
-
-    python -m benchmarks.bench_experiments [--trials N] [--rotations N] [--workers N]
-
-Each trial is a whole `launch.py --sim` lockstep episode on the default target (strategy
-off and proportional, N trials each, `controller.rotations` as given, 6 being the
-paper's), run by `python -m sim.experiments run`; the same protocol once with one worker
-and once with `--workers`, one after the other in this run, so that their ratio holds on
-a noisy machine. A report, not a test: it always exits 0.
-"""
+"""Benchmark of the experiments' runner: trials per minute on this machine, with one worker
+and with several side by side, on the same small protocol (docs/benchmarks.md,
+Experiments). A report, not a test: it always exits 0."""
 
 from __future__ import annotations
 
@@ -24,12 +16,17 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def protocol(trials: int, rotations: int) -> str:
+    """The protocol: each trial a whole lockstep episode on the default target, strategy off
+    and proportional, `trials` each, `controller.rotations` as given (6 the paper's)."""
     return (f'name = "bench"\ntrials = {trials}\nstrategies = ["off", "proportional"]\n'
             f'settings = {{ "controller.rotations" = {rotations} }}\n\n'
             '[[scenarios]]\nname = "default"\nplacements = [0]\n')
 
 
 def trials_per_minute(path: Path, out: Path, workers: int, trials: int) -> float:
+    """The protocol at `path` run by `python -m sim.experiments run` with `workers`. The
+    benchmark runs it once with one worker and once with `--workers`, one after the other,
+    so that their ratio holds on a noisy machine."""
     started = time.monotonic()
     run = subprocess.run([sys.executable, "-m", "sim.experiments", "run", str(path),
                           "--workers", str(workers), "--out", str(out)], cwd=ROOT,

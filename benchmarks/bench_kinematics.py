@@ -1,15 +1,6 @@
-"""Benchmark of the arm model, `tendril.kinematics.forward`: pulls to shape, backbone and
-sensor poses.
-
-    python -m benchmarks.bench_kinematics [--repeats N] [--batch N] [--points N] [--seed N]
-
-Prints the time of a single call on the all-taut fast path and on the slack (QP) path,
-and the throughput of a batch on the fast path, each next to its target. Each figure is
-the median over repeats (the best in brackets) after a warm-up, timed with
-time.perf_counter. It exits 1 when a target is missed. The machine's cores and load
-average are printed before and after the timings: a miss under load (another process
-busy on the cores) is told from a slower model by them, not by the exit code.
-"""
+"""Benchmark of the arm model, `tendril.kinematics.forward` (pulls to shape, backbone and
+sensor poses): a single call on the all-taut fast path and on the slack (QP) path, and a
+batch's throughput, each next to its target."""
 
 from __future__ import annotations
 
@@ -64,6 +55,10 @@ def slack_pulls(robot: Robot, rng: np.random.Generator, count: int) -> np.ndarra
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Print each figure, the median over repeats (the best in brackets) after a warm-up
+    (`timings_s`, time.perf_counter); 1 when a target is missed. The machine's cores and
+    load average are printed before and after the timings: a miss under load (another
+    process busy on the cores) is told from a slower model by them, not by the exit code."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_kinematics",
                                      description=__doc__.split("\n\n")[0].replace("\n", " "))
     parser.add_argument("--repeats", type=int, default=9, help="timed repeats (default 9)")

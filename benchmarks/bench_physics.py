@@ -1,24 +1,7 @@
-"""Benchmark of the physical simulator: simulated seconds per wall second, beside the kinematic one.
+"""Benchmark of the physical simulator: simulated seconds per wall second, beside the
+kinematic one's, on a circumnutation sweep (docs/physics.md).
 
-    python -m benchmarks.bench_physics [--seconds S] [--resolutions]
-
-Both benches follow the same goals, one per sim.tick_s (20 ms): a circumnutation sweep of
-the bend primitive's pulls (agents/bend.py) at the explored largest amplitude, one rotation
-per 6 s (controller.steps_per_rotation * controller.step_s), the default target on the
-bench. A step of each is what the simulator process does per tick: the servos
-(sim.servo_model), the arm (MuJoCo through the tick, or tendril.kinematics), the sensors
-(the rays, or the analytic cone) and the truth. Printed: simulated seconds per wall
-second of each, and their ratio. The issue's target is at least 5x realtime for the MuJoCo
-arm on 2 cores.
-
-`--resolutions` adds the accuracy against the cost of mujoco.links_per_unit and
-mujoco.timestep_s, by which their defaults were chosen: for each, the realtime factor of
-the same sweep and the statics error, the weightless frictionless tip at the explored
-largest bend against the kinematic model's (a step too long for the tendons' stiffness on
-the links shows as an error of metres, or as MuJoCo's instability warning).
-
-A report, not a test: it always exits 0 (other load on the machine shows in the figures).
-"""
+A report, not a test: it always exits 0 (other load on the machine shows in the figures)."""
 
 from __future__ import annotations
 
@@ -41,7 +24,9 @@ TIMESTEPS_S = (2.5e-4, 5e-4, 1e-3)
 
 
 def goals(cfg: Config, seconds: float) -> list:
-    """The circumnutation sweep's goal pulls, one per tick."""
+    """The circumnutation sweep's goal pulls, one per tick (sim.tick_s, 20 ms): the bend
+    primitive's pulls (agents/bend.py) at the explored largest amplitude, one rotation per
+    controller.steps_per_rotation * controller.step_s (6 s). Both benches follow them."""
     c = cfg.controller
     period = c.steps_per_rotation * c.step_s
     ticks = round(seconds / cfg.sim.tick_s)
@@ -50,7 +35,10 @@ def goals(cfg: Config, seconds: float) -> list:
 
 
 def realtime_factor(world: World | PhysicalWorld, sweep: list, tick_s: float) -> float:
-    """Simulated seconds per wall second of `world.step` over the sweep."""
+    """Simulated seconds per wall second of `world.step` over the sweep. A step is what the
+    simulator process does per tick: the servos (sim.servo_model), the arm (MuJoCo through
+    the tick, or tendril.kinematics), the sensors (the rays, or the analytic cone) and the
+    truth. The target is at least 5x realtime for the MuJoCo arm on 2 cores."""
     step: Callable = world.step
     start = time.perf_counter()
     for tick, goal in enumerate(sweep):
@@ -60,7 +48,10 @@ def realtime_factor(world: World | PhysicalWorld, sweep: list, tick_s: float) ->
 
 def statics_error_mm(cfg: Config) -> float:
     """The weightless, frictionless MuJoCo tip at the explored largest bend (direction 1
-    rad, between two routes) against the kinematic model's."""
+    rad, between two routes) against the kinematic model's: a step too long for the
+    tendons' stiffness on the links shows as an error of metres, or as MuJoCo's instability
+    warning. With the realtime factor, what `--resolutions` weighs for mujoco.links_per_unit
+    and mujoco.timestep_s, by which their defaults were chosen."""
     cfg = config.override(cfg, {"mujoco.gravity": False, "mujoco.bend_friction_nm": 0.0})
     pull = agonist_pulls(1.0, cfg.controller.amplitude_max_mm, cfg.robot)
     arm = PhysicalArm(cfg)

@@ -1,21 +1,8 @@
-"""Benchmark of the Rerun bridge (agents/rerun_bridge.py).
+"""Benchmark of the Rerun bridge (agents/rerun_bridge/; docs/rerun.md, Never in the way of the
+control loop): the rate its logging sustains in process, and a short episode's wall time
+with the bridge against without it (it may cost at most 10%).
 
-    python -m benchmarks.bench_rerun_bridge [--ticks N] [--runs N] [--skip-loop]
-
-1. In process: how many messages, and Rerun calls, the bridge's logging sustains. It is
-   fed a lockstep tick's messages (motor/state, sensor/proximity, sim/truth, clock,
-   bend/cmd, pull/bend, pull/resist, motor/goal) tick after tick, decoded, and sends what
-   it gathered every 150 ticks (FLUSH_S at the loop's pace), saving to a file as it does
-   by default; then the same from the payload bytes (key lookup, decoding, and the
-   sampling of sim/truth at the 3D rate included): the bridge's whole work per message.
-2. Closed loop: `launch.py --sim --set controller.rotations=2` with the bridge and without
-   it (`--without rerun_bridge`), alternately, `--runs` times with it; the medians of the
-   episode's wall_s side by side, and the ratio (the bridge may cost at most 10%): the
-   median, over the runs with the bridge, of each one's wall_s against the mean of the two
-   runs without it either side, which cancels the drift of a shared machine's load.
-
-A report, not a test: it always exits 0 (other load on the machine shows in the figures).
-"""
+A report, not a test: it always exits 0 (other load on the machine shows in the figures)."""
 
 from __future__ import annotations
 
@@ -111,6 +98,12 @@ def feed(ticks: list[Tick], cfg: config.Config, folder: Path, from_bytes: bool
 
 
 def in_process(count: int) -> None:
+    """How many messages, and Rerun calls, the bridge's logging sustains, fed a lockstep
+    tick's messages (motor/state, sensor/proximity, sim/truth, clock, bend/cmd, pull/bend,
+    pull/resist, motor/goal) tick after tick and sending what it gathered every
+    TICKS_PER_SEND, saving to a file as it does by default: decoded, then from the payload
+    bytes (key lookup, decoding, and the sampling of sim/truth at the 3D rate included),
+    the bridge's whole work per message."""
     cfg = config.load(None)
     ticks = lockstep_ticks(cfg, count)
     messages = sum(len(t) for t in ticks)
@@ -146,6 +139,11 @@ def episode_wall_s(with_bridge: bool, folder: Path, index: int) -> float | None:
 
 
 def closed_loop(runs: int) -> None:
+    """`launch.py --sim --set controller.rotations=2` with the bridge and without it
+    (`--without rerun_bridge`), alternately, `runs` times with it: the medians of the
+    episode's wall_s side by side, and the ratio (at most MAX_SLOWDOWN), the median, over
+    the runs with the bridge, of each one's wall_s against the mean of the two runs without
+    it either side."""
     print(f"Closed loop: launch.py --sim --set controller.rotations=2, {runs} runs with the "
           f"bridge between {runs + 1} without")
     walls: dict[bool, list[float | None]] = {True: [], False: []}

@@ -1,20 +1,7 @@
-"""Benchmark of the servo bus: bytes and time of one driver cycle, per baud rate.
+"""Benchmark of the servo bus: bytes and time of one driver cycle, per baud rate, for nine
+emulated XM430s (docs/hardware.md holds the figures).
 
-    python -m benchmarks.bench_servo_bus [--cycles N] [--return-delay-us US]
-
-For nine emulated XM430s (sim/dynamixel_emulator.py, timed on the wire: 10 bits a byte,
-Return Delay Time before each status) the driver's own exchanges (drivers/servo_chain.py,
-the real Dynamixel SDK) run back to back: one SYNC WRITE of the goals and one read of the
-state blocks, FAST SYNC READ (firmware v45 and later) and SYNC READ (older) side by side.
-Printed per baud rate: bytes per cycle against the Protocol 2.0 minimum (207), the wire
-time the bytes and return delays take, and the cycle time measured through the SDK on
-a pseudo-terminal (no USB latency timer: add up to 16 ms per status read on a U2D2 whose
-latency timer is not set to 1 ms), and the CPU the driver's thread spends on a cycle. A
-cycle must fit in 1 / motors.state_rate_hz (50 ms). A cycle lost (a status too late on a
-loaded machine) is counted and run again, as the driver's next cycle would.
-
-A report, not a test: it always exits 0 (other load on the machine shows in the figures).
-"""
+A report, not a test: it always exits 0 (other load on the machine shows in the figures)."""
 
 from __future__ import annotations
 
@@ -35,6 +22,7 @@ BAUD_RATES = (57600, 115200, 1_000_000, 2_000_000, 4_000_000)
 MINIMUM_BYTES = 207
 """SYNC WRITE of nine 4-byte goals (59) + FAST SYNC READ of nine 9-byte blocks (23 + 125)."""
 PERIOD_S = 0.05
+"""A cycle must fit in 1 / motors.state_rate_hz."""
 
 
 def measure(baudrate: int, firmware: int, cycles: int, return_delay_us: float
@@ -42,7 +30,14 @@ def measure(baudrate: int, firmware: int, cycles: int, return_delay_us: float
     """(bytes, wire ms, measured ms, the driver's CPU ms) per cycle of its exchanges (the
     CPU of the thread that runs them: the emulated servos run on one of their own), and
     the cycles lost (a status that did not come in time, as on a loaded machine: counted,
-    as the driver counts them, and the cycle run again)."""
+    as the driver counts them, and the cycle run again, as the driver's next cycle would).
+
+    The servos are emulated (sim/dynamixel_emulator.py), timed on the wire: 10 bits a byte,
+    Return Delay Time before each status. The driver's own exchanges (drivers/servo_chain.py,
+    the real Dynamixel SDK) run back to back: one SYNC WRITE of the goals and one read of
+    the state blocks, FAST SYNC READ (firmware v45 and later) or SYNC READ (older). The
+    measured time goes through the SDK on a pseudo-terminal, with no USB latency timer: add
+    up to 16 ms per status read on a U2D2 whose latency timer is not set to 1 ms."""
     servos = [Servo(i, position_ticks=1000 * i, baudrate=baudrate, firmware=firmware)
               for i in IDS]
     for servo in servos:

@@ -1,14 +1,7 @@
 """The rate of a lockstep episode's ticks while a stranger on the network attacks it, against
-the rate with the attack off, in the same episode (`python -m benchmarks.defence`, a part of
-`python -m benchmarks`). What the attacks must leave the same, byte for byte, is
-tests/test_defence.py's; the rate is a figure of the wall clock, which a loaded machine
-moves, so it is measured here.
-
-Each attack (`ATTACKS`: a far-future tick, a far clock, stray liveliness tokens, a 10 MB
-payload, a 200k-target disturbance) comes from a process of its own, on for PHASE_S and
-off for as long, all through a 3-rotation episode of one process per agent; `slowdown`
-compares each phase on with the phases off on either side.
-"""
+the rate with the attack off, in the same episode; a part of `python -m benchmarks`
+(docs/benchmarks.md, Defence). What the attacks must leave the same, byte for byte, is
+tests/test_defence.py's; the rate is the wall clock's, which a loaded machine moves."""
 
 from __future__ import annotations
 
@@ -240,7 +233,9 @@ ROTATIONS = ("--set", "controller.rotations=3")
 
 def rates(endpoint: str, say: Callable[[str], None]) -> list[tuple[str, float, float, int]]:
     """(attack, ratio, its bound at CONFIDENCE, phases on) of each attack's episode on the
-    router at `endpoint` (a client session of its own hears the clock)."""
+    router at `endpoint` (a client session of its own hears the clock): each attack of
+    ATTACKS from a process of its own (`on_and_off`), all through a 3-rotation episode of
+    one process per agent, compared phase by phase (`slowdown`)."""
     client = bus.open_session(endpoint, "client")
     found = []
     try:

@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 
 from tendril import config, keys
-from tendril.agent import Agent, agent_name, on
+from tendril.agent import Agent, on
+from tendril.behaviour import agent_name
 from tendril.messages import MOTORS, Proximity, Pull
 
 

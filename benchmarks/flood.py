@@ -1,15 +1,7 @@
-"""The rate of a secure lockstep episode's ticks while an admitted identity floods its own
-key, against the rate with the flood off, in the same episode (`python -m benchmarks.flood`,
-a part of `python -m benchmarks`), with the router's put limit (security.max_put_hz) at its
-default. What the flood must leave the same, byte for byte, and the memory
-and the count it leaves, are tests/test_secure.py's; the rate is the wall clock's, which a
-loaded machine moves, so it is measured here.
-
-The flood comes from a process of its own with the credentials of `extra_agent`, a remote
-behaviour that takes part in the episode (benchmarks/extra_agent.py): valid pulls, of no
-tick, on its own `pull/extra_agent`, put as fast as one zenoh-python session can, on for
-defence.PHASE_S and off for as long (defence.slowdown compares them).
-"""
+"""The rate of a secure lockstep episode's ticks while an admitted identity floods its own key,
+against the rate with the flood off, in the same episode; a part of `python -m benchmarks`
+(docs/benchmarks.md, Flood). What the flood must leave the same, byte for byte, and the
+memory and the count it leaves, are tests/test_secure.py's; the rate is the wall clock's."""
 
 from __future__ import annotations
 
@@ -33,7 +25,10 @@ ROUTER_HOST, REMOTE_HOST, REMOTE = "labpc", "remote", "extra_agent"
 
 class Flood(defence.Attack):
     """Valid pulls of no tick on the remote behaviour's own key, 1000 to a send and no wait
-    between sends: as fast as the session puts."""
+    between sends: as fast as one zenoh-python session puts. It comes from a process of its
+    own with the credentials of `extra_agent`, a remote behaviour that takes part in the
+    episode (benchmarks/extra_agent.py), on for defence.PHASE_S and off for as long
+    (defence.slowdown compares them)."""
 
     period_s = 0.0
 

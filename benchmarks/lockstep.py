@@ -1,14 +1,5 @@
-"""Whole lockstep episodes: ticks per second, time to tick 0, memory per agent.
-
-Each episode is `python launch.py --sim` on a router of this process (its ticks per
-second are the episode's ticks over its wall_s), with the Rerun bridge or without it,
-one process per agent or composed (`--compose all`), and with extra user agents joined
-from outside the launcher, as from another machine (benchmarks/extra_agent.py, each a
-lockstep stage the arbiter waits for). The processes' resident memory is sampled from
-/proc while the episode runs. The time to tick 0 is of `launch.py --sim` as a user runs it,
-with its own router (`tick0_s`): from its start to its console's line of the first reading
-handled.
-"""
+"""Whole lockstep episodes of `python launch.py --sim`: ticks per second, time to tick 0,
+memory per agent (docs/benchmarks.md, Lockstep ticks/s)."""
 
 from __future__ import annotations
 
@@ -35,12 +26,15 @@ RSS_EVERY_S = 0.1
 
 @dataclass
 class Episode:
+    """What one episode measured; its ticks per second are its ticks over its wall_s."""
+
     ticks: int
     wall_s: float
     tick0_s: float | None
     """From starting the launcher to the first clock heard."""
     rss_mb: dict[str, float] = field(default_factory=dict)
-    """The most resident memory seen of each process, by agent (or `launcher`)."""
+    """The most resident memory seen of each process, by agent (or `launcher`), sampled
+    from /proc while the episode runs."""
     cpu_s: dict[str, float] = field(default_factory=dict)
     """The CPU time (user and system) of each process from tick 0 to the episode's result:
     the lockstep's, without the start or the way out (the summary's figure)."""
@@ -54,7 +48,9 @@ def episode(endpoint: str, *flags: str, extra_agents: int = 0, extra_via: str | 
             ) -> Episode:
     """One episode on the router at `endpoint`, with these launch.py flags, and
     `extra_agents` user agents joined from outside the launcher (as clients of `extra_via`,
-    a delay proxy to the router, if given)."""
+    a delay proxy to the router, if given; benchmarks/extra_agent.py, each a lockstep stage
+    the arbiter waits for), as from another machine. With the Rerun bridge or without it,
+    one process per agent or composed (`--compose all`), as the flags say."""
     clock = _FirstTick(endpoint)
     extras = [f"extra{i}" for i in range(extra_agents)]
     wait_for = ["--wait-for", ",".join(extras)] if extras else []

@@ -1,14 +1,6 @@
 """Where a lockstep tick's time goes: the simulator and the six behaviours composed in this
-process (tendril.compose) under cProfile, for one episode, the time per tick by part.
-
-    python -m benchmarks.profile_tick [--rotations N] [--top N]
-
-A launcher of no agents of its own (`--only ""`) gives the router and waits for the
-episode's result; this process runs the agents until it comes. The parts are by source
-file: the behaviours (agents/), the simulator (sim/), the kinematics, the lockstep and the
-Agent base, the codec, the journal, Zenoh's puts, waiting. cProfile's own cost falls on
-every Python call, so the shares are of a slowed tick: read them as proportions.
-"""
+process (tendril.compose) under cProfile, for one episode, the time per tick by part
+(docs/benchmarks.md, Where a tick's time goes)."""
 
 from __future__ import annotations
 
@@ -27,10 +19,11 @@ import zenoh
 
 from benchmarks.lockstep import ROOT
 from tendril import bus, config, keys
-from tendril.agent import Agent, add_common_arguments
+from tendril.agent import Agent
 from tendril.compose import agent_class
-from tendril.launch_options import BEHAVIOURS, MODULES
 from tendril.messages import EpisodeResult, decode
+from tendril.process import add_common_arguments
+from tendril.roster import BEHAVIOURS, MODULES
 from tendril.runtime import serve
 
 PARTS = (
@@ -46,6 +39,8 @@ PARTS = (
     ("start-up (Zenoh session)", ("zenoh.open",)),
     ("logging", ("/logging/",)),
 )
+"""A tick's parts, by source file. cProfile's own cost falls on every Python call, so the
+shares are of a slowed tick: read them as proportions."""
 OTHER = "other"
 
 
@@ -85,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also list the N functions of most own time (default: %(default)s)")
     args = p.parse_args(argv)
     endpoint = bus.free_endpoint()
+    # a launcher of no agents of its own (`--only ""`) gives the router and waits for the
+    # episode's result; this process runs the agents until it comes
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "run"
         launcher = subprocess.Popen(

@@ -1,17 +1,6 @@
-"""The traffic of a lockstep episode, recorded, and the raw zenoh-python replay of it.
-
-`record` runs one `launch.py --sim` episode with a subscriber of every key of the arm and
-notes each message: its key, its size, its attachment (whose first field names the agent
-that sent it) and the tick its payload carries; and each agent's subscriptions and keys
-from its info. `Traffic.stage` turns that into what one raw process
-(benchmarks/raw_stage.py) does in its agent's place: subscribe to the same keys, and for
-each tick put the same messages (same keys, sizes and attachments, the payload's first
-four bytes its tick) once it has heard what the lockstep rule makes its agent wait for (the
-members' messages of the tick on the keys it waits for, and the TickDone of a member that
-sent it none). The raw processes do nothing else: no decoding, no journal, no behaviour,
-their callbacks on Zenoh's thread. So a replay's ticks per second are the most the same
-processes could go through the same messages per tick on this machine.
-"""
+"""The traffic of a lockstep episode, recorded, and the raw zenoh-python replay of it: the most
+the same processes could go through the same messages per tick on this machine
+(docs/benchmarks.md, Raw replay)."""
 
 from __future__ import annotations
 
@@ -78,8 +67,13 @@ class Traffic:
         return len(self.sent) / max(self.ticks, 1)
 
     def stage(self, name: str) -> dict:
-        """What the raw process of agent `name` does: its subscriptions, and per tick its
-        messages and what it waits for before putting them (module docstring)."""
+        """What the raw process of agent `name` (benchmarks/raw_stage.py) does in its
+        agent's place: subscribe to the same keys, and for each tick put the same messages
+        (same keys, sizes and attachments, the payload's first four bytes its tick) once it
+        has heard what the lockstep rule makes its agent wait for (the members' messages of
+        the tick on the keys it waits for, and the TickDone of a member that sent it none).
+        The raw processes do nothing else: no decoding, no journal, no behaviour, their
+        callbacks on Zenoh's thread."""
         me = self.agents[name]
         members = {}
         for other, agent in self.agents.items():
@@ -114,7 +108,10 @@ def matches(expr: str, key: str) -> bool:
 
 
 def record(endpoint: str, *flags: str) -> Traffic:
-    """The traffic of one `launch.py --sim` episode on the router at `endpoint`."""
+    """The traffic of one `launch.py --sim` episode on the router at `endpoint`, heard by a
+    subscriber of every key of the arm: each message's key, size, attachment (whose first
+    field names the agent that sent it) and the tick its payload carries; and each agent's
+    subscriptions and keys from its info."""
     session = bus.open_session(endpoint, "client")
     arm = "arm0"
     prefix_len = len(keys.prefix(arm)) + 1

@@ -2,17 +2,7 @@
 `python launch.py --hardware --emulate` (the real drivers on the wall clock against the
 emulated servos and sensors, sim/twin.py) run N times per reach goal, and the rate reached.
 
-    python -m benchmarks.twin_reach [--runs 10] [--goals sensed_surface,best_record]
-                                    [--hogs 1] [--out DIR]
-
-Run i of each goal has seed i (the twin's sensor noise); the goals take turns, so that
-both meet the same load. Beside the runs, `--hogs` processes each keep one core busy for
-as long as they last. Printed: each run as it ends (goal, seed, reached, final distance by
-the twin's truth, wall s), then per goal the rate reached against the target (9 of 10,
-docs/hardware.md), and the machine: cores, hogs, the load average over the runs.
-
-A report, not a test: it exits 0 whatever the figures.
-"""
+A report, not a test: it exits 0 whatever the figures."""
 
 from __future__ import annotations
 
@@ -33,6 +23,7 @@ from tendril import bus
 ROOT = Path(__file__).resolve().parent.parent
 GOALS = ("sensed_surface", "best_record")
 TARGET = 0.9
+"""Of the runs of each goal, the share that must reach: 9 of 10 (docs/hardware.md)."""
 EPISODE_TIMEOUT_S = 300.0
 HOG = "while True: pass"
 
@@ -84,6 +75,11 @@ def describe(run: Run) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run i of each goal has seed i (the twin's sensor noise); the goals take turns, so
+    that both meet the same load, beside `--hogs` busy processes that last as long. Printed:
+    each run as it ends (goal, seed, reached, final distance by the twin's truth, wall s),
+    then the machine (cores, hogs, the load average over the runs) and per goal the rate
+    reached against TARGET."""
     p = argparse.ArgumentParser(prog="python -m benchmarks.twin_reach",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=10, help="episodes per goal (default: 10)")

@@ -1,23 +1,7 @@
-"""The servos' calibration: where each tendon's zero (the taut rest, arm straight) lies.
-
-`python -m drivers.dynamixel --calibrate` writes it once, with the arm straight and
-the tendons taut (paper II: the motors are mounted "such that the tendons are taut").
-Per servo it keeps two numbers: the Homing Offset(20) it wrote, which the servo keeps in
-its EEPROM (Present Position = actual position + Homing Offset) and which puts the zero
-at a whole number of turns, and the Present Position of the zero. At power-on an XM430
-counts Present Position again within one turn (e-Manual, Present Position(132)), so the
-turn count of a multi-turn zero does not survive; where the zero lies within a turn
-does, and `tendril.servo.zero_near` finds the one turn of it that puts the pull where a
-tendon can be. A Homing Offset that no longer matches says the servo was reset to its
-factory settings, replaced or set up by another program: calibrate again.
-
-The file is TOML, `motors.calibration_file`:
-
-    # python -m drivers.dynamixel --calibrate, 2026-12-15 14:00:00, /dev/ttyUSB0
-    [servo.1]
-    homing_offset = -1808
-    zero_ticks = 8192
-"""
+"""The servos' calibration: where each tendon's zero (the taut rest, arm straight) lies, as
+`python -m drivers.dynamixel --calibrate` writes it once, with the arm straight and the
+tendons taut (paper II: the motors are mounted "such that the tendons are taut"; see
+docs/hardware.md, Servos)."""
 
 from __future__ import annotations
 
@@ -42,8 +26,16 @@ def how(command: str) -> str:
 
 @dataclass(frozen=True)
 class ServoZero:
+    """A servo's zero, in two numbers. At power-on an XM430 counts Present Position again
+    within one turn (e-Manual, Present Position(132)), so the turn count of a multi-turn
+    zero does not survive; where the zero lies within a turn does, and
+    `tendril.servo.zero_near` finds the one turn of it that puts the pull where a tendon
+    can be. A Homing Offset that no longer matches says the servo was reset to its factory
+    settings, replaced or set up by another program: calibrate again."""
+
     homing_offset: int
-    """Homing Offset(20) as calibrated."""
+    """Homing Offset(20) as calibrated, kept in the servo's EEPROM (Present Position =
+    actual position + Homing Offset): it puts the zero at a whole number of turns."""
     zero_ticks: int
     """Present Position of the taut rest at calibration; the zero lies at this position
     modulo one turn ever after."""
@@ -80,7 +72,14 @@ def load(motors: Motors, command: str) -> dict[int, ServoZero]:
 def save(motors: Motors, zeros: dict[int, ServoZero]) -> Path:
     """Write the calibration file (its folder made if need be), whole or not at all
     (tendril.files.write_atomic: a torn calibration would put a tendon's zero elsewhere);
-    its path. DiskError when it cannot be written."""
+    its path. DiskError when it cannot be written. The file is TOML,
+    `motors.calibration_file`:
+
+        # python -m drivers.dynamixel --calibrate, 2026-12-15 14:00:00, /dev/ttyUSB0
+        [servo.1]
+        homing_offset = -1808
+        zero_ticks = 8192
+    """
     path = path_of(motors)
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [f"# python -m drivers.dynamixel --calibrate, {time.strftime('%Y-%m-%d %H:%M:%S')}, "

@@ -1,28 +1,7 @@
-"""The bench's check-up: on which port, at which baud rate, with which ids and firmware
-the servos answer, and whether the sensors answer where the config says; what to change.
-
-    python -m drivers.doctor [--config FILE] [--set KEY=VALUE] [--only servos|sensors]
-
-Servos. A broadcast PING (e-Manual, Protocol 2.0, Ping) on motors.port at every rate of
-Baud Rate(8), the factory 57600 first and 9600 last (the slowest), finds every servo's
-id, model number and firmware version. Then, against the config:
-- servos of motors.ids that answer at no rate (power, cables, ids);
-- servos that answer at another rate than motors.baudrate;
-- servos that answer but are not in motors.ids (they share the bus);
-- a model other than the XM430-W210;
-- firmware older than v45, which has no FAST SYNC READ: the driver falls back to SYNC READ,
-  55 bytes more a cycle (said, not a fault).
-With motors.port missing, the serial ports that are there are named.
-
-Sensors. On I2C bus sensors.i2c_bus, through the TCA9548A at sensors.mux_address if set
-(its control register read back), each sensor's address is asked for the VL53L0X's model
-id (UM2039: register 0xC0 reads 0xEE); a sensor not there but a VL53L0X waiting at 0x29
-is one to move with `python -m drivers.proximity --readdress`. Nothing is written to a
-sensor: the doctor moves none.
-
-Exit 0 when the drivers will find what the config says, 1 with what to fix, 2 for a
-config it cannot read.
-"""
+"""The bench's check-up: on which port, at which baud rate, with which ids and firmware the
+servos answer, and whether the sensors answer where the config says; what to change
+(docs/hardware.md). Exit 0 when the drivers will find what the config says, 1 with what to
+fix, 2 for a config it cannot read."""
 
 from __future__ import annotations
 
@@ -60,7 +39,9 @@ Found = dict[int, dict[int, tuple[int, int]]]
 
 
 def scan(motors: config.Motors, say: Callable[[str], None]) -> Found:
-    """Every servo on motors.port, at each rate of SCAN_ORDER."""
+    """Every servo on motors.port, at each rate of SCAN_ORDER: a broadcast PING (e-Manual,
+    Protocol 2.0, Ping) at every rate of Baud Rate(8) finds every servo's id, model number
+    and firmware version."""
     found: Found = {}
     for baud in SCAN_ORDER:
         chain = ServoChain(dataclasses.replace(motors, baudrate=baud))
@@ -81,7 +62,11 @@ def scan(motors: config.Motors, say: Callable[[str], None]) -> Found:
 
 
 def advice(motors: config.Motors, found: Found) -> tuple[list[str], list[str]]:
-    """(what to fix, what to know) for the driver to find the servos the config names."""
+    """(what to fix, what to know) for the driver to find the servos the config names: to
+    fix, servos of motors.ids that answer at no rate (power, cables, ids), or at another
+    rate than motors.baudrate, servos that answer but are not in motors.ids (they share the
+    bus), a model other than the XM430-W210; to know, firmware older than v45, which has no
+    FAST SYNC READ, so the driver falls back to SYNC READ (said, not a fault)."""
     at = {i: baud for baud, servos in found.items() for i in servos}
     what = {i: servo for servos in found.values() for i, servo in servos.items()}
     fix, know = [], []
@@ -112,7 +97,10 @@ def advice(motors: config.Motors, found: Found) -> tuple[list[str], list[str]]:
 def check_sensors(sensors: config.Sensors, factory: str, readdress: str,
                   say: Callable[[str], None]) -> list[str]:
     """What to fix for the proximity driver to find every sensor where the config says;
-    `readdress` is the command that moves a sensor waiting at 0x29."""
+    `readdress` is the command that moves a sensor waiting at 0x29. On I2C bus
+    sensors.i2c_bus, through the TCA9548A at sensors.mux_address if set (its control
+    register read back), each sensor's address is asked for the VL53L0X's model id (UM2039:
+    register 0xC0 reads 0xEE). Nothing is written to a sensor: the doctor moves none."""
     try:
         bus = open_bus(load_factory(factory), sensors.i2c_bus)
     except ProximityError as e:
@@ -183,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def check_servos(motors: config.Motors) -> list[str]:
-    """The servos' check, printed; what to fix."""
+    """The servos' check, printed; what to fix. With motors.port missing, the serial ports
+    that are there are named."""
     print(f"doctor: servos on {motors.port}, every baud rate (motors.ids {list(motors.ids)}, "
           f"motors.baudrate {motors.baudrate})")
     try:

@@ -1,52 +1,6 @@
-"""The servo driver: the nine Dynamixel XM430-W210-R behind motor/goal, motor/state, estop.
-
-The bus exchanges are drivers/servo_chain.py's, the zero drivers/calibration.py's;
-this file is the driver's rule.
-
-Start. Set every servo up (servo_chain), then find each tendon's zero from the
-calibration: the one turn of the calibrated zero that puts the pull in
-[0, motors.max_pull_mm] give or take `motors.zero_tolerance_mm`. A restart after a
-crash finds the tendons pulled and holds them there (motor/state says how far); a
-tendon farther out than that is no straight arm, and the driver refuses to start,
-naming it. Goal Position is set to the present position before torque comes on, so no
-servo moves at start. A servo powered up since it was last set up knows its angle within
-one turn only, so a tendon of it that reads pulled may be slack by the rest of the turn:
-held, a pulled tendon loads its servo, and one whose Present Current stays under
-`motors.tension_current_ma` is slack, refused with every torque off. A restart
-(--resume) first replays its journal, touching no servo: an estop latched before it keeps
-every servo's torque off (no Torque Enable = 1 is written) until it is cleared.
-
-Run. Only the newest motor/goal counts (the Agent base hands every queued message over
-before a cycle). Every `1 / motors.state_rate_hz` s one bus cycle writes every Goal
-Position (so a SYNC WRITE lost on the wire is made good by the next) and reads every servo
-into motor/state, whose `t` is when the read went out (each servo samples its registers as
-the instruction comes, e-Manual 2.0 Sync Read), not when the reply was in: at 57600 baud
-the reply of nine servos takes some 25 ms. The goal written is taken through the arbiter's own rule
-(`tendril.servo.limited`): within [0, motors.max_pull_mm] and at most
-`arbiter.max_rate_mm_per_s` times the time since the last cycle (two cycles' worth at
-most) from the goal written before, so a goal from anywhere moves no servo beyond the
-limit or faster than the rate. Until the first goal, the servos hold where they were.
-Each value is checked: a servo that reads as reset (torque off when it should be on, or
-a value no servo reports, such as a pull outside the pulls a tendon can have) and whose
-indirect addresses are gone has rebooted. The others are held (no goal is written while
-it is set up), it is set up again, its zero found again within one turn, and it goes back
-to its goal at the profile velocity; motor/state marks it `rebooted` and the log says so.
-A reading that is wrong for another reason is not published. A failed cycle is counted
-and logged; `motors.max_comm_failures` in a row stop the driver (exit 1).
-
-Estop: torque off on every servo at once, and goals are ignored, latched until an
-operator clears it (`tendril estop --clear`). Without torque the spring backbone and
-rubber bands pull the tendons back out and the arm straightens toward its rest shape; it
-does not hold its bend. While stopped, any servo still reporting torque on is sent torque
-off again each cycle. The clear starts again as the start does: every servo without a
-hardware error held where it is now (Goal Position = present position, then torque on),
-the servos holding until the first goal after it, which moves them from there through
-`limited`. A clear that fails on the bus leaves the estop latched (the next cycle turns
-off any torque it turned on); one while not stopped is ignored; both are logged.
-
-Exit: torque off (the arm straightens, as above) and the port closed, also when
-the start fails halfway.
-"""
+"""The servo driver: the nine Dynamixel XM430-W210-R behind motor/goal, motor/state, estop
+(docs/hardware.md, Servos). The bus exchanges are drivers/servo_chain.py's, the zero
+drivers/calibration.py's; this file is the driver's rule."""
 
 from __future__ import annotations
 
@@ -179,6 +133,14 @@ class Dynamixel(Agent):
         return 0
 
     def setup(self) -> None:
+        """The start: every servo set up (servo_chain), then each tendon's zero found from
+        the calibration (`find_zeros`): the one turn of the calibrated zero that puts the
+        pull in [0, motors.max_pull_mm] give or take `motors.zero_tolerance_mm`. A restart
+        after a crash finds the tendons pulled and holds them there (motor/state says how
+        far); a tendon farther out than that is no straight arm, and the driver refuses to
+        start, naming it. A servo powered up since it was last set up knows its angle within
+        one turn only, so a tendon of it that reads pulled may be slack by the rest of the
+        turn (`refuse_slack`)."""
         self.latch = EstopLatch()
         motors = self.cfg.motors
         self.chain = ServoChain(motors)
@@ -207,8 +169,10 @@ class Dynamixel(Agent):
     def ready(self) -> None:
         """Set up, and the journal replayed: every servo held where it is now, torque on;
         unless the journal left an estop latched, which keeps their torque off (configure
-        turned it off) until it is cleared: a restart writes no Torque Enable = 1 before
-        it knows (docs/protocol.md, Recovery, 6)."""
+        turned it off) until it is cleared: a restart (--resume) first replays its journal,
+        touching no servo, and writes no Torque Enable = 1 before it knows (docs/protocol.md,
+        Recovery, 6). Goal Position is set to the present position before torque comes on,
+        so no servo moves at start."""
         motors = self.cfg.motors
         if self.latch.engaged:
             self.log.warning("estop (%s) still latched, from before the restart: torque stays "
@@ -266,7 +230,8 @@ class Dynamixel(Agent):
     def refuse_slack(self) -> None:
         """Of the `unsure` tendons, now held: CalibrationError, with every torque off, for
         those whose servo carries no load (|Present Current| under
-        motors.tension_current_ma), which are slack, not pulled."""
+        motors.tension_current_ma), which are slack, not pulled: held, a pulled tendon loads
+        its servo."""
         if not self.unsure:
             return
         motors = self.cfg.motors
@@ -298,6 +263,11 @@ class Dynamixel(Agent):
 
     @on(keys.ESTOP, immediate=True)
     def estop(self, msg: Estop) -> None:
+        """Torque off on every servo at once, and goals ignored, latched until an operator
+        clears it (`tendril estop --clear`, `clear`). Without torque the spring backbone and
+        rubber bands pull the tendons back out and the arm straightens toward its rest
+        shape; it does not hold its bend. While stopped, any servo still reporting torque on
+        is sent torque off again each cycle."""
         if msg.clear:
             self.clear(msg.reason)
             return
@@ -313,7 +283,12 @@ class Dynamixel(Agent):
             self.comm_failed(e)
 
     def clear(self, reason: str) -> None:
-        """The operator's clear of the latched estop (module docstring, Estop)."""
+        """The operator's clear of the latched estop, which starts again as the start does:
+        every servo without a hardware error held where it is now (Goal Position = present
+        position, then torque on), the servos holding until the first goal after it, which
+        moves them from there through `limited`. A clear that fails on the bus leaves the
+        estop latched (the next cycle turns off any torque it turned on); one while not
+        stopped is ignored; both are logged."""
         if not self.latch.engaged:
             self.log.warning("estop clear (%s) ignored: there is no estop to clear", reason)
             return
@@ -349,7 +324,17 @@ class Dynamixel(Agent):
 
     @every(lambda cfg: 1.0 / cfg.motors.state_rate_hz)
     def cycle(self) -> None:
-        """One bus cycle: every goal out, every servo read and checked, motor/state."""
+        """One bus cycle: every goal out, every servo read and checked, motor/state.
+
+        Only the newest motor/goal counts (the Agent base hands every queued message over
+        before a cycle); until the first, the servos hold where they were. Every Goal
+        Position is written each cycle, so a SYNC WRITE lost on the wire is made good by the
+        next. The state's `t` is when the read went out (each servo samples its registers as
+        the instruction comes, e-Manual 2.0 Sync Read), not when the reply was in: at 57600
+        baud the reply of nine servos takes some 25 ms. A servo that rebooted is set up
+        again (`recover`); a reading wrong for another reason is not published. A failed
+        cycle is counted and logged; `motors.max_comm_failures` in a row stop the driver
+        (exit 1)."""
         motors = self.cfg.motors
         rebooted = np.zeros(MOTORS, bool)
         try:
@@ -395,7 +380,10 @@ class Dynamixel(Agent):
 
     def next_goal(self) -> np.ndarray:
         """The goal to write this cycle: the newest heard, through `limited` from the one
-        written before, by the rate times the time since (at most two cycles')."""
+        written before, by the rate times the time since (at most two cycles'): the
+        arbiter's own rule, within [0, motors.max_pull_mm] and at most
+        `arbiter.max_rate_mm_per_s`, so a goal from anywhere moves no servo beyond the limit
+        or faster than the rate."""
         now = time.monotonic()
         elapsed_s = min(now - self.written_at, 2.0 / self.cfg.motors.state_rate_hz)
         self.written_at = now
@@ -428,7 +416,11 @@ class Dynamixel(Agent):
                 | (reading.temperature_c <= 0) | (reading.temperature_c > xm430.TEMPERATURE_MAX_C))
 
     def recover(self, suspects: NDArray[np.bool_]) -> NDArray[np.bool_]:
-        """Set up again, with its zero, every suspect servo that rebooted; which did."""
+        """Set up again, with its zero, every suspect servo that rebooted; which did. A
+        servo that reads as reset (`suspects`) and whose indirect addresses are gone has
+        rebooted: the others are held (no goal is written while it is set up), it is set up
+        again, its zero found again within one turn, and it goes back to its goal at the
+        profile velocity; motor/state marks it `rebooted` and the log says so."""
         motors, chain = self.cfg.motors, self.chain
         rebooted = np.zeros(MOTORS, bool)
         for m in np.flatnonzero(suspects):

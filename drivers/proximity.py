@@ -1,44 +1,6 @@
 """The proximity driver: the three VL53L0X sensors of the distal section on one I2C bus,
-published on `sensor/proximity` at their measurement rate (docs/protocol.md, Agents and Keys,
-docs/protocol.md).
-
-Addresses. Every VL53L0X powers up at 0x29, so three on one bus must be moved to
-`sensors.i2c_addresses` (0x30, 0x31, 0x32) one at a time while the others are held in
-reset by their XSHUT pins; the address holds until power-down. GPIO is outside smbus2,
-so tendril does not drive XSHUT: at start the driver moves a sensor waiting alone at
-0x29 to the first configured address that does not answer, and
-`python -m drivers.proximity --readdress` does just that and exits, for a power-up
-script that releases XSHUT one sensor at a time (docs/hardware.md).
-
-Readings. Each sensor ranges back to back; every `sensors.timing_budget_s` the driver
-takes each sensor's next measurement and publishes the three through `tendril.ranging`
-(the simulator's mapping: 8190 no-target -> None), with tick -1 and `t` the wall time of
-the middle of the measurements: a measurement takes one timing budget (UM2039, the time
-one ranging takes) and, read as the driver's period comes round, it ended half a budget
-before on average, so `t` is one budget before the read. A sensor that fails a read gets
-None with `STATUS_READ_ERROR` for that reading, and the error is counted and logged.
-
-Recovery. A sensor that stops answering at its address may have been power-cycled (a
-loose supply wire, a brown-out): it then waits at 0x29 with its power-on registers. On
-every such failed read the driver looks for a VL53L0X at 0x29 (on the sensor's
-multiplexer channel, if any) and, if one answers, takes it for that sensor: moves it
-back to its address, initialises it, starts ranging again and logs it. A sensor that
-answers but whose measurement does not come in time (reset in place, ranging stopped)
-is initialised again, once until it gives a reading. A failed read that is recovered
-does not count toward `sensors.max_read_errors`; one that is not (nothing answers at
-the address nor waits at 0x29, or a second time-out in a row) does, and that many in a
-row stop the driver with a message naming the sensor. Without a multiplexer, sensors
-that lose power together all come back at 0x29 and cannot be told apart: the one
-address write moves them all, the others stay missing and stop the driver (release
-their XSHUT pins one at a time again).
-
-Multiplexer. With `sensors.mux_address` set, a TCA9548A sits between the bus and the
-sensors, sensor i on channel `sensors.mux_channels[i]` (TI SCPS207: one control
-register, bit n connects channel n; a plain byte write sets it). Before each access to
-a sensor the driver connects that sensor's channel alone (a write only when it
-changes, and again after a failed transfer); sensors on different channels may share
-an address, e.g. all stay at 0x29 and need no XSHUT sequence.
-"""
+published on `sensor/proximity` at their measurement rate (docs/protocol.md, Agents and
+Keys; docs/hardware.md)."""
 
 from __future__ import annotations
 
@@ -117,7 +79,14 @@ def answers(bus: SMBusLike, address: int) -> bool:
 
 def sensor_buses(bus: SMBusLike, cfg: Sensors) -> list[SMBusLike]:
     """The bus each sensor is reached on: `bus` itself, or with a multiplexer (checked
-    first) the sensor's channel, one `ChannelBus` per channel."""
+    first) the sensor's channel, one `ChannelBus` per channel.
+
+    With `sensors.mux_address` set, a TCA9548A sits between the bus and the sensors, sensor
+    i on channel `sensors.mux_channels[i]` (TI SCPS207: one control register, bit n
+    connects channel n; a plain byte write sets it). Before each access to a sensor its
+    channel is connected alone (a write only when it changes, and again after a failed
+    transfer); sensors on different channels may share an address, e.g. all stay at 0x29
+    and need no XSHUT sequence."""
     problem = cfg.mux_problem()
     if problem is not None:
         raise ProximityError(problem)
@@ -136,7 +105,13 @@ def place_sensors(bus: SMBusLike, addresses: Sequence[int], log: logging.Logger,
                   indices: Sequence[int] | None = None) -> list[bool]:
     """Whether each sensor on `bus` (sensor numbers `indices`, default 0, 1, ...) answers
     at its address, after moving a sensor waiting at 0x29 to the first address that did
-    not (VL53L0X_SetDeviceAddress). A sensor alone on its bus or channel may stay at 0x29."""
+    not (VL53L0X_SetDeviceAddress). A sensor alone on its bus or channel may stay at 0x29.
+
+    Every VL53L0X powers up at 0x29, so three on one bus must be moved to
+    `sensors.i2c_addresses` (0x30, 0x31, 0x32) one at a time while the others are held in
+    reset by their XSHUT pins; the address holds until power-down. GPIO is outside smbus2,
+    so tendril does not drive XSHUT: the driver's start and `--readdress`, for a power-up
+    script that releases XSHUT one sensor at a time (docs/hardware.md), move one sensor."""
     indices = list(range(len(addresses))) if indices is None else list(indices)
     bad = [a for a in addresses if not FIRST_ADDRESS <= a <= LAST_ADDRESS
            or (a == DEFAULT_ADDRESS and len(addresses) > 1)]
@@ -188,7 +163,22 @@ def missing_sensor(index: int, cfg: Sensors) -> ProximityError:
 
 class Ranging:
     """The sensors' readings, one per sensor per call, with their read errors counted and
-    power-cycled or reset sensors brought back (the module docstring)."""
+    power-cycled or reset sensors brought back.
+
+    A sensor that fails a read gets None with `STATUS_READ_ERROR` for that reading, and the
+    error is counted and logged. One that stops answering at its address may have been
+    power-cycled (a loose supply wire, a brown-out): it then waits at 0x29 with its power-on
+    registers. On every such failed read a VL53L0X at 0x29 (on the sensor's multiplexer
+    channel, if any) that answers is taken for that sensor: moved back to its address,
+    initialised, ranging again, and logged. A sensor that answers but whose measurement
+    does not come in time (reset in place, ranging stopped) is initialised again, once
+    until it gives a reading. A failed read that is recovered does not count toward
+    `sensors.max_read_errors`; one that is not (nothing answers at the address nor waits at
+    0x29, or a second time-out in a row) does, and that many in a row stop the driver with
+    a message naming the sensor. Without a multiplexer, sensors that lose power together
+    all come back at 0x29 and cannot be told apart: the one address write moves them all,
+    the others stay missing and stop the driver (release their XSHUT pins one at a time
+    again)."""
 
     def __init__(self, sensors: Sequence[VL53L0X], cfg: Sensors, log: logging.Logger) -> None:
         self.sensors = list(sensors)
@@ -346,6 +336,12 @@ class ProximityDriver(Agent):
 
     @every(lambda cfg: cfg.sensors.timing_budget_s)
     def measure(self) -> None:
+        """Each sensor ranges back to back; every `sensors.timing_budget_s` each one's next
+        measurement is taken and the three published through `tendril.ranging` (the
+        simulator's mapping: 8190 no-target -> None), with tick -1 and `t` the wall time of
+        the middle of the measurements: a measurement takes one timing budget (UM2039, the
+        time one ranging takes) and, read as the driver's period comes round, it ended half
+        a budget before on average, so `t` is one budget before the read."""
         try:
             range_mm, status = self.ranging.read()
         except ProximityError as e:

@@ -1,21 +1,6 @@
 """The daisy chain of Dynamixel XM430-W210-R servos, through the ROBOTIS Dynamixel SDK,
-Protocol 2.0: the bus exchanges the driver (drivers/dynamixel.py) is built of.
-
-Set-up, per servo: torque off, Operating Mode 5, current-based position control
-(multi-turn like extended position mode 4, and the only position mode that applies the
-current limit: e-Manual, Current Limit(38)), a velocity-based profile (Drive Mode bit 2
-cleared; the direction bit is left as it is), Current Limit and Goal Current from
-`motors.current_limit_ma`, Profile Velocity and Acceleration (after the mode: a mode
-change resets them), and indirect addresses that gather what a cycle reads into one
-block. EEPROM registers are written only when they differ (they live in flash). The
-block is then checked against the registers it stands for: a servo (or an emulator)
-without indirect addressing would otherwise read as all zeros.
-
-A cycle is one SYNC WRITE of every Goal Position and one read of every block: FAST SYNC
-READ, one status packet for all, where every servo's firmware has it (v45), else SYNC
-READ, a status per servo. For nine servos that is 59 + 23 + 125 = 207 bytes, the
-Protocol 2.0 minimum, against 262 with SYNC READ (docs/hardware.md has the timing).
-"""
+Protocol 2.0: the bus exchanges the driver (drivers/dynamixel.py) is built of
+(docs/hardware.md has the timing)."""
 
 from __future__ import annotations
 
@@ -173,8 +158,18 @@ class ServoChain:
         return {dxl_id: (model, firmware) for dxl_id, (model, firmware) in found.items()}
 
     def configure(self, dxl_id: int) -> str | None:
-        """Set servo `dxl_id` up for the arm (module docstring), its torque left off; its
-        hardware error in words instead, if it has one (its torque stays off)."""
+        """Set servo `dxl_id` up for the arm, its torque left off; its hardware error in
+        words instead, if it has one (its torque stays off).
+
+        Operating Mode 5, current-based position control (multi-turn like extended position
+        mode 4, and the only position mode that applies the current limit: e-Manual, Current
+        Limit(38)), a velocity-based profile (Drive Mode bit 2 cleared; the direction bit is
+        left as it is), Current Limit and Goal Current from `motors.current_limit_ma`,
+        Profile Velocity and Acceleration (after the mode: a mode change resets them), and
+        indirect addresses that gather what a cycle reads into one block. EEPROM registers
+        are written only when they differ (they live in flash). The block is then checked
+        against the registers it stands for (`_check_mirror`): a servo (or an emulator)
+        without indirect addressing would otherwise read as all zeros."""
         motors = self.motors
         self.write_register(dxl_id, xm430.TORQUE_ENABLE, 0)
         if bits := self.read_register(dxl_id, xm430.HARDWARE_ERROR_STATUS):
@@ -247,7 +242,12 @@ class ServoChain:
     # -- a cycle ----------------------------------------------------------------------
 
     def read(self) -> Reading:
-        """Every servo's block: torque, hardware error, current, position, temperature."""
+        """Every servo's block: torque, hardware error, current, position, temperature.
+
+        With `write_goal`, one SYNC WRITE, a cycle: FAST SYNC READ, one status packet for
+        all, where every servo's firmware has it (v45), else SYNC READ, a status per servo.
+        For nine servos that is 59 + 23 + 125 = 207 bytes, the Protocol 2.0 minimum, against
+        262 with SYNC READ."""
         try:
             result = self._state.fastSyncRead() if self.fast else self._state.txRxPacket()
         except IndexError:  # the SDK's parser, on a FAST SYNC READ status too short for all

@@ -1,20 +1,7 @@
-"""The ST VL53L0X time-of-flight ranging sensor, register by register, over I2C.
-
-The datasheet (DS11555) documents the I2C interface (7-bit address 0x29 at power-up,
-register index then data, multi-byte values big-endian, auto-increment) but not the
-ranging registers: those, the init sequence, the tuning settings, the timing-budget
-arithmetic and the reference SPAD setup come from ST's API (STSW-IMG005:
-vl53l0x_api.c, vl53l0x_api_core.c, vl53l0x_tuning.h; user manual UM2039), with the
-register names of vl53l0x_device.h as Pololu's vl53l0x-arduino library lists them.
-Each method's docstring names the API function it follows. Like Pololu's library,
-`init` assumes the reference SPAD map ST stores in each module's NVM is valid and does
-not run VL53L0X_PerformRefSpadManagement (UM2039: done by ST on bare modules; redo
-it only under a cover glass).
-
-The bus is any object with the smbus2.SMBus methods read_byte_data, write_byte_data,
-read_i2c_block_data and write_i2c_block_data (7-bit addresses); tests pass an
-emulator of the device at that boundary.
-"""
+"""The ST VL53L0X time-of-flight ranging sensor, register by register, over I2C: the I2C
+interface after the datasheet (DS11555), the ranging registers, init sequence, tuning and
+timing-budget arithmetic after ST's API (STSW-IMG005; user manual UM2039). Each method's
+docstring names the API function it follows."""
 
 from __future__ import annotations
 
@@ -143,7 +130,9 @@ POLL_S = 0.001
 
 
 class SMBusLike(Protocol):
-    """The part of smbus2.SMBus the driver uses."""
+    """The part of smbus2.SMBus the driver uses: read_byte_data, write_byte_data,
+    read_i2c_block_data and write_i2c_block_data (7-bit addresses); tests pass an emulator
+    of the device at that boundary."""
 
     def read_byte_data(self, i2c_addr: int, register: int) -> int: ...
     def write_byte_data(self, i2c_addr: int, register: int, value: int) -> None: ...
@@ -258,7 +247,14 @@ def reference_spad_map(nvm_map: Sequence[int], count: int, aperture: bool) -> li
 
 
 class VL53L0X:
-    """One sensor at `address` on `bus`; `name` (e.g. "sensor 1") labels its errors."""
+    """One sensor at `address` on `bus`; `name` (e.g. "sensor 1") labels its errors.
+
+    The datasheet (DS11555) documents the I2C interface (7-bit address 0x29 at power-up,
+    register index then data, multi-byte values big-endian, auto-increment) but not the
+    ranging registers: those, the init sequence, the tuning settings, the timing-budget
+    arithmetic and the reference SPAD setup come from ST's API (STSW-IMG005: vl53l0x_api.c,
+    vl53l0x_api_core.c, vl53l0x_tuning.h; user manual UM2039), with the register names of
+    vl53l0x_device.h as Pololu's vl53l0x-arduino library lists them."""
 
     def __init__(self, bus: SMBusLike, address: int = DEFAULT_ADDRESS, name: str = "VL53L0X",
                  io_timeout_s: float = 0.5) -> None:
@@ -343,7 +339,10 @@ class VL53L0X:
     def init(self, timing_budget_s: float, io_2v8: bool = True) -> None:
         """VL53L0X_DataInit, VL53L0X_StaticInit and VL53L0X_PerformRefCalibration, with
         the measurement timing budget `timing_budget_s` (UM2039, the API's init sequence).
-        `io_2v8` switches the I/O to 2.8 V, as on the usual breakout boards."""
+        `io_2v8` switches the I/O to 2.8 V, as on the usual breakout boards. Like Pololu's
+        library, it assumes the reference SPAD map ST stores in each module's NVM is valid
+        and does not run VL53L0X_PerformRefSpadManagement (UM2039: done by ST on bare
+        modules; redo it only under a cover glass)."""
         found = self.model_id()
         if found != MODEL_ID:
             raise VL53L0XError(f"{self}: model id 0x{found:02X}, not 0x{MODEL_ID:02X}: "

@@ -1,29 +1,6 @@
-"""The simulator process: the arm, its servos and sensors, and the targets, behind the
-same keys as the real robot (docs/protocol.md, Keys and Lockstep).
-
-Lockstep (default): publish tick n (`motor/state`, `sensor/proximity`, `sim/truth`,
-then `clock`), wait for the `motor/goal` of tick n, and for the knowledge agent's record
-of tick n when one is live (the world moves on once the tick is in the knowledge base),
-step, publish tick n+1. Tick n is sent again every `arbiter.lockstep_timeout_s` until
-its goal arrives, so that a message lost on the way is sent again (docs/protocol.md,
-Lockstep). The episode's result ends the lockstep: the world holds at the result's tick.
-Realtime (`sim.lockstep = false`): step every `sim.tick_s` of wall time toward the latest
-goal, with tick -1 and `t` the wall time of the step, as the drivers stamp theirs (so that
-the knowledge agent can pair a reading with the commands of its time); such a world is
-not journaled, and a restarted simulator refuses to go on (docs/protocol.md, Recovery).
-
-Replay (sim.replay, `launch.py --replay FILE`): the readings of a recorded lockstep episode
-instead of a simulated arm, tick by tick, whatever the goals (sim/recorded_world.py).
-
-Defence in depth: every goal is taken through the arbiter's own rule (`tendril.servo.
-limited`): within [0, motors.max_pull_mm] and at most `arbiter.max_rate_mm_per_s` from the
-goal before, so a goal from anywhere moves no simulated motor beyond the limit or faster
-than the rate. A goal the arbiter sent comes out unchanged, so a clean lockstep episode is
-the same byte for byte; one that had to be clipped is counted and logged. A `sim/disturb`
-beyond the bounds below is refused, counted and logged, never applied. An `estop` holds
-the motors where their goal was until it is cleared (`tendril estop --clear`): the world
-goes on stepping, the goals are not taken.
-"""
+"""The simulator process: the arm, its servos and sensors, and the targets, behind the same
+keys as the real robot, in lockstep by default or on the wall clock (docs/protocol.md, Keys
+and Lockstep)."""
 
 from __future__ import annotations
 
@@ -86,6 +63,10 @@ class Simulator(Agent):
     publishes = (keys.MOTOR_STATE, keys.SENSOR_PROXIMITY, keys.SIM_TRUTH, keys.CLOCK)
 
     def setup(self) -> None:
+        """The world: simulated, or with `sim.replay` (`launch.py --replay FILE`) the
+        readings of a recorded lockstep episode instead of a simulated arm, tick by tick,
+        whatever the goals (sim/recorded_world.py). A realtime world is not journaled, and a
+        restarted one refuses to go on (docs/protocol.md, Recovery)."""
         if self.args.resume and not self.cfg.sim.lockstep:
             raise JournalError("a realtime world is stepped by the wall clock, not by what "
                                "the journal holds: it cannot be resumed, and the episode "
@@ -141,6 +122,8 @@ class Simulator(Agent):
 
     @on(keys.ESTOP, immediate=True)
     def stop_motion(self, msg: Estop) -> None:
+        """An estop holds the motors where their goal was until it is cleared (`tendril
+        estop --clear`): the world goes on stepping, the goals are not taken."""
         if not msg.clear:
             self.latch.engage(msg.reason)
             self.wanted_mm = self.goal_mm
@@ -152,7 +135,13 @@ class Simulator(Agent):
     def goal(self, goal: MotorGoal) -> None:
         """Realtime: the goal to step toward. Lockstep: the goal of tick n steps to n+1;
         any other goal (of another tick, or of none) is not the loop's and is ignored.
-        Under an estop no goal is taken."""
+        Under an estop no goal is taken.
+
+        In lockstep tick n is published (`motor/state`, `sensor/proximity`, `sim/truth`,
+        then `clock`), then the simulator waits for the `motor/goal` of tick n, and for the
+        knowledge agent's record of tick n when one is live (the world moves on once the
+        tick is in the knowledge base), steps, and publishes tick n+1. The episode's result
+        ends the lockstep: the world holds at the result's tick (`end`)."""
         if not self.lockstep:
             if not self.latch.engaged:
                 self.wanted_mm = np.asarray(goal.pull_mm)
@@ -166,7 +155,10 @@ class Simulator(Agent):
 
     def limited(self, wanted_mm: tuple[float, ...] | np.ndarray) -> np.ndarray:
         """The goal to step with: `wanted_mm` in [0, max_pull_mm], at most one tick's worth
-        of the arbiter's rate from the goal before."""
+        of the arbiter's rate from the goal before. Defence in depth, the arbiter's own rule
+        (`tendril.servo.limited`): a goal from anywhere moves no simulated motor beyond the
+        limit or faster than the rate. A goal the arbiter sent comes out unchanged, so a
+        clean lockstep episode is the same byte for byte."""
         step_mm = self.cfg.arbiter.max_rate_mm_per_s * self.cfg.sim.tick_s
         return limited(self.goal_mm, wanted_mm, self.cfg.motors.max_pull_mm, step_mm)
 
@@ -183,6 +175,10 @@ class Simulator(Agent):
 
     @every(lambda cfg: cfg.sim.tick_s)
     def run_realtime(self) -> None:
+        """Realtime (`sim.lockstep = false`): a step every `sim.tick_s` of wall time toward
+        the latest goal, with tick -1 and `t` the wall time of the step, as the drivers
+        stamp theirs (so that the knowledge agent can pair a reading with the commands of
+        its time)."""
         if not self.lockstep:
             self.goal_mm = self.limited(self.wanted_mm)
             self.send(self.world.step(self.goal_mm, self.cfg.sim.tick_s, -1))
@@ -211,6 +207,8 @@ class Simulator(Agent):
 
     @on(keys.SIM_DISTURB, immediate=True)
     def disturb(self, disturbance: SimDisturb) -> None:
+        """A `sim/disturb` within the bounds (`out_of_bounds`) applied; one beyond them is
+        refused, counted and logged, never applied."""
         if (why := self.out_of_bounds(disturbance)) is not None:
             self.drop(keys.SIM_DISTURB.expr, f"refused: {why}")
             return

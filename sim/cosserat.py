@@ -1,18 +1,6 @@
-"""The arm as a Cosserat rod in PyElastica: an independent check of the arm models.
-
-    python -m sim.cosserat [--config FILE] [--set KEY=VALUE] [--elements-per-unit N]
-
-After Rao et al. 2021 (Front. Robot. AI 7:630245): the arm built a third time as a
-Cosserat rod (Gazzola et al. 2018, as PyElastica implements it), clamped at the base,
-loaded with the tendon tensions the kinematic model gives for each pull case, and damped
-to rest; the tips of the kinematic and the MuJoCo arms against it, in mm and as a share of
-the arm's length (docs/physics.md, "An independent check"). The same frame and loads in
-the three: base at the origin, +z at rest, no gravity, no friction. The rod takes
-`tendril.config.Robot`'s geometry and the kinematic model's spring laws (K3,
-`SpringBackbone`); the tendons are frictionless strings straight from plate to plate
-through the holes (`TendonLoads`: Rucker & Webster 2011's general routing, discrete). mm
-in the API, SI inside.
-"""
+"""The arm as a Cosserat rod in PyElastica: an independent check of the arm models, after Rao
+et al. 2021 (Front. Robot. AI 7:630245); docs/physics.md, "An independent check". mm in the
+API, SI inside."""
 
 from __future__ import annotations
 
@@ -376,7 +364,15 @@ class Row:
 
 def compare(cfg: Config, per_unit: int = ELEMENTS_PER_UNIT,
             progress: Callable[[str], None] = lambda line: None) -> list[Row]:
-    """Every pull case in the three models (and the two rods of the diagnosis)."""
+    """Every pull case in the three models (and the two rods of the diagnosis): the arm
+    built a third time as a Cosserat rod (Gazzola et al. 2018, as PyElastica implements
+    it), clamped at the base, loaded with the tendon tensions the kinematic model gives for
+    each pull case, and damped to rest; the tips of the kinematic and the MuJoCo arms
+    against it. The same frame and loads in the three: base at the origin, +z at rest, no
+    gravity, no friction. The rod takes `tendril.config.Robot`'s geometry and the kinematic
+    model's spring laws (K3, `SpringBackbone`); the tendons are frictionless strings
+    straight from plate to plate through the holes (`TendonLoads`: Rucker & Webster 2011's
+    general routing, discrete)."""
     robot, rows = cfg.robot, []
     arm = PhysicalArm(weightless(cfg))
     cases = pull_cases(cfg)

@@ -1,27 +1,6 @@
-"""Virtual XM430-W210 servos on a pseudo-terminal, speaking Dynamixel Protocol 2.0.
-
-The driver, or any Protocol 2.0 program, opens `bus.port` (the slave side of a pty)
-as it would /dev/ttyUSB0; the emulator answers on the master side. After the ROBOTIS
-e-Manual, Protocol 2.0: instruction packets FF FF FD 00, ID, length, instruction,
-parameters, CRC-16 (polynomial 0x8005); byte stuffing FF FF FD -> FF FF FD FD; PING,
-READ, WRITE, FACTORY RESET, REBOOT, SYNC READ, FAST SYNC READ and SYNC WRITE,
-broadcast ID 0xFE; status packets with the Alert bit while a hardware error stands;
-Status Return Level.
-
-Each servo has the XM430's control table (drivers.xm430: initial values, ranges,
-access), with indirect addressing, the EEPROM lock under torque, Homing Offset, and a
-hardware error that clears Torque Enable. A reboot (the instruction, or `power_cycle`)
-sets the RAM back to its initial values, torque off, and counts Present Position again
-within one turn of the horn (e-Manual, Present Position(132)); EEPROM stays.
-
-The wire is timed: a servo hears only at its Baud Rate (the rate the program set on
-the port must match), every byte takes 10 bit times, a status comes Return Delay Time
-after its instruction, and the statuses of a SYNC READ follow one another. Faults to
-rehearse: `silent` servos, packets lost on the wire (`drop`), statuses that come late
-(`delay`), hardware errors, reboots. With torque on, the horn turns toward Goal Position
-on the trapezoidal profile of Profile Velocity and Profile Acceleration (sim.servo_model's
-rule).
-"""
+"""Virtual XM430-W210 servos on a pseudo-terminal, speaking Dynamixel Protocol 2.0 after the
+ROBOTIS e-Manual: the driver, or any Protocol 2.0 program, opens `bus.port` (the slave side
+of a pty) as it would /dev/ttyUSB0; the emulator answers on the master side."""
 
 from __future__ import annotations
 
@@ -115,7 +94,15 @@ def fast_sync_read_status(parts: list[tuple[int, int, bytes]]) -> bytes:
 
 
 class Servo:
-    """One virtual XM430-W210: its control table and its horn."""
+    """One virtual XM430-W210: its control table and its horn.
+
+    The XM430's control table (drivers.xm430: initial values, ranges, access), with
+    indirect addressing, the EEPROM lock under torque, Homing Offset, and a hardware error
+    that clears Torque Enable. A reboot (the instruction, or `power_cycle`) sets the RAM
+    back to its initial values, torque off, and counts Present Position again within one
+    turn of the horn (e-Manual, Present Position(132)); EEPROM stays. With torque on, the
+    horn turns toward Goal Position on the trapezoidal profile of Profile Velocity and
+    Profile Acceleration (sim.servo_model's rule, `advance`)."""
 
     def __init__(self, dxl_id: int, *, position_ticks: int = 0, model: int = xm430.MODEL_XM430_W210,
                  firmware: int = FIRMWARE, baudrate: int = 57600, temperature_c: int = 30,
@@ -381,7 +368,17 @@ class Reply:
 
 class DynamixelBus:
     """Servos on one pty, answered by a thread, at wire speed. Use as a context manager,
-    or close(). Hold `lock` to look at or change servos while the bus runs."""
+    or close(). Hold `lock` to look at or change servos while the bus runs.
+
+    Packets: FF FF FD 00, ID, length, instruction, parameters, CRC-16 (polynomial 0x8005);
+    byte stuffing FF FF FD -> FF FF FD FD; PING, READ, WRITE, FACTORY RESET, REBOOT, SYNC
+    READ, FAST SYNC READ and SYNC WRITE, broadcast ID 0xFE; status packets with the Alert
+    bit while a hardware error stands; Status Return Level. The wire is timed: a servo
+    hears only at its Baud Rate (the rate the program set on the port must match), every
+    byte takes 10 bit times, a status comes Return Delay Time after its instruction, and
+    the statuses of a SYNC READ follow one another. Faults to rehearse: `silent` servos,
+    packets lost on the wire (`drop`), statuses that come late (`delay`), hardware errors
+    (`Servo.fault`), reboots."""
 
     def __init__(self, servos: Iterable[Servo], *, timed: bool = True) -> None:
         self.servos = {s.id: s for s in servos}

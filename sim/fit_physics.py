@@ -1,27 +1,7 @@
-"""Fit the physical arm's friction to the paper's characterisation, and report the rest.
+"""Fit the physical arm's friction to the paper's characterisation (section IV.A, Fig. 4), and
+report the rest (docs/physics.md).
 
-    python -m sim.fit_physics [--config FILE] [--target-loop-fraction F] [--friction joint|hole]
-
-The paper's characterisation of the arm (Donato et al., section IV.A, Fig. 4) gives three
-facts, measured with gravity, the arm standing upward: a bending angle of "approximately
-60 degrees" at the largest bend, one that changes with a "linear trend" from the straight
-arm, and "a low hysteresis while moving back and forth along the same direction". The
-first two follow from the robot's geometry (tendon offsets, lengths) and stiffness, which
-the kinematic model shares, so they are reported, not fitted. The third has no figure;
-the stated assumption is a loop at most TARGET_LOOP_FRACTION of the tip's travel wide,
-and one friction, the other off, is fitted to it by bisection (FRICTIONS): the joints'
-(`mujoco.bend_friction_nm`, the default) or the tendons' in the plates' holes
-(`mujoco.hole_friction`, a capstan). The other [mujoco] parameters have no counterpart in
-the paper and stay stated assumptions (docs/physics.md).
-
-The sweep (`sweep`): a bend along route 0 (direction 0) from straight to the explored
-largest amplitude (controller.amplitude_max_mm) and back, in SWEEP_STEPS steps, each
-ramped over 0.1 s and held HOLD_S, the tip and its bending angle read at the end of each.
-The loop's width is the largest distance between the tip on the way down and on the way
-up at the same pull.
-
-Prints each trial, the fitted value, and what the paper's facts come to; exits 0.
-"""
+Prints each trial, the fitted value, and what the paper's facts come to; exits 0."""
 
 from __future__ import annotations
 
@@ -84,8 +64,10 @@ class Sweep:
 
 def sweep(cfg: Config, steps: int = SWEEP_STEPS, hold_s: float = HOLD_S,
           direction_rad: float = 0.0) -> Sweep:
-    """The arm of `cfg` bent toward `direction_rad` (route 0 by default) to
-    controller.amplitude_max_mm and back."""
+    """The arm of `cfg` bent toward `direction_rad` (route 0 by default) from straight to
+    the explored largest amplitude (controller.amplitude_max_mm) and back, in `steps`
+    steps, each ramped over RAMP_S and held `hold_s`, the tip and its bending angle read at
+    the end of each."""
     arm = PhysicalArm(cfg)
     grid = np.linspace(0.0, cfg.controller.amplitude_max_mm, steps + 1)
     legs: dict[str, tuple[list, list]] = {}
@@ -111,7 +93,17 @@ def fit_friction(cfg: Config, loop_fraction: float, report=print, friction: str 
                  ) -> tuple[float, Sweep]:
     """The value of `friction` (of FRICTIONS, the other off) whose sweep's loop is
     `loop_fraction` of the tip's travel, by bisection (the loop widens with the friction),
-    and its sweep."""
+    and its sweep: the joints' (`mujoco.bend_friction_nm`, the default) or the tendons' in
+    the plates' holes (`mujoco.hole_friction`, a capstan).
+
+    The paper's characterisation of the arm (Donato et al., IV.A, Fig. 4) gives three facts,
+    measured with gravity, the arm standing upward: a bending angle of "approximately 60
+    degrees" at the largest bend, one that changes with a "linear trend" from the straight
+    arm, and "a low hysteresis while moving back and forth along the same direction". The
+    first two follow from the robot's geometry (tendon offsets, lengths) and stiffness,
+    which the kinematic model shares, so they are reported, not fitted. The third has no
+    figure: the stated assumption is TARGET_LOOP_FRACTION, fitted here. The other [mujoco]
+    parameters have no counterpart in the paper and stay stated assumptions."""
     key, unit, high = FRICTIONS[friction]
     low = 0.0
     best: tuple[float, Sweep] | None = None

@@ -1,17 +1,6 @@
-"""An I2C bus served to another process over a Unix socket.
-
-`I2CServer(bus, path)` serves `bus` (an emulated bus, or any object with the smbus2.SMBus
-methods below) on the Unix socket `path`, in a thread, one connection per client. A
-client sends one request and waits for its response: msgpack `[method, [args...]]`,
-answered `["ok", result]`, `["oserror", errno, strerror]` or `["valueerror", message]`,
-so the client raises the OSError (121 for no acknowledge) or ValueError the bus raised.
-The server holds `lock` during each call: hold it too to change the devices between
-two transfers.
-
-`connect` is a bus factory for the drivers: `--bus-factory sim.i2c_link:connect` opens
-the socket named by the environment variable TENDRIL_I2C_SOCKET (the bus number is not
-used: one socket, one bus).
-"""
+"""An I2C bus served to another process over a Unix socket: `I2CServer` serves an emulated
+bus, and `connect` is the bus factory a driver opens it with (`--bus-factory
+sim.i2c_link:connect`)."""
 
 from __future__ import annotations
 
@@ -37,7 +26,10 @@ class I2CLinkError(ConnectionError):
 
 
 class I2CServer:
-    """Serves `bus` on the Unix socket `path` until `close` (also a context manager)."""
+    """Serves `bus` on the Unix socket `path` until `close` (also a context manager): an
+    emulated bus, or any object with the smbus2.SMBus methods `I2CLink` has, in a thread,
+    one connection per client. The server holds `lock` during each call: hold it too to
+    change the devices between two transfers."""
 
     def __init__(self, bus: Any, path: str | Path) -> None:
         self.bus = bus
@@ -61,7 +53,10 @@ class I2CServer:
         self._thread.start()
 
     def call(self, method: str, args: Sequence[Any]) -> list[Any]:
-        """One request's response."""
+        """One request's response. A client sends one request and waits for its response:
+        msgpack `[method, [args...]]`, answered `["ok", result]`, `["oserror", errno,
+        strerror]` or `["valueerror", message]`, so the client raises the OSError (121 for
+        no acknowledge) or ValueError the bus raised."""
         if method not in METHODS:
             return ["valueerror", f"{method} is not an smbus2 method the link serves"]
         try:
@@ -145,7 +140,8 @@ class I2CLink:
 
 
 def connect(bus: int) -> I2CLink:
-    """The bus factory: the link at $TENDRIL_I2C_SOCKET (`bus`, the number, is unused)."""
+    """The bus factory: the link at $TENDRIL_I2C_SOCKET (`bus`, the number, is unused:
+    one socket, one bus)."""
     path = os.environ.get(SOCKET_ENV)
     if not path:
         raise I2CLinkError(f"{SOCKET_ENV} is not set: set it to the Unix socket path of the "

@@ -1,31 +1,6 @@
-"""A physical simulator of the arm in MuJoCo: gravity, dynamics, friction and contact.
-
-The model is built from the config (`build_mjcf`), not written by hand. Inside MuJoCo
-everything is in metres, kilograms and seconds; the `PhysicalArm` API takes and gives
-millimetres (docs/protocol.md, Conventions), the pulls in motor order m = 3*section + route.
-Its parameters beyond the robot's are the config's [mujoco] table (docs/physics.md).
-
-Per activation unit, `mujoco.links_per_unit` rigid links, each a body whose ball joint at
-its middle (the midpoint rule of the arc, whose polygon then meets the plates on the arc)
-has the rotational stiffness EI / l of the backbone over its length l
-(robot.bending_stiffness_nmm2, EI of the section), viscous damping and dry friction. The
-first link of a unit also slides along its axis: the unit's compression spring, of
-stiffness units_per_section * robot.axial_stiffness_n_per_mm (the units of a section in
-series), pushing with robot.spring_preload_n at rest length, stopped at rest length and at
-its solid length (robot.solid_length_ratio). At each unit's top a plate carries the tendon
-holes, sites at the section's robot.tendon_offset_mm and robot.route_angle_rad. Tendon m
-runs from its hole in the base through every plate up to the top plate of its section;
-at a section's top plate it crosses from that section's offset to the next one's, as in
-tendril.kinematics (K1). One position actuator per tendon sets its length to the taut
-rest length minus the pull, and can only pull: force in [-F, 0], F the servo's torque at
-motors.current_limit_ma on motors.spool_radius_mm (sim.servo_model's XM430-W210-R torque
-constant). With `mujoco.hole_friction` the tendons rub in the holes: each has, beside
-its actuated path, its path from every hole it slides through to its anchor, whose dry
-friction loss is that hole's capstan loss, set as the tension and the wrap change
-(`PhysicalArm._hole_friction`). The targets are fixed rigid spheres the arm's links
-collide with; the three VL53L0X are bundles of rays that see only the targets
-(`ranges_mm`).
-"""
+"""A physical simulator of the arm in MuJoCo: gravity, dynamics, friction and contact, the
+model built from the config (`build_mjcf`), its parameters beyond the robot's the config's
+[mujoco] table (docs/physics.md)."""
 
 from __future__ import annotations
 
@@ -72,7 +47,27 @@ def _vec(values: Sequence[float]) -> str:
 
 
 def build_mjcf(cfg: Config, targets: Sequence[Target] = ()) -> str:
-    """The MJCF of the arm of `cfg.robot` with the spheres `targets`."""
+    """The MJCF of the arm of `cfg.robot` with the spheres `targets`, in metres, kilograms
+    and seconds.
+
+    Per activation unit, `mujoco.links_per_unit` rigid links, each a body whose ball joint
+    at its middle (the midpoint rule of the arc, whose polygon then meets the plates on the
+    arc) has the rotational stiffness EI / l of the backbone over its length l
+    (robot.bending_stiffness_nmm2, EI of the section), viscous damping and dry friction.
+    The first link of a unit also slides along its axis: the unit's compression spring, of
+    stiffness units_per_section * robot.axial_stiffness_n_per_mm (the units of a section in
+    series), pushing with robot.spring_preload_n at rest length, stopped at rest length and
+    at its solid length (robot.solid_length_ratio). At each unit's top a plate carries the
+    tendon holes, sites at the section's robot.tendon_offset_mm and robot.route_angle_rad.
+    Tendon m runs from its hole in the base through every plate up to the top plate of its
+    section; at a section's top plate it crosses from that section's offset to the next
+    one's, as in tendril.kinematics (K1). One position actuator per tendon sets its length
+    to the taut rest length minus the pull, and can only pull: force in [-F, 0], F
+    `tendon_force_limit_n`. With `mujoco.hole_friction` the tendons rub in the holes: each
+    has, beside its actuated path, its path from every hole it slides through to its
+    anchor (`PhysicalArm._hole_friction`). The targets are fixed rigid spheres the arm's
+    links collide with; the three VL53L0X are bundles of rays that see only the targets
+    (`PhysicalArm.ranges_mm`)."""
     r, p = cfg.robot, cfg.mujoco
     link = r.unit_length_mm * MM / p.links_per_unit
     k_unit = r.axial_stiffness_n_per_mm / MM * r.units_per_section
@@ -206,7 +201,9 @@ def cone_rays(half_angle_rad: float, rings: int) -> NDArray[np.float64]:
 
 class PhysicalArm:
     """The arm in MuJoCo, its tendons held `pull_mm` shorter than their taut rest paths
-    (motor order), with the spheres `targets` on the bench."""
+    (motor order, m = 3*section + route), with the spheres `targets` on the bench. Inside
+    MuJoCo everything is in metres, kilograms and seconds; this API takes and gives
+    millimetres (docs/protocol.md, Conventions)."""
 
     def __init__(self, cfg: Config, targets: Sequence[Target] = ()) -> None:
         self.cfg = cfg

@@ -1,30 +1,10 @@
-"""The paper's figures 4 to 9, drawn again from this project's arm, one command each.
+"""The paper's figures 4 to 9, drawn again from this project's arm, one command each
+(docs/paper-figures.md).
 
-    python -m sim.paper_figures 4 [--out FILE]   characterisation (IV.A): the bending angle
-                                                 and curvature per principal direction, the
-                                                 hysteresis, the segments' trajectories
-    python -m sim.paper_figures 5 [--out FILE]   the targets at their placements (IV.B), each
-                                                 with the arm's closest configuration, in 3D
-    python -m sim.paper_figures 7 [--out FILE]   the observation space (IV.C): unobservable,
-                                                 observable but unreachable, reachable, with
-                                                 the sensors' cones
-    python -m sim.paper_figures 6|8|9 [--out FILE]
-                                                 one trial (TRIAL, docs/experiments.md's):
-                                                 6 the exploration, the tip's orbit and the
-                                                 sections' bend; 8 the readings placed in
-                                                 3D against the target; 9 the reaching, the
-                                                 three strategies side by side
-
-Each writes docs/paper-fig<N>.png unless --out says otherwise. The kinematic arm model
-(tendril.kinematics) gives the shapes; Fig. 4's bending angle and hysteresis come also
-from the physical arm (sim/mujoco_arm.py, with gravity and the joints' friction), bent
-back and forth along each principal direction as sim.fit_physics bends it along one.
-Figs. 6, 8 and 9 run the trial's episodes, a strategy each, and draw the trace's figures
-(sim.experiments.trace, sim.experiments.figures.draw_trace); the trial's protocol sets
-its config, so `--config` does not apply. Table I is the report's "Table I at the
-placement": `python -m sim.experiments run docs/protocols/paper.toml --docs
-docs/experiments.md`. No figure is of a real arm: the paper's are of theirs.
-"""
+4 the characterisation (IV.A), 5 the targets at their placements (IV.B), 7 the observation
+space (IV.C); 6, 8 and 9 one trial, docs/experiments.md's: the exploration, the readings
+against the target, the reaching. Each writes docs/paper-fig<N>.png unless --out says
+otherwise. No figure is of a real arm: the paper's are of theirs."""
 
 from __future__ import annotations
 
@@ -82,7 +62,11 @@ def _saved(plt, fig, title: str, path: Path) -> Path:
 def figure_4(cfg: Config, path: Path) -> Path:
     """(A) the bending angle at the largest explored bend, kinematic and physical, and the
     mean section curvature, per principal direction; (B) the physical arm's bending angle
-    bent up and back down along each; (C) the plates' paths as the arm bends along each."""
+    bent up and back down along each; (C) the plates' paths as the arm bends along each.
+    The kinematic arm model (tendril.kinematics) gives the shapes; the bending angle and
+    hysteresis come also from the physical arm (sim/mujoco_arm.py, with gravity and the
+    joints' friction), bent back and forth along each principal direction as
+    sim.fit_physics bends it along one."""
     plt = _pyplot()
     amplitudes = np.linspace(0.0, cfg.controller.amplitude_max_mm, STEPS + 1)
     directions = np.radians(PRINCIPAL_DEG)
@@ -262,7 +246,9 @@ def trial_figure(number: int, drawn: list[Path], path: Path) -> Path:
 
 
 def trial(number: int, path: Path) -> Path:
-    """Fig. 6, 8 or 9 of TRIAL: its episodes run (a minute or so), traced and drawn."""
+    """Fig. 6, 8 or 9 of TRIAL: its episodes run (a minute or so), a strategy each, traced
+    and drawn (sim.experiments.trace, sim.experiments.figures.draw_trace); the trial's
+    protocol sets its config, so `--config` does not apply."""
     from sim.experiments import protocol as protocols
     from sim.experiments.figures import draw_trace
     from sim.experiments.trace import cell_specs, trace_cell

@@ -1,16 +1,7 @@
-"""The simulated bench with the physical arm (sim.physics = "mujoco"): the servos turning
-the spools, the arm in MuJoCo (sim/mujoco_arm.py), the ToF sensors as its rays.
-
-The same interface as the kinematic `sim.world.World`, so that `sim/__main__.py` puts
-either on the network behind the same keys and lockstep: `step` moves the servos
-(sim.servo_model) through the tick toward the goal under the tendons' present tensions,
-MuJoCo follows their pulls (plus a `sim/disturb` tendon offset; at `mujoco.impulse_tick`
-the tip is pushed), and the bench is read:
-`motor/state` (the servos' pulls, and their currents from the actuators' tensions),
-`sensor/proximity` (the rays' nearest target through the device's noise, rate and status,
-sim.proximity_model), `sim/truth` (backbone, tip, gap and contact from MuJoCo's geom
-distances, slack tendons, sections at a stop).
-"""
+"""The simulated bench with the physical arm (sim.physics = "mujoco"): the servos turning the
+spools, the arm in MuJoCo (sim/mujoco_arm.py), the ToF sensors as its rays; the same
+interface as the kinematic `sim.world.World`, so that `sim/__main__.py` puts either on the
+network behind the same keys and lockstep."""
 
 from __future__ import annotations
 
@@ -45,7 +36,15 @@ class PhysicalWorld:
         self.arm.move_targets(targets)
 
     def step(self, goal_pull_mm: np.ndarray, dt_s: float, tick: int) -> Reading:
-        """Advance `dt_s` toward the goal; `dt_s = 0` reads the bench as it is."""
+        """Advance `dt_s` toward the goal; `dt_s = 0` reads the bench as it is.
+
+        The servos (sim.servo_model) move through the tick toward the goal under the
+        tendons' present tensions, MuJoCo follows their pulls (plus a `sim/disturb` tendon
+        offset; at `mujoco.impulse_tick` the tip is pushed), and the bench is read:
+        `motor/state` (the servos' pulls, and their currents from the actuators' tensions),
+        `sensor/proximity` (the rays' nearest target through the device's noise, rate and
+        status, sim.proximity_model), `sim/truth` (backbone, tip, gap and contact from
+        MuJoCo's geom distances, slack tendons, sections at a stop)."""
         if dt_s > 0:
             pushed = tick >= 0 and tick == self.cfg.mujoco.impulse_tick
             if pushed:

@@ -1,14 +1,5 @@
-"""The VL53L0X time-of-flight ranging sensor, as the simulator sees it.
-
-After the ST VL53L0X datasheet (DS11555): the emitter and the collector share a
-field of view of about 25 degrees (full cone), the sensor reports the distance of
-the nearest surface it sees up to about 2 m, with one new measurement per timing
-budget, and with a RangeStatus code; when it sees nothing it reads 8190 mm with
-status 4 (phase / out-of-range fail). On the network a reading is a range in
-millimetres, or None with a nonzero status (docs/protocol.md, Keys: `sensor/proximity`);
-`tendril.ranging.reading_from_device_mm` is that mapping, shared with the hardware
-driver. The targets are spheres (paper, section IV.B).
-"""
+"""The VL53L0X time-of-flight ranging sensor, as the simulator sees it, after the ST VL53L0X
+datasheet (DS11555); the targets are spheres (paper, section IV.B)."""
 
 from __future__ import annotations
 
@@ -68,6 +59,14 @@ def cone_sphere_range(
 
 class ProximityModel:
     """The three VL53L0X sensors of the arm: exact cone ranges plus noise, at the device rate.
+
+    After DS11555: the emitter and the collector share a field of view of about 25 degrees
+    (full cone), the sensor reports the distance of the nearest surface it sees up to about
+    2 m, with one new measurement per timing budget, and with a RangeStatus code; when it
+    sees nothing it reads 8190 mm with status 4 (phase / out-of-range fail). On the network
+    a reading is a range in millimetres, or None with a nonzero status (docs/protocol.md,
+    Keys: `sensor/proximity`); `tendril.ranging.reading_from_device_mm` is that mapping,
+    shared with the hardware driver.
 
     A measurement completes every `sensors.timing_budget_s` (the device's update
     period), counted from the first `read`; between completions `read` returns the

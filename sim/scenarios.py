@@ -1,22 +1,5 @@
-"""Spherical targets and the scenarios that place them (paper, section IV.B).
-
-The paper places a 160 mm target at 5 locations and a 100 mm target at 13,
-"covering different heights, angles and distances", and sorts them by what the
-arm can do (its Fig. 8): unobservable, observable but unreachable, observable
-and reachable. A scenario file in `sim/scenarios/` holds such placements:
-
-    name = "default"
-    description = "..."
-
-    [[placements]]
-    name = "front"
-    targets = [{center_mm = [120.0, 100.0, 250.0], radius_mm = 50.0}]
-    reachable = true
-    observable = true
-
-The `reachable` and `observable` tags come from `tag_placement` over a sampled
-workspace of the arm, not from judgement.
-"""
+"""Spherical targets and the scenarios that place them (paper, section IV.B), one TOML file
+each in `sim/scenarios/` (`load_scenario`)."""
 
 from __future__ import annotations
 
@@ -43,7 +26,11 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class Placement:
-    """One arrangement of targets, tagged with what the arm can do about it."""
+    """One arrangement of targets, tagged with what the arm can do about it. The paper
+    places a 160 mm target at 5 locations and a 100 mm target at 13, "covering different
+    heights, angles and distances", and sorts them by what the arm can do (its Fig. 8):
+    unobservable, observable but unreachable, observable and reachable. The tags come from
+    `tag_placement` over a sampled workspace of the arm, not from judgement."""
 
     name: str
     targets: tuple[Target, ...]
@@ -80,7 +67,17 @@ def available_scenarios() -> list[str]:
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """The scenario named `name_or_path` (a file in `SCENARIO_DIR`) or at that path."""
+    """The scenario named `name_or_path` (a file in `SCENARIO_DIR`) or at that path:
+
+        name = "default"
+        description = "..."
+
+        [[placements]]
+        name = "front"
+        targets = [{center_mm = [120.0, 100.0, 250.0], radius_mm = 50.0}]
+        reachable = true
+        observable = true
+    """
     text = str(name_or_path)
     is_path = isinstance(name_or_path, Path) or text.endswith(".toml") or "/" in text
     path = Path(name_or_path) if is_path else SCENARIO_DIR / f"{text}.toml"

@@ -1,25 +1,7 @@
-"""Sweep the workspace: single targets all round the arm, each run as an episode.
-
-    python -m sim.sweep [--azimuths 12] [--sizes 100,160] [--jobs 2] [--reachable-only]
-
-Generates one single-target placement per azimuth, distance and height for each target
-diameter, tags each as the scenarios are tagged (`sim.workspace`: reachable, observable by
-the arm model) and also as reachable or not under the strategy's resistance (the arm
-bent and resisting at rest: proportional resistance shortens its reach), runs one
-`launch.py --sim` episode per placement, `--jobs` at once, and writes to a new folder
-under runs/: the generated scenario (`sweep.toml`), one row per placement (`sweep.csv`),
-a report (`sweep.md`: the fraction reached of the placements the strategy can reach and
-observe, and every failure) and the map (`sweep.png`: final distance over the workspace,
-one panel per height and size). `--report-only` redraws both from a folder's sweep.csv;
-`--docs` writes them to docs/sweep.{md,png}, keeping the notes at the end of
-docs/sweep.md; nothing else under docs/ changes. A sweep of the paper's reach rule
-(`--set controller.reach_goal=best_record`) goes to docs/sweep.{md,png}, one of another
-goal (sensed_surface) to docs/sweep-<goal>.*, one on
-the physical simulator (`--set sim.physics=mujoco`) to docs/sweep[-<goal>]-mujoco.*.
-
-Distances are of the target's surface from the arm's axis (the centre stands one radius
-further out), so that the two sizes meet the arm's workspace alike.
-"""
+"""Sweep the workspace: single targets all round the arm, each run as a `launch.py --sim`
+episode, `--jobs` at once, into a new folder under runs/: the generated scenario
+(sweep.toml), a row per placement (sweep.csv), the report (sweep.md) and the map
+(sweep.png). `--docs` writes the last two to docs/ (docs/sweep.md)."""
 
 from __future__ import annotations
 
@@ -48,7 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 SURFACE_DISTANCES_MM = (70.0, 100.0, 130.0)
 """The target surface's distance from the arm's axis: at the tip's reach of bends of about
-35, 50 and 70 degrees (the default target's is 98 mm)."""
+35, 50 and 70 degrees (the default target's is 98 mm). Of the surface, not the centre
+(which stands one radius further out), so that the two sizes meet the workspace alike."""
 HEIGHTS_MM = (220.0, 260.0)
 """Target centres' heights: below and above the straight arm's tip (252 mm)."""
 DEFAULT_GOAL = Controller().reach_goal
@@ -156,7 +139,9 @@ def setting(settings: Sequence[str], key: str, default: str) -> str:
 
 def docs_stem(settings: Sequence[str]) -> str:
     """docs/sweep for the paper's reach goal on the kinematic simulator;
-    docs/sweep-<goal>, docs/sweep-<physics> or docs/sweep-<goal>-<physics> otherwise."""
+    docs/sweep-<goal>, docs/sweep-<physics> or docs/sweep-<goal>-<physics> otherwise.
+    `--docs` writes the report and the map there, keeping the notes at the end of the
+    report; nothing else under docs/ changes."""
     goal = setting(settings, "controller.reach_goal", DEFAULT_GOAL)
     physics = setting(settings, "sim.physics", DEFAULT_PHYSICS)
     return "-".join(["sweep", *([goal] if goal != PAPER_GOAL else []),
@@ -245,7 +230,12 @@ def run_episodes(scenario: Path, chosen: Sequence[int], out: Path,
 
 
 def run(args: argparse.Namespace, sizes: list[float], out: Path) -> list[dict]:
-    """Run the sweep's episodes into `out`; its rows, also written to sweep.csv."""
+    """Run the sweep's episodes into `out`; its rows, also written to sweep.csv. One
+    single-target placement per azimuth, distance and height for each target diameter
+    (`placements`), tagged as the scenarios are tagged (`sim.workspace`: reachable,
+    observable by the arm model) and also as reachable or not under the strategy's
+    resistance (the arm bent and resisting at rest: proportional resistance shortens its
+    reach)."""
     out.mkdir(parents=True, exist_ok=True)
     cfg = Config()
     sweep = placements(args.azimuths, sizes, first_azimuth_deg=args.first_azimuth)

@@ -1,26 +1,6 @@
 """The digital twin: the real arm's devices, emulated, for a dry run of the real drivers
-(`python launch.py --hardware --emulate`, docs/hardware.md).
-
-It twins the bench of docs/hardware.md: nine Dynamixel XM430-W210-R on one serial bus
-(sim/dynamixel_emulator.py, on a pseudo-terminal at `<run-dir>/dynamixel.tty`, at
-`motors.baudrate`, ids `motors.ids`) and three VL53L0X on one I2C bus
-(sim/vl53l0x_emulator.py, served on the Unix socket `<run-dir>/i2c.sock` by
-sim/i2c_link.py), at `sensors.i2c_addresses` as the XSHUT power-up sequence leaves them,
-or behind a TCA9548A at `sensors.mux_address` on `sensors.mux_channels`. The real
-drivers open them as they would /dev/ttyUSB0 and /dev/i2c-1.
-
-Between the two sits the simulator's arm (sim.world.Scene: the arm model, the targets
-of the config's scenario and placement, the sensor noise of its seed). Every
-`sim.tick_s` of wall time the twin reads each servo's horn, which the emulator turns
-toward the Goal Position the driver wrote: the horn's turn from its rest (the arm straight
-and taut, wherever the servos happened to stand at power-on), with `motors.direction`
-and `motors.spool_radius_mm`, is the tendon's pull. From the pulls, the arm's shape;
-from the shape, each sensor's range (8190 for nothing, with a valid status, as the device
-reports it) and each servo's load current (the tendon's tension on the spool). It
-publishes `sim/truth` with tick -1 and wall time, so that `reach` reports the true final
-distance. It publishes nothing the drivers publish: `motor/state` and
-`sensor/proximity` come from them, through the emulated wires.
-"""
+(`python launch.py --hardware --emulate`, docs/hardware.md), moved by the simulator's arm
+and seeing its targets."""
 
 from __future__ import annotations
 
@@ -76,6 +56,15 @@ class Twin(Agent):
     i2c: I2CServer | None = None
 
     def setup(self) -> None:
+        """The bench of docs/hardware.md, twinned: nine Dynamixel XM430-W210-R on one serial
+        bus (sim/dynamixel_emulator.py, on a pseudo-terminal at `<run-dir>/dynamixel.tty`,
+        at `motors.baudrate`, ids `motors.ids`) and three VL53L0X on one I2C bus
+        (sim/vl53l0x_emulator.py, served on the Unix socket `<run-dir>/i2c.sock` by
+        sim/i2c_link.py), at `sensors.i2c_addresses` as the XSHUT power-up sequence leaves
+        them, or behind a TCA9548A at `sensors.mux_address` on `sensors.mux_channels`. The
+        real drivers open them as they would /dev/ttyUSB0 and /dev/i2c-1. Between the two
+        sits the simulator's arm (sim.world.Scene: the arm model, the targets of the
+        config's scenario and placement, the sensor noise of its seed)."""
         cfg, motors = self.cfg, self.cfg.motors
         run_dir = Path(self.args.run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -107,7 +96,17 @@ class Twin(Agent):
     @every(lambda cfg: cfg.sim.tick_s)
     def follow(self) -> None:
         """The servos' horns -> the arm -> the sensors' ranges, the servos' currents and
-        the truth."""
+        the truth, every `sim.tick_s` of wall time.
+
+        Each servo's horn the emulator turns toward the Goal Position the driver wrote: its
+        turn from its rest (the arm straight and taut, wherever the servos happened to stand
+        at power-on), with `motors.direction` and `motors.spool_radius_mm`, is the tendon's
+        pull. From the pulls, the arm's shape; from the shape, each sensor's range (8190 for
+        nothing, with a valid status, as the device reports it) and each servo's load
+        current (the tendon's tension on the spool). `sim/truth` goes with tick -1 and wall
+        time, so that `reach` reports the true final distance. Nothing the drivers publish
+        is published here: `motor/state` and `sensor/proximity` come from them, through the
+        emulated wires."""
         motors = self.cfg.motors
         servos = [self.bus.servos[i] for i in motors.ids]
         with self.bus.lock:

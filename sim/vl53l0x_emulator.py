@@ -1,45 +1,7 @@
-"""VL53L0X sensors and a TCA9548A I2C multiplexer, emulated behind the smbus2.SMBus methods.
-
-The test machines have no I2C bus (no /dev/i2c-*, no i2c-stub module), so the devices are
-emulated at the smbus2 API boundary: `EmulatedBus` answers read_byte_data,
-write_byte_data, read_i2c_block_data, write_i2c_block_data, read_byte and write_byte
-like a bus with these devices on it. Each call is one I2C message (or a write then a
-read with a repeated start): the bytes written after the address go to the device, the
-bytes read come from it. Every device at the address takes a write, and the bytes of
-two devices answering one read collide (wired AND), as on a real bus. An address no
-device acknowledges raises OSError 121 (EREMOTEIO), as smbus2 does on a Raspberry Pi;
-blocks longer than smbus2's 32 bytes raise its ValueError.
-
-`EmulatedVL53L0X` (ST DS11555, the register behaviour of ST's API STSW-IMG005):
-
-- the first byte of a write is the register index, the bytes after it go to the index
-  and the ones after (auto-increment); a read starts at the index (DS11555, I2C
-  interface). 0xFF selects the register page of the accesses that follow.
-- power-up or XSHUT release: the device boots for `boot_s` (tBOOT, 1.2 ms max in
-  DS11555), not answering, then waits at 0x29 with its power-on registers: the reference
-  registers of DS11555 (0xC0 = 0xEE, 0xC1 = 0xAA, 0xC2 = 0x10, 0x51-0x52 = 0x0099,
-  0x61-0x62 = 0x0000) and the timing registers below, its NVM contents (reference SPAD
-  info and map, the stop variable) and ranging stopped.
-- writing I2C_SLAVE_DEVICE_ADDRESS moves it until the next power-down or XSHUT.
-- SYSRANGE_START 0x01 starts one measurement, 0x02 back-to-back ranging (0x01 again
-  stops it). A measurement takes the timing budget the registers give at its start,
-  with the arithmetic of VL53L0X_get_measurement_timing_budget_micro_seconds over
-  SYSTEM_SEQUENCE_CONFIG, the VCSEL periods and the step timeouts; back-to-back
-  ranging completes one measurement per budget. A start whose sequence holds only the
-  VHV or phase calibration step (what VL53L0X_perform_ref_calibration writes) takes
-  `calibration_s`. A completed measurement raises RESULT_INTERRUPT_STATUS (new sample
-  ready) until SYSTEM_INTERRUPT_CLEAR, and holds the range and device range status it
-  was given (8190 for no target) in the result block at RESULT_RANGE_STATUS.
-
-`EmulatedTCA9548A` (TI SCPS207): one 8-bit control register, written by any write
-message (the last byte received counts) and returned by every byte read; bit n connects
-downstream channel n, several at once; power-up and reset state 0, no channel. The
-devices behind a channel are on the bus only while it is connected.
-
-The process tests build their benches of these devices (tests/fixtures/benches.py);
-the digital twin (sim/twin.py) sets each sensor's `range_mm` and `device_status` as it
-goes.
-"""
+"""VL53L0X sensors and a TCA9548A I2C multiplexer, emulated behind the smbus2.SMBus methods,
+since the test machines have no I2C bus (no /dev/i2c-*, no i2c-stub module). The process
+tests build their benches of these devices (tests/fixtures/benches.py); the digital twin
+(sim/twin.py) sets each sensor's `range_mm` and `device_status` as it goes."""
 
 from __future__ import annotations
 
@@ -107,7 +69,8 @@ class Device(Protocol):
 
 def timing_budget_us(registers: Mapping[tuple[int, int], int]) -> int:
     """The measurement timing budget page-0 `registers` give, in us, as
-    VL53L0X_get_measurement_timing_budget_micro_seconds computes it."""
+    VL53L0X_get_measurement_timing_budget_micro_seconds computes it, over
+    SYSTEM_SEQUENCE_CONFIG, the VCSEL periods and the step timeouts."""
 
     def r(register: int) -> int:
         return registers.get((0, register), 0)
@@ -145,7 +108,27 @@ def timing_budget_us(registers: Mapping[tuple[int, int], int]) -> int:
 class EmulatedVL53L0X:
     """One VL53L0X: registers per page, the boot and the ranging state machine.
     `address` is where it starts (as if moved there after power-up); the NVM arguments
-    are what the unit keeps over a power cycle."""
+    are what the unit keeps over a power cycle. After ST DS11555 and the register behaviour
+    of ST's API STSW-IMG005:
+
+    - the first byte of a write is the register index, the bytes after it go to the index
+      and the ones after (auto-increment); a read starts at the index (DS11555, I2C
+      interface). 0xFF selects the register page of the accesses that follow.
+    - power-up or XSHUT release: the device boots for `boot_s` (tBOOT, 1.2 ms max in
+      DS11555), not answering, then waits at 0x29 with its power-on registers: the
+      reference registers of DS11555 (0xC0 = 0xEE, 0xC1 = 0xAA, 0xC2 = 0x10, 0x51-0x52 =
+      0x0099, 0x61-0x62 = 0x0000) and the timing registers, its NVM contents (reference
+      SPAD info and map, the stop variable) and ranging stopped.
+    - writing I2C_SLAVE_DEVICE_ADDRESS moves it until the next power-down or XSHUT.
+    - SYSRANGE_START 0x01 starts one measurement, 0x02 back-to-back ranging (0x01 again
+      stops it). A measurement takes the timing budget the registers give at its start
+      (`timing_budget_us`); back-to-back ranging completes one measurement per budget. A
+      start whose sequence holds only the VHV or phase calibration step (what
+      VL53L0X_perform_ref_calibration writes) takes `calibration_s`. A completed
+      measurement raises RESULT_INTERRUPT_STATUS (new sample ready) until
+      SYSTEM_INTERRUPT_CLEAR, and holds the range and device range status it was given
+      (8190 for no target) in the result block at RESULT_RANGE_STATUS.
+    """
 
     def __init__(self, *, address: int = reg.DEFAULT_ADDRESS, range_mm: int = 500,
                  device_status: int = VALID, powered: bool = True, spad_count: int = 5,
@@ -331,7 +314,10 @@ class EmulatedVL53L0X:
 
 class EmulatedTCA9548A:
     """A TCA9548A at `address` (0x70-0x77, pins A2-A0) with `channels`: channel number
-    (0-7) -> the devices wired to it."""
+    (0-7) -> the devices wired to it. After TI SCPS207: one 8-bit control register, written
+    by any write message (the last byte received counts) and returned by every byte read;
+    bit n connects downstream channel n, several at once; power-up and reset state 0, no
+    channel. The devices behind a channel are on the bus only while it is connected."""
 
     def __init__(self, address: int = 0x70,
                  channels: Mapping[int, Sequence[Device]] | None = None,
@@ -371,7 +357,14 @@ class EmulatedTCA9548A:
 
 
 class EmulatedBus:
-    """The smbus2.SMBus methods, over emulated devices (multiplexers with theirs)."""
+    """The smbus2.SMBus methods, over emulated devices (multiplexers with theirs).
+
+    Each call is one I2C message (or a write then a read with a repeated start): the bytes
+    written after the address go to the device, the bytes read come from it. Every device
+    at the address takes a write, and the bytes of two devices answering one read collide
+    (wired AND), as on a real bus. An address no device acknowledges raises OSError 121
+    (EREMOTEIO), as smbus2 does on a Raspberry Pi; blocks longer than smbus2's 32 bytes
+    raise its ValueError."""
 
     def __init__(self, devices: Sequence[Device]) -> None:
         self.devices = list(devices)

@@ -1,15 +1,6 @@
-"""The arm's workspace, sampled with the real model, and the scenario tags it implies.
-
-    python -m sim.workspace          check every scenario's tags against the model
-    python -m sim.workspace --retag  rewrite the tags in sim/scenarios/*.toml
-
-A configuration of the workspace is a bend of the bending primitive (any
-direction, amplitudes up to `controller.reach_amplitude_max_mm`, no resistance),
-solved by `tendril.kinematics.forward`; the tags follow from `tag_placement`. The
-workspace of a reaching strategy (`sample(cfg, strategy=...)`) holds the same bends with
-that strategy's resistance, at rest (`agents.resist.resisted_pulls`): proportional
-resistance straightens and shortens the arm the more it bends, and so reaches less far.
-"""
+"""The arm's workspace, sampled with the real model, and the scenario tags it implies: every
+scenario's tags checked against the model (exit 1 when one is stale), or with --retag
+rewritten in sim/scenarios/*.toml."""
 
 from __future__ import annotations
 
@@ -52,7 +43,11 @@ def sample_pulls(cfg: Config, directions: int = 120, amplitudes: int = 29,
                  strategy: ResistModeName = "off") -> NDArray[np.float64]:
     """(directions * amplitudes, 9) the pulls of bends toward `directions` azimuths at
     `amplitudes` levels from 0 to the reach's largest, the azimuth the slower index, under
-    the resistance of `strategy`."""
+    the resistance of `strategy`. A configuration of the workspace is a bend of the bending
+    primitive (any direction, amplitudes up to `controller.reach_amplitude_max_mm`, no
+    resistance); a reaching strategy's holds the same bends with that strategy's
+    resistance, at rest (`agents.resist.resisted_pulls`): proportional resistance
+    straightens and shortens the arm the more it bends, and so reaches less far."""
     levels = np.linspace(0.0, cfg.controller.reach_amplitude_max_mm, amplitudes)
     azimuths = 2 * math.pi * np.arange(directions) / directions
     bends = agonist_pulls(azimuths[:, None], levels[None, :], cfg.robot).reshape(-1, 9)
@@ -65,7 +60,8 @@ def sample_pulls(cfg: Config, directions: int = 120, amplitudes: int = 29,
 @cache
 def sample(cfg: Config, directions: int = 120, amplitudes: int = 29,
            strategy: ResistModeName = "off") -> Workspace:
-    """The arm in the bends of `sample_pulls`."""
+    """The arm in the bends of `sample_pulls`, solved by `tendril.kinematics.forward`; the
+    tags follow from `tag_placement` (`Workspace.tags`)."""
     pulls = sample_pulls(cfg, directions, amplitudes, strategy)
     arm = kinematics.forward(pulls, cfg.robot, cfg.sensors, POINTS_PER_SECTION)
     return Workspace(arm.backbone_mm, arm.sensor_origin_mm, arm.sensor_axis)

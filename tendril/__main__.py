@@ -1,25 +1,14 @@
 # PYTHON_ARGCOMPLETE_OK
 """Network tools in the spirit of the ROS 2 CLI; `tendril VERB --help` says more, with
-examples. `python -m tendril` is the same as `tendril`.
+examples. `python -m tendril` is the same as `tendril`. For instance:
 
-    tendril agents                   live agents with their info
-    tendril info arbiter             one agent's info: pid, host, keys, dropped payloads
-    tendril keys                     every key: its message's fields, who publishes, subscribes
     tendril echo motor/goal          decoded messages, one JSON line each
-    tendril hz sensor/proximity      message rate, intervals, the rate of each publisher
-    tendril pub phase '{"phase": "reach"}'   publish a message given as JSON
     tendril estop [REASON]           stop the arm, latched until `estop --clear`
     tendril set controller.restore_mm 3      change a config value while the agents run
-    tendril record -o bench.mcap     record the arm's keys into an MCAP file
-    tendril replay bench.mcap        put a recording's messages on the keys again
-    tendril teleop                   steer the bend from the keyboard
-    tendril top                      each agent's CPU, memory, restarts and backlog
-    tendril logs [RUN_DIR] [-f]      every agent's log merged, or followed live
 
 --arm, --connect and --config may come before or after the verb. Shell completion of the
 verbs, flags, keys and config keys (argcomplete): eval "$(register-python-argcomplete
-tendril)", in ~/.bashrc to keep it.
-"""
+tendril)", in ~/.bashrc to keep it."""
 
 from __future__ import annotations
 

@@ -1,18 +1,6 @@
-"""Composition: several agents in one process, as ROS 2's component containers run nodes.
-
-    python -m tendril.compose agents.circumnutation agents.bend ... [agent flags]
-
-Each agent is the same class, with the same handlers, as when it runs alone. The agents
-share one Zenoh session and one lock (`tendril.runtime.serve`): what one publishes is
-handed at once to those of the process that subscribe to it, and put on Zenoh for every
-other process, so the bridge, `tendril echo` and agents elsewhere see the same network. In
-lockstep an episode is the same, tick for tick and byte for byte, composed or not: every
-stage still handles a tick once it has all of it (tendril.lockstep).
-
-Not in secure mode: the router's access control tells agents apart by their session's
-identity, and composed agents share one. `python launch.py --compose` runs the chosen
-agents so; list the simulator (the lockstep's clock) last, since it starts the first tick.
-"""
+"""Composition: several agents in one process, as ROS 2's component containers run nodes
+(`python -m tendril.compose agents.circumnutation agents.bend ... [agent flags]`, the
+launcher's `--compose`; docs/protocol.md, Agents)."""
 
 from __future__ import annotations
 
@@ -22,7 +10,9 @@ import sys
 from collections.abc import Sequence
 
 from tendril import config
-from tendril.agent import Agent, add_common_arguments, agent_name, config_of
+from tendril.agent import Agent
+from tendril.behaviour import agent_name
+from tendril.process import add_common_arguments, config_of
 from tendril.runtime import serve
 
 
@@ -76,6 +66,15 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[list[type[Agent]],
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Serve the agents listed, the simulator (the lockstep's clock, which starts the first
+    tick) last. Each agent is the same class, with the same handlers, as when it runs alone.
+    They share one Zenoh session and one lock (`tendril.runtime.serve`): what one publishes
+    is handed at once to those of the process that subscribe to it, and put on Zenoh for
+    every other process, so the bridge, `tendril echo` and agents elsewhere see the same
+    network. In lockstep an episode is the same, tick for tick and byte for byte, composed
+    or not: every stage still handles a tick once it has all of it (tendril.lockstep). Not
+    in secure mode: the router's access control tells agents apart by their session's
+    identity, and composed agents share one."""
     try:
         classes, args = parse_args(argv)
         cfg = config_of(args)

@@ -1,18 +1,6 @@
-"""Every setting of tendril in one TOML file, loaded into frozen dataclasses.
-
-Defaults are the arm of the paper (Donato et al., section II; each one's source in
-docs/physics.md, Parameters and their sources).
-A file only needs the keys it changes:
-
-    [robot]
-    tendon_offset_mm = [20.0, 18.0, 16.0]
-
-    [controller]
-    steps_per_rotation = 100
-
-An unknown key, a wrong type or a list of the wrong length is a `ConfigError`
-that names the key and the file.
-"""
+"""Every setting of tendril in one TOML file, loaded into frozen dataclasses. Defaults are the
+arm of the paper (Donato et al., section II; each one's source in docs/physics.md,
+Parameters and their sources)."""
 
 from __future__ import annotations
 
@@ -35,7 +23,8 @@ ROUTES = 3
 
 
 class ConfigError(ValueError):
-    """A config file that cannot be used; the message names the key and the file."""
+    """A config file that cannot be used: an unknown key, a wrong type or a list of the
+    wrong length; the message names the key and the file."""
 
 
 @dataclass(frozen=True)
@@ -414,7 +403,15 @@ class Config:
 
 
 def load(path: str | Path | None = None) -> Config:
-    """The config of `path` (a TOML file) over the paper's defaults; None gives the defaults."""
+    """The config of `path` (a TOML file) over the paper's defaults; None gives the defaults.
+    A file only needs the keys it changes:
+
+        [robot]
+        tendon_offset_mm = [20.0, 18.0, 16.0]
+
+        [controller]
+        steps_per_rotation = 100
+    """
     if path is None:
         return _checked(Config(), "<defaults>")
     path = Path(path)

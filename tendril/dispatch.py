@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tendril import config, keys
-from tendril.agent import Agent, Fatal, Input
+from tendril.behaviour import Fatal, Input
 from tendril.files import DiskError
 from tendril.journal import AT_ONCE, MEMBERS, Entry, Handled, Journal, header
 from tendril.lockstep import (
@@ -37,6 +37,7 @@ from tendril.lockstep import (
 from tendril.messages import BadPayload, JoinAnswer, JoinAsk, Message, TickDone, decode, encode
 
 if TYPE_CHECKING:
+    from tendril.agent import Agent
     from tendril.wire import Wire
 
 TICK_DONE = -1

@@ -1,20 +1,6 @@
 """The figure of one episode, `episode.png` beside its summary.json, for a user who will not
-open a viewer.
-
-From the knowledge base, so that it is the same on the simulator and on the real arm:
-- the tip's path seen from above and from the side: the arm model's tip (tendril.kinematics)
-  at the motors' pulls of each record, which is the simulator's own under the kinematic
-  physics and on the real arm the model's estimate; the targets where the scenario puts
-  them, in the simulator;
-- the distance sensed over the episode, the reaching shaded, the least marked; the final
-  true distance of the summary, in the simulator, and why the sensed one stays above it.
-
-    python -m tendril.figure FOLDER [--arm ARM]
-
-draws it from an episode's folder (its config.toml, knowledge base and summary.json, whose
-`targets` are where the simulator put them): the launcher runs it as a process of its own
-for each episode, so that matplotlib's memory is not the launcher's across many episodes.
-"""
+open a viewer: drawn from the knowledge base, so that it is the same on the simulator and on
+the real arm (`python -m tendril.figure FOLDER [--arm ARM]`)."""
 
 from __future__ import annotations
 
@@ -44,7 +30,15 @@ FIGURE = "episode.png"
 def episode_figure(cfg: Config, records: Sequence[KnowledgeRecord],
                    targets: Sequence[Target], summary: dict) -> Figure:
     """The figure of an episode's `records` (`folder_figure`), open; ValueError when there
-    is none."""
+    is none.
+
+    - the tip's path seen from above and from the side: the arm model's tip
+      (tendril.kinematics) at the motors' pulls of each record, which is the simulator's
+      own under the kinematic physics and on the real arm the model's estimate; the targets
+      where the scenario puts them, in the simulator;
+    - the distance sensed over the episode, the reaching shaded, the least marked; the final
+      true distance of the summary, in the simulator, and why the sensed one stays above it.
+    """
     if not records:
         raise ValueError("the knowledge base holds no record")
     import matplotlib
@@ -113,8 +107,9 @@ def episode_figure(cfg: Config, records: Sequence[KnowledgeRecord],
 
 
 def folder_figure(folder: Path, arm: str) -> Figure:
-    """The figure of the episode in `folder`, open; ValueError, OSError or DiskError naming
-    what is missing or wrong."""
+    """The figure of the episode in `folder` (its config.toml, knowledge base and
+    summary.json, whose `targets` are where the simulator put them), open; ValueError,
+    OSError or DiskError naming what is missing or wrong."""
     summary = json.loads((folder / "summary.json").read_text())
     targets = msgspec.convert(summary.get("targets", []), tuple[Target, ...])
     records = load(knowledge_path(folder, arm), logging.getLogger("figure"))
@@ -133,6 +128,8 @@ def draw_folder(folder: Path, arm: str) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The launcher runs this as a process of its own for each episode, so that
+    matplotlib's memory is not the launcher's across many episodes."""
     p = argparse.ArgumentParser(prog="python -m tendril.figure",
                                 description="Draw an episode's figure, <FOLDER>/episode.png, "
                                             "from its config.toml, knowledge base and "

@@ -1,21 +1,5 @@
-"""The journal: what an agent handled, written before it handles it, so that a restarted
-agent replays it into the state it was in (docs/protocol.md, Recovery).
-
-Each lockstep tick a stage handles, each message it handles at once (an immediate input
-such as `estop`, a message of no tick), and each change of the agents it waits for, is
-appended to `<run dir>/journal/<agent>.<arm>.msgpack` as one sealed msgpack frame
-(tendril.frames: with its checksum) before its handlers run. A process started with
-`--resume` reads the frames back and hands them to the same handlers in the same order,
-its publishing muted: a stage is a function of what it has handled, so it ends in the
-state its predecessor was in (the simulator's world, the exploration's step, the
-reaching's plan, a latched estop), waits for the members it had (they may be resuming
-too), then sends again what it sent for its newest tick. The first frame is a header
-naming the agent, its inputs and the config: a journal is resumed only by the same agent,
-with the same inputs and config.
-
-A frame is one write(), not fsynced: it survives the process being killed, not the machine
-losing power (the run folder holds an episode, not a database).
-"""
+"""The journal: what an agent handled, written before it handles it, so that a restarted agent
+replays it into the state it was in (docs/protocol.md, Recovery)."""
 
 from __future__ import annotations
 
@@ -65,6 +49,8 @@ class JournalError(RuntimeError):
 
 
 def header(agent: str, arm: str, inputs: list[str], config_text: str) -> dict[str, Any]:
+    """The first frame, naming the agent, its inputs and the config: a journal is resumed
+    only by the same agent, with the same inputs and config."""
     return {"journal": VERSION, "agent": agent, "arm": arm, "inputs": inputs,
             "config_sha256": hashlib.sha256(config_text.encode()).hexdigest()}
 
@@ -98,7 +84,15 @@ def _entry(frame: Any) -> Entry:
 
 
 class Journal:
-    """An agent's journal file, open for appending."""
+    """An agent's journal file, `<run dir>/journal/<agent>.<arm>.msgpack`, open for
+    appending.
+
+    Each lockstep tick a stage handles, each message it handles at once (an immediate input
+    such as `estop`, a message of no tick), and each change of the agents it waits for, is
+    appended as one sealed msgpack frame (tendril.frames: with its checksum) before its
+    handlers run. A frame is one write(), not fsynced: it survives the process being
+    killed, not the machine losing power (the run folder holds an episode, not a
+    database)."""
 
     def __init__(self, path: Path, file) -> None:
         self.path = path
@@ -121,7 +115,13 @@ class Journal:
     def resume(cls, path: Path, head: dict[str, Any]) -> tuple[Journal, list[Entry]]:
         """The journal at `path`, its entries, and it open to go on: refused when it is not
         `head`'s (another agent, other inputs, another config). A torn last frame (the
-        process was killed mid-write, so that entry was never handled) is cut off."""
+        process was killed mid-write, so that entry was never handled) is cut off.
+
+        A process started with `--resume` hands the entries to the same handlers in the
+        same order, its publishing muted: a stage is a function of what it has handled, so
+        it ends in the state its predecessor was in (the simulator's world, the
+        exploration's step, the reaching's plan, a latched estop), waits for the members it
+        had (they may be resuming too), then sends again what it sent for its newest tick."""
         if not path.exists():  # killed before it had one: nothing to replay
             return cls.start(path, head)[0], []
         frames = read_frames(path.read_bytes(), _parse)

@@ -1,38 +1,7 @@
-"""The lockstep rule, written once (docs/protocol.md, Lockstep).
-
-A stage handles tick n once, with every message of tick n that the agents it depends on
-sent, in an order fixed by the code: what it does cannot depend on the order messages
-come in, on the link they take, or on how loaded the machine is.
-
-- Stamping: a message published while a stage handles tick n carries tick n. What a
-  stage publishes for a tick leaves when the tick's handlers have returned, each message
-  with its source in its Zenoh attachment, `<agent>#<seq>#<key>=<count>,...`: its place
-  among the agent's messages of the tick, and how many the agent sent of the tick on each
-  key (`Outbox`), so that any one of them tells a stage all it is to wait for.
-- Tick done: a stage that sent nothing on one of its keys for tick n says so, with a
-  TickDone of tick n on `tick/<agent>` that counts what it sent on each key.
-- The barrier: tick n runs once every *member* of tick n (an agent that has joined the
-  lockstep sending on one of the stage's inputs, from the tick it joined at until the tick
-  it leaves at: `Member`, `Membership`) has said what it sent of tick n, and all of it on
-  the stage's keys has come (`Barrier`). There is no time-out: a member that is slow is
-  waited for.
-- Joining and leaving: an agent takes part from a tick every stage that waits for it has
-  taken (tendril.runtime asks, `Dispatch.take_join` answers); one that stops on purpose
-  says so with a TickDone of tick LEAVING naming the tick it leaves at, and is waited for
-  no more from then; one whose tokens go without it (killed, crashed, its machine lost) is
-  waited for until it is back, resumed from its journal.
-- Others: a message without a source, or from an agent that is not a member, cannot be
-  waited for. It joins its tick if the stage has not moved past it, and is late (dropped,
-  counted) if it has.
-- The window: a message of a tick more than `arbiter.lockstep_window` ticks after the
-  newest the stage has handled is dropped and counted (before the stage's first tick, one
-  from a non-member beyond the window): a tick that far would be held, and never run.
-- Healing: the simulator sends its tick again when its goal does not come, each copy's
-  source ending `#again`; a stage that hears such a copy of a tick it has done sends again
-  what it sent for it, its TickDone included, marked so too, at most once per hold-off
-  (`Outbox.again`). A member's first sending that comes after its tick ran (a TickDone
-  whose counts its messages had said) asks for nothing. Copies are told apart by source.
-"""
+"""The lockstep rule, written once (docs/protocol.md, Lockstep): a stage handles tick n once,
+with every message of tick n that the agents it depends on sent, in an order fixed by the
+code, so that what it does cannot depend on the order messages come in, on the link they
+take, or on how loaded the machine is."""
 
 from __future__ import annotations
 
@@ -171,7 +140,8 @@ class _Tick:
 class Barrier:
     """The ticks a stage has not handled yet, and when each may run: once every member has
     said how many messages it sent of the tick on each key (in the source of any of them,
-    or in its TickDone), and all of those on the keys waited for have come."""
+    or in its TickDone), and all of those on the keys waited for have come. There is no
+    time-out: a member that is slow is waited for."""
 
     def __init__(self) -> None:
         self.done = -1
@@ -276,7 +246,13 @@ Outgoing = tuple[str, bytes, bytes]
 
 class Outbox:
     """What a stage sends for a tick: held until the tick's handlers have returned, then
-    sent with their sources; kept, for the newest tick, to send again."""
+    sent with their sources; kept, for the newest tick, to send again.
+
+    Stamping: a message published while a stage handles tick n carries tick n
+    (`Stage.stamp`), and leaves with its source in its Zenoh attachment,
+    `<agent>#<seq>#<key>=<count>,...` (`source_attachment`): its place among the agent's
+    messages of the tick, and how many the agent sent of the tick on each key, so that any
+    one of them tells a stage all it is to wait for."""
 
     def __init__(self, agent: str, outputs: Collection[str], holdoff_s: float,
                  done_key: str) -> None:
@@ -299,7 +275,9 @@ class Outbox:
     def close(self, tick: int, t: float, encode: Callable[[TickDone], bytes]) -> list[Outgoing]:
         """Everything to send now that the stage has handled `tick`, or sent what it had
         for a later one (the simulator sends tick n+1 in answer to the goal of tick n):
-        the held messages with their sources, and a TickDone if a key had no message."""
+        the held messages with their sources, and a TickDone if a key had no message: a
+        stage that sent nothing on one of its keys for tick n says so, with a TickDone of
+        tick n on `tick/<agent>` that counts what it sent on each key."""
         ticks = {n for n, _, _ in self.held}
         if len(ticks) > 1:
             raise ValueError(f"{self.agent}: messages of ticks {sorted(ticks)} in one tick")
@@ -322,7 +300,13 @@ class Outbox:
         """The copies to send because `tick` came again: all of that tick's, unless it is
         not the newest or was sent again less than a hold-off ago (`force` skips the
         hold-off). A stage that answered every copy of every input would multiply copies
-        round the loop, tick after tick, into a storm."""
+        round the loop, tick after tick, into a storm.
+
+        Healing: the simulator sends its tick again when its goal does not come, each
+        copy's source ending `#again`; a stage that hears such a copy of a tick it has done
+        sends again what it sent for it, its TickDone included, marked so too. A member's
+        first sending that comes after its tick ran (a TickDone whose counts its messages
+        had said) asks for nothing (`Route.SEEN`). Copies are told apart by source."""
         if tick != self.tick or not self.sent:
             return []
         if not force and now - self.resent_at < self.holdoff_s:
@@ -386,7 +370,13 @@ class Membership:
     the keys of its join that the stage waits for (`Member`). An agent is introduced by its
     join's ask, or by the answer of a stage it asked; one gone without a word is still
     waited for. Tokens, joins and leavings come on Zenoh's threads; `members` is asked on
-    the stage's own."""
+    the stage's own.
+
+    An agent takes part from a tick every stage that waits for it has taken
+    (tendril.runtime asks, `Dispatch.take_join` answers); one that stops on purpose says so
+    with a TickDone of tick LEAVING naming the tick it leaves at, and is waited for no more
+    from then; one whose tokens go without it (killed, crashed, its machine lost) is waited
+    for until it is back, resumed from its journal."""
 
     def __init__(self, me: str, waited: Collection[str]) -> None:
         self.me = me
@@ -577,7 +567,9 @@ class Stage:
     def route(self, msg: Message, *, immediate: bool, member: bool, again: bool = False
               ) -> Route:
         """What to do with `msg`: from a member or not, on an immediate input or not, a
-        copy sent again or not."""
+        copy sent again or not. A message without a source, or from an agent that is not a
+        member, cannot be waited for: it joins its tick if the stage has not moved past it,
+        and is late (dropped, counted) if it has."""
         if immediate or (msg.tick < 0 and not self.running):
             return Route.NOW
         if msg.tick < 0:
@@ -601,7 +593,8 @@ class Stage:
         """Whether `tick` is beyond the window: more than `window` ticks after the newest
         tick handled. Before the first, a member's tick is within it whatever it is (an
         agent that joins late takes part from the tick it hears), a non-member's beyond
-        `window`."""
+        `window`. A message beyond it is dropped and counted: a tick that far would be
+        held, and never run."""
         return tick > self.barrier.done + self.window and (self.barrier.done >= 0 or not member)
 
     def heard_done(self, agent: str, done: TickDone, now: float, *, again: bool = False

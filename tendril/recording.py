@@ -1,20 +1,6 @@
-"""Recordings of an arm's network in MCAP (mcap.dev), the log format Foxglove and Rerun open.
-
-A recording holds every message put on the arm's keys, as heard, with its time:
-- one channel per key, its topic the key relative to the arm (`sensor/proximity`);
-- a message of the protocol as JSON (message encoding `json`), with its message's JSON
-  schema (schema encoding `jsonschema`), so that a viewer shows its fields;
-- a payload that is not a valid message of its key, or whose JSON would not give back
-  the same msgpack bytes, as it came (message encoding `msgpack`, no schema): every
-  recorded message is replayed byte for byte as it was sent;
-- `log_time`: when the recorder heard it (wall clock, ns); `publish_time`: the same;
-- `scene`, the arm in 3D (tendril.scene, Foxglove's protobuf SceneUpdate), and `tf`, its
-  frame in the world (FrameTransform), at each `sim/truth` (on hardware each
-  `motor/state`), so that Foxglove and Lichtblick show the arm in their 3D panel; they are
-  not keys, and are not replayed;
-- the metadata record `tendril` (the arm), and, from a launcher (`launch.py --record`),
-  the run's config.toml as an attachment, for replaying with the same settings.
-"""
+"""Recordings of an arm's network in MCAP (mcap.dev), the log format Foxglove and Rerun open:
+every message put on the arm's keys, as heard, with its time, replayed byte for byte as it
+was sent (docs/protocol.md, Recordings)."""
 
 from __future__ import annotations
 
@@ -37,7 +23,7 @@ from mcap.reader import McapReader, NonSeekingReader, make_reader
 from mcap.writer import Writer
 
 from tendril import keys, scene
-from tendril.agent import Fatal
+from tendril.behaviour import Fatal
 from tendril.config import Config
 from tendril.files import DiskError, disk_error
 from tendril.messages import BadPayload, Message, decode
@@ -90,7 +76,23 @@ def as_msgpack(data: bytes) -> bytes:
 class Recorder:
     """Record the arm's keys (`exprs`, relative; default all) heard on `session` into an
     MCAP file at `path`, until `close`. Samples are handed to a writing thread, so that
-    Zenoh's thread never waits on the disk."""
+    Zenoh's thread never waits on the disk.
+
+    - one channel per key, its topic the key relative to the arm (`sensor/proximity`);
+    - a message of the protocol as JSON (message encoding `json`), with its message's JSON
+      schema (schema encoding `jsonschema`), so that a viewer shows its fields;
+    - a payload that is not a valid message of its key, or whose JSON would not give back
+      the same msgpack bytes (`as_json`), as it came (message encoding `msgpack`, no
+      schema): every recorded message is replayed byte for byte as it was sent;
+    - `log_time`: when the recorder heard it (wall clock, ns); `publish_time`: the same;
+    - `scene`, the arm in 3D (tendril.scene, Foxglove's protobuf SceneUpdate), and `tf`, its
+      frame in the world (FrameTransform), at each `sim/truth` (on hardware each
+      `motor/state`), so that Foxglove and Lichtblick show the arm in their 3D panel; they
+      are not keys, and are not replayed;
+    - the metadata record `tendril` (the arm), and, from a launcher (`launch.py --record`),
+      the run's config.toml as an attachment (`config_text`), for replaying with the same
+      settings.
+    """
 
     def __init__(self, session: zenoh.Session, arm: str, path: Path, cfg: Config,
                  exprs: Iterable[str] = ("**",), config_text: str | None = None) -> None:

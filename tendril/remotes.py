@@ -13,8 +13,8 @@ from collections.abc import Collection, Iterable
 import zenoh
 
 from tendril import keys
-from tendril.agent import info_in
 from tendril.messages import AgentInfo, JoinAsk
+from tendril.process import info_in
 from tendril.wire import ask_join
 
 ASK_S = 2.0

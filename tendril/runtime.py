@@ -32,18 +32,22 @@ import traceback
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from tendril import bus, config, keys
-from tendril.agent import EXIT_FATAL, LAUNCHED_ENV, Agent, Fatal, NameTaken, Timer, holder
+from tendril.behaviour import Fatal, Timer
 from tendril.dispatch import TICK_DONE
 from tendril.files import DiskError
 from tendril.journal import JournalError
 from tendril.lockstep import Joining
 from tendril.messages import BadPayload, EpisodeBegin, JoinAsk, Log, decode, encode
+from tendril.process import EXIT_FATAL, NameTaken, holder
 from tendril.wire import Wire, ask_join
+
+if TYPE_CHECKING:
+    from tendril.agent import Agent
 
 LOOK_EVERY_S = 0.02
 """How often the main thread looks for new members and for ticks waited on too long, and
@@ -207,7 +211,6 @@ class Runtime:
             self._started = False
             retired = [old for old, _, _, _ in asked.values()]
             for old in retired:
-                guarded(old, Agent.teardown, old)
                 if old.dispatch.journal is not None:
                     old.dispatch.journal.close()
                 for handler in list(old.log.handlers):
@@ -457,7 +460,7 @@ def setup_logging(agent: Agent, named: bool) -> None:
     agent.log.setLevel(level)
     agent.log.propagate = False
     stderr = logging.StreamHandler(sys.stderr)
-    launched = os.environ.get(LAUNCHED_ENV) == "1"
+    launched = agent.args.launched
     name = "%(name)s: " if named or not launched else ""
     stderr.setFormatter(logging.Formatter(
         f"%(asctime)s{'.%(msecs)03d' if launched else ''} %(levelname)s {name}%(message)s",

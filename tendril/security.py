@@ -1,16 +1,6 @@
 """Secure mode (docs/security.md): TLS with mutual authentication, a user and password per
-agent, and Zenoh's access control, all Zenoh's own, set up from one folder per machine.
-
-    python -m tendril.security init --out secure --router lab-pc --host wigglebox=wiggle
-
-writes a certificate authority and, per machine, a folder to copy there (`secure/<host>/`:
-`ca.pem`, `cert.pem`, `key.pem`, `credentials.txt`). The router's machine holds every
-identity's password; another machine only those of the behaviours it runs. An identity is
-an agent's name (one per role: `arbiter`, `sim`, ...), a remote behaviour's name, or
-`operator` (the launcher and the network tools). The router derives its access control
-from the identities of its `credentials.txt` (`acl`): every identity may read the arm's
-keys; each writes only what its role publishes.
-"""
+agent, and Zenoh's access control, all Zenoh's own, set up from one folder per machine
+(`python -m tendril.security init --out secure --router lab-pc --host wigglebox=wiggle`)."""
 
 from __future__ import annotations
 
@@ -286,7 +276,14 @@ def _credentials_text(passwords: dict[str, str], users: Sequence[str]) -> bytes:
 def init(out: Path, router: str, addresses: Sequence[str], hosts: dict[str, list[str]]) -> None:
     """Write (or complete) `out`: the CA, the router machine's folder with every identity's
     password, and one folder per other host with its behaviours' passwords. What exists is
-    kept: the CA, every password, every host's certificate."""
+    kept: the CA, every password, every host's certificate.
+
+    Each host's folder (`<out>/<host>/`: `ca.pem`, `cert.pem`, `key.pem`, `credentials.txt`)
+    is to copy to that machine. An identity is an agent's name (one per role: `arbiter`,
+    `sim`, ...), a remote behaviour's name, or `operator` (the launcher and the network
+    tools). The router derives its access control from the identities of its
+    `credentials.txt` (`acl`): every identity may read the arm's keys; each writes only what
+    its role publishes."""
     for name in [router, *hosts]:
         _name_check(name, "host")
     for user in (u for users in hosts.values() for u in users):

@@ -24,7 +24,8 @@ from tendril.dispatch import TICK_DONE
 from tendril.messages import BadPayload, JoinAnswer, JoinAsk, decode, encode
 
 if TYPE_CHECKING:
-    from tendril.agent import Agent, Ask
+    from tendril.agent import Agent
+    from tendril.behaviour import Ask
     from tendril.runtime import Runtime
 
 
@@ -35,7 +36,7 @@ JOIN_SLACK_S = 0.1
 
 
 class Wire:
-    """One agent's publishers, subscribers, tokens and queryables (module docstring)."""
+    """One agent's publishers, subscribers, tokens and queryables."""
 
     def __init__(self, agent: Agent, session: zenoh.Session, runtime: Runtime) -> None:
         self.agent = agent

@@ -1,18 +1,8 @@
 """A zygote: one process that has imported what the agents import, and forks each agent's
-process from itself. Every agent is still an OS process of its own (its memory, session
-and lifetime its own); it only skips the half second of importing numpy, Zenoh and the
-rest that eight agents starting at once would otherwise spend, on two cores, before tick 0.
-
-    python -m tendril.zygote FD            (the launcher starts it: `Zygote`)
-
-The launcher talks to it over a Unix socket: a request is one JSON line (the module to run
-as `python -m` would, its arguments, environment and folder) with the child's output pipe
-passed along (SCM_RIGHTS); the answer is the child's pid; every child's exit is reported
-with its exit code, as a waiting parent would see it. The child runs in a session of its
-own (its process group, for the launcher's signals), takes SIGHUP when the zygote dies,
-which dies with the launcher, and shows in `ps` as `python -m MODULE ARGS` (setproctitle):
-as a launcher's own child would.
-"""
+process from itself (`python -m tendril.zygote FD`, which the launcher starts: `Zygote`).
+Every agent is still an OS process of its own (its memory, session and lifetime its own);
+it only skips the half second of importing numpy, Zenoh and the rest that eight agents
+starting at once would otherwise spend, on two cores, before tick 0."""
 
 from __future__ import annotations
 
@@ -84,7 +74,12 @@ class Forked:
 
 
 class Zygote:
-    """The launcher's side: starts the zygote, asks it for children, hears their exits."""
+    """The launcher's side: starts the zygote, asks it for children, hears their exits.
+
+    They talk over a Unix socket: a request is one JSON line (the module to run as
+    `python -m` would, its arguments, environment and folder) with the child's output pipe
+    passed along (SCM_RIGHTS); the answer is the child's pid; every child's exit is
+    reported with its exit code, as a waiting parent would see it."""
 
     def __init__(self) -> None:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -188,7 +183,10 @@ def _reaped(children: set[int]) -> list[tuple[int, int]]:
 
 
 def _fork(request: dict, output: int, sock: socket.socket) -> int:
-    """A child running `request`'s module as `python -m` would, its output on `output`."""
+    """A child running `request`'s module as `python -m` would, its output on `output`.
+    It runs in a session of its own (its process group, for the launcher's signals), takes
+    SIGHUP when the zygote dies, which dies with the launcher, and shows in `ps` as
+    `python -m MODULE ARGS` (setproctitle): as a launcher's own child would."""
     pid = os.fork()
     if pid:
         os.close(output)

@@ -22,9 +22,9 @@ import msgpack
 import pytest
 import zenoh
 
+from launcher.summary import EXIT_EPISODE_FAILED
 from tendril import bus, keys
 from tendril.figure import folder_figure
-from tendril.launcher import EXIT_EPISODE_FAILED
 from tendril.messages import Estop, encode
 from tests.conftest import Launch, free_endpoint, wait_for
 

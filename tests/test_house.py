@@ -1,6 +1,6 @@
 """The house its imports draw: `tendril/` is the ground floor and imports nothing above it
-(agents, drivers, sim; the launcher, which runs them, excepted until it moves up), and no
-import circle closes but the Agent base's own, which its split will open. Every import
+(agents, drivers, sim, the launcher); the launcher is the top floor, which nothing but
+launch.py imports; and no import circle closes. Every import
 counts, at the top of a module or inside a function, but those only for type checking."""
 
 from __future__ import annotations
@@ -10,13 +10,8 @@ from pathlib import Path
 
 from tests.conftest import ROOT
 
-PACKAGES = ("tendril", "agents", "drivers", "sim", "benchmarks")
-ABOVE = ("agents", "drivers", "sim")
-LAUNCHER = "tendril.launcher"
-"""It imports what it runs: the scenarios, the placed targets, the twin's paths."""
-AGENT_BASE = frozenset({"tendril.agent", "tendril.dispatch", "tendril.runtime", "tendril.wire"})
-"""The one circle left: the Agent base makes its Dispatch and serves through its Runtime,
-which import it back (docs: issue "the house", the split of tendril/agent.py)."""
+PACKAGES = ("tendril", "agents", "drivers", "sim", "launcher", "benchmarks")
+ABOVE = ("agents", "drivers", "sim", "launcher")
 
 
 def modules() -> dict[str, Path]:
@@ -88,18 +83,26 @@ def circles(edges: dict[str, set[str]]) -> list[frozenset[str]]:
 
 def test_the_library_imports_nothing_above_it():
     upward = {(name, dep) for name, deps in graph().items()
-              if name.split(".")[0] == "tendril" and name != LAUNCHER
+              if name.split(".")[0] == "tendril"
               for dep in deps if dep.split(".")[0] in ABOVE}
     assert not upward, f"tendril/ imports above it: {sorted(upward)}"
 
 
-def test_no_import_circle_but_the_agent_base_s():
-    assert [c for c in circles(graph()) if c != AGENT_BASE] == []
+def test_nothing_below_the_launcher_imports_it():
+    """It imports what it runs (the scenarios, the placed targets, the twin's paths); the
+    benchmarks, which run it as a command, stand beside it."""
+    upward = {(name, dep) for name, deps in graph().items()
+              if name.split(".")[0] in ("tendril", "agents", "drivers", "sim")
+              for dep in deps if dep.split(".")[0] == "launcher"}
+    assert not upward, f"imports of the launcher from below it: {sorted(upward)}"
+    assert "sim.world" in graph()["launcher.plan"]
+
+
+def test_no_import_circle():
+    assert circles(graph()) == []
 
 
 def test_the_check_sees_a_circle_and_an_arrow_up():
-    """The check itself: a made-up circle is found, and so is the agent base's."""
+    """The check itself: a made-up circle is found."""
     assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [
         frozenset({"a", "b", "c"})]
-    assert AGENT_BASE in circles(graph())
-    assert "sim.world" in graph()[LAUNCHER]

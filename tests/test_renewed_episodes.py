@@ -19,8 +19,8 @@ import zenoh
 
 from tendril import bus, config, keys
 from tendril.episodes import begin
-from tendril.launch_options import BEHAVIOURS, MODULES
 from tendril.messages import EpisodeResult, decode
+from tendril.roster import BEHAVIOURS, MODULES
 from tests.conftest import ROOT, cpu_hog, wait_for
 
 pytestmark = pytest.mark.timeout(900)

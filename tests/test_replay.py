@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from launcher.summary import EXIT_EPISODE_FAILED
 from tendril import keys, recording
 from tendril.figure import folder_figure
-from tendril.launcher import EXIT_EPISODE_FAILED
 from tendril.messages import MotorGoal, decode
 from tests.conftest import ROOT, cpu_hog, free_endpoint
 

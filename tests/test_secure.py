@@ -17,13 +17,15 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from launcher.roles import role
 from tendril import bus, keys, security
-from tendril.agent import Agent, _marked
+from tendril.agent import Agent
+from tendril.behaviour import marked
 from tendril.cli.agents import list_agents
 from tendril.config import Security
-from tendril.launch_options import MODULES, NOT_SECURE
 from tendril.lockstep import source_attachment
 from tendril.messages import AgentInfo, EpisodeResult, Estop, MotorGoal, Pull, encode
+from tendril.roster import MODULES
 from tests.conftest import (
     ROOT,
     Clock,
@@ -110,7 +112,7 @@ def test_the_roles_are_what_each_agent_publishes():
     """The ACL's table of roles is the agents' own declared outputs (no drift), for every
     agent secure mode runs."""
     for name, package in MODULES.items():
-        if name in NOT_SECURE:
+        if not role(name).secure:
             assert name not in security.ROLES
             continue
         package_main = f"{package}.__main__"  # python -m sim, python -m agents.rerun_bridge
@@ -120,7 +122,7 @@ def test_the_roles_are_what_each_agent_publishes():
                    if isinstance(c, type) and issubclass(c, Agent) and c.__module__ == module)
         outs = {k.expr for k in cls.publishes} | ({keys.PARAM_CHANGED.expr} if cls.tunable
                                                    else set())
-        for _, _, value in _marked(cls, "_tendril_input", "_tendril_tick", "_tendril_timer"):
+        for _, _, value in marked(cls, "_tendril_input", "_tendril_tick", "_tendril_timer"):
             out = value[1]
             if out is not None:
                 outs.add(out.expr)

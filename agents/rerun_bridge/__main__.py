@@ -19,6 +19,7 @@ from tendril.agent import Agent, every
 from tendril.cli.agents import list_agents
 from tendril.lockstep import parse_source
 from tendril.messages import AgentInfo, BadPayload
+from tendril.throttle import worth_a_line
 
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 """The bridge's Zenoh runtime (the `ZENOH_RUNTIME` environment variable overrides it)."""
@@ -37,7 +38,7 @@ SETTLE_S = 0.2
 INFO_TIMEOUT_S = 1.0
 """How long an agent has to answer its info queryable."""
 SENT_REMEMBERED = 8192
-"""Lockstep messages remembered to know a copy sent again (tendril/lockstep.py, Healing):
+"""Lockstep messages remembered to know a copy sent again (docs/protocol.md, Lockstep, 7):
 a copy is of a stage's newest tick, sent while the ticks stall, so that a few ticks'
 messages (about 30 each) would do; these are a second of a lockstep run."""
 
@@ -213,7 +214,7 @@ class RerunBridge(Agent):
             self.drop(relative_key, str(e))
         except Exception:  # one message that cannot be drawn must not stop the others
             self.handler_errors += 1
-            if self.handler_errors <= 5:
+            if worth_a_line(self.handler_errors, 5, 1000):
                 self.log.exception("could not log %s", relative_key)
 
     def teardown(self) -> None:

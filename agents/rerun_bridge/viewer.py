@@ -1,14 +1,5 @@
-"""Where the recording goes: `<run dir>/recording.rrd`, and a viewer as `--rerun` says.
-
-`spawn` hosts the recording's gRPC server in the bridge. `serve` starts the Rerun CLI
-serving the web viewer's page and a gRPC server beside it, once per process: it stays up
-from episode to episode of `--episodes`, each episode's recording sent to it, a recording
-of its own in the viewer. Both listen on the host of `--rerun-url`: 127.0.0.1 by default,
-this machine only. A browser's web viewer reads the gRPC server from the page's origin, which
-Rerun's server allows for localhost and 127.0.0.1 only (CORS): serving other machines
-(`--rerun-url rerun+http://0.0.0.0:9876/proxy`, or this machine's name or address), the
-page and the gRPC URL are named by the same host, whose page origin the server allows.
-"""
+"""Where the recording goes: `<run dir>/recording.rrd`, and a viewer as `--rerun` says
+(docs/rerun.md, Watching live)."""
 
 from __future__ import annotations
 
@@ -61,9 +52,13 @@ class Address(NamedTuple):
 
 
 def serving_address(url_host: str | None) -> Address:
-    """Where `spawn` and `serve` listen, from `--rerun-url`'s host: 0.0.0.0 every interface,
-    named by this machine's host name; any other host its address (OSError if it has none),
-    named as given."""
+    """Where `spawn` and `serve` listen, from `--rerun-url`'s host (127.0.0.1 by default,
+    this machine only): 0.0.0.0 every interface, named by this machine's host name; any
+    other host its address (OSError if it has none), named as given.
+
+    A browser's web viewer reads the gRPC server from the page's origin, which Rerun's
+    server allows for localhost and 127.0.0.1 only (CORS): serving other machines, the page
+    and the gRPC URL are named by the same host, whose page origin the server allows."""
     host = url_host or LOOPBACK
     if host == EVERY_INTERFACE:
         return Address(EVERY_INTERFACE, socket.gethostname())
@@ -110,7 +105,9 @@ def viewer(args: argparse.Namespace, log: logging.Logger) -> list[Any]:
     """The sinks of the chosen viewer; OSError when there can be none. `spawn` hosts a gRPC
     server that the native viewer started here connects to (with no display, the web
     viewer is served instead), and that never holds up the exit; `serve` sends to the web
-    viewer this process serves (`served`); `connect` sends to a running viewer."""
+    viewer this process serves (`served`), once per process: it stays up from episode to
+    episode of `--episodes`, each episode's recording a recording of its own in the viewer;
+    `connect` sends to a running viewer."""
     mode, url = args.rerun, args.rerun_url
     parts = urllib.parse.urlsplit(url)
     port = parts.port or GRPC_PORT

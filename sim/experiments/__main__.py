@@ -1,24 +1,7 @@
-"""python -m sim.experiments: run an experiment's protocol, be a worker of one, or report.
-
-    python -m sim.experiments run PROTOCOL.toml [--workers N] [--shard I/N] [--out DIR]
-                                                [--docs FILE]
-    python -m sim.experiments worker --connect ENDPOINT --experiment NAME [--out DIR]
-    python -m sim.experiments report RUN_DIR [RUN_DIR ...] [--out DIR] [--docs FILE]
-    python -m sim.experiments trace PROTOCOL.toml --scenario S --placement N [--seed K]
-
-`run` writes `<out>/results.jsonl` as the trials end (started again on the same --out it
-runs only what is left), then `<out>/results.csv` (every trial's spec and measures, and its
-placement's tags, in trial order; who ran it and how long it took are in results.jsonl
-only, so that the table is the same whoever ran the trials), `<out>/report.md` and its
-figures (sim.experiments.figures); a tracked doc is written only when --docs names it (its
-notes, below the line tendril.files.NOTES, kept). With `--shard I/N` it runs only the
-trials whose index is I modulo N (a job of a cluster's job array, each with its own
---out); `report` of the N folders (and `--out`) merges them.
-
-`trace` runs one cell's trials, a strategy each, with the Rerun bridge on, and draws the
-paper's figures of a trial (sim.experiments.figures.draw_trace) in `<out>/`, each
-strategy's run folder (and its `recording.rrd`) in `<out>/<strategy>/`.
-"""
+"""python -m sim.experiments: run an experiment's protocol (docs/experiments.md), be a worker
+of one, write its report again (of a run, or of its shards merged), or trace one cell tick
+by tick with the paper's figures of a trial. `python -m sim.experiments COMMAND --help`
+says each command's flags."""
 
 from __future__ import annotations
 
@@ -79,7 +62,13 @@ def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs:
                   run_dir: Path | None = None) -> str:
     """results.csv and report.md in `out` (and the report at `docs`), of the run whose
     folder is `run_dir` (`out` by default: it holds the run's record); the report's text.
-    SciPy and matplotlib are imported here, not by a worker (1-3 s before its first trial)."""
+    SciPy and matplotlib are imported here, not by a worker (1-3 s before its first trial).
+
+    results.csv holds every trial's spec and measures, and its placement's tags, in trial
+    order; who ran it and how long it took (PROVENANCE) are in results.jsonl only, so that
+    the table is the same whoever ran the trials. report.md comes with its figures
+    (sim.experiments.figures); a tracked doc is written only when `docs` names it (its
+    notes, below the line tendril.files.NOTES, kept)."""
     from sim.experiments.figures import draw
     from sim.experiments.stats import report, shared
 
@@ -112,6 +101,9 @@ def write_outputs(out: Path, chosen: protocols.Protocol, rows: list[dict], docs:
 
 
 def run_trace(chosen: protocols.Protocol, args: argparse.Namespace, out: Path) -> int:
+    """`trace`: one cell's trials, a strategy each, with the Rerun bridge on, and the
+    paper's figures of a trial (sim.experiments.figures.draw_trace) in `out`, each
+    strategy's run folder (and its `recording.rrd`) in `<out>/<strategy>/`."""
     from sim.experiments.figures import draw_trace
     from sim.experiments.trace import TraceError, cell_specs, trace_cell
 

@@ -1,22 +1,5 @@
-"""The figures of an experiment's report (matplotlib, PNG).
-
-- `strategies.png`: each trial's best distance in the reaching, per strategy, reachable
-  and not reachable targets apart as in Table I (those no sensor sees left out); a
-  trial's strategies joined by a line (the pairs the differences are taken over).
-- `placements.png`: the targets seen from above, a panel per scenario and strategy, each
-  placement coloured by its mean best distance, a dot where every trial reached it, a cross
-  where not, grey where no sensor can see it; the arm's base at the centre.
-- `sensitivity.png`, with more than one sweep point or variant: each of the paper's
-  conclusions (stats.CLAIMS) as the paired difference on reachable targets, with its 95%
-  interval, setting by setting; the paper's value dashed.
-
-The figures of one traced cell (sim.experiments.trace), after the paper's of a trial:
-- `exploration.png`: the tip's circumnutation orbit seen from above, and the targets.
-- `sections.png`: each section's bending angle and curvature over the episode.
-- `reaching.png`: the gap to the target, the tip's speed, each section's curvature and
-  the arm's bending angle over the reaching, the strategies overlaid.
-- `observation.png`: the closest point each reading implies against the true one.
-"""
+"""The figures of an experiment's report, and of one traced cell after the paper's figures of
+a trial (matplotlib, PNG; docs/experiments.md)."""
 
 from __future__ import annotations
 
@@ -41,7 +24,9 @@ from sim.experiments.trace import Trace
 from sim.scenarios import load_scenario
 
 FIGURES = ("strategies", "placements")
+"""A report's figures, and with more than one sweep point or variant `sensitivity` (`draw`)."""
 TRACE_FIGURES = ("exploration", "sections", "reaching", "observation")
+"""One traced cell's figures (sim.experiments.trace, `draw_trace`)."""
 STYLES = ("-", "--", ":")
 """One line style per section, proximal first."""
 
@@ -58,7 +43,18 @@ def _pyplot():
 def draw(rows: list[dict], group_of: Grouping, folder: Path, named: Labels | None = None
          ) -> list[Path]:
     """The figures of `rows` in `folder` (`named`: the sweep points' names); their
-    paths."""
+    paths.
+
+    - `strategies.png`: each trial's best distance in the reaching, per strategy, reachable
+      and not reachable targets apart as in Table I (those no sensor sees left out); a
+      trial's strategies joined by a line (the pairs the differences are taken over).
+    - `placements.png`: the targets seen from above, a panel per scenario and strategy,
+      each placement coloured by its mean best distance, a dot where every trial reached
+      it, a cross where not, grey where no sensor can see it; the arm's base at the centre.
+    - `sensitivity.png`, with more than one sweep point or variant: each of the paper's
+      conclusions (stats.CLAIMS) as the paired difference on reachable targets, with its
+      95% interval, setting by setting; the paper's value dashed.
+    """
     import matplotlib
 
     plt = _pyplot()
@@ -164,7 +160,14 @@ def _draw_sensitivity(plt, rows: list[dict], group_of: Grouping, path: Path,
 
 
 def draw_trace(traces: list[Trace], folder: Path) -> list[Path]:
-    """The figures of one cell's traces (a strategy each) in `folder`; their paths."""
+    """The figures of one cell's traces (a strategy each) in `folder`; their paths.
+
+    - `exploration.png`: the tip's circumnutation orbit seen from above, and the targets.
+    - `sections.png`: each section's bending angle and curvature over the episode.
+    - `reaching.png`: the gap to the target, the tip's speed, each section's curvature and
+      the arm's bending angle over the reaching, the strategies overlaid.
+    - `observation.png`: the closest point each reading implies against the true one.
+    """
     plt = _pyplot()
     paths = [folder / f"{name}.png" for name in TRACE_FIGURES]
     first = traces[0]

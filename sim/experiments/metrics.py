@@ -1,15 +1,6 @@
-"""What a trial measured: the paper's metric and the stability it credits to proportional
-pulling, from the trial's `sim/truth` ticks (what motion capture shows on the bench).
-
-The paper (IV.D, Table I) compares "the best reaching performance" of each trial: here
-the least true arm-to-target gap during the reaching phase, `best_distance_mm`. Its
-reaching-trial figure credits proportional pulling with a steadier arm: over the last
-SETTLE_S of the episode (the arm held at its final bend), the tip's RMS distance from its
-mean, the gap's standard deviation and the tip's mean speed. A trial whose tip is pushed
-(`mujoco.impulse_tick`) measures apart from reaching how the held arm takes it: the time
-until the tip stays within SETTLED_MM of where it ends, and the tip's RMS distance from
-there after the push.
-"""
+"""What a trial measured: the paper's metric (IV.D, Table I) and the stability it credits to
+proportional pulling, from the trial's `sim/truth` ticks (what motion capture shows on the
+bench)."""
 
 from __future__ import annotations
 
@@ -29,6 +20,14 @@ SETTLED_MM = 0.5
 
 @dataclass(frozen=True)
 class Measured:
+    """The paper compares "the best reaching performance" of each trial: here the least
+    true arm-to-target gap during the reaching phase, `best_distance_mm`. Its reaching-trial
+    figure credits proportional pulling with a steadier arm: over the last SETTLE_S of the
+    episode (the arm held at its final bend), the tip's RMS distance from its mean
+    (`tip_sd_mm`), the gap's standard deviation and the tip's mean speed. A trial whose tip
+    is pushed (`mujoco.impulse_tick`) measures apart from reaching how the held arm takes it
+    (`settling`)."""
+
     best_distance_mm: float | None
     reach_time_s: float | None
     tip_sd_mm: float | None

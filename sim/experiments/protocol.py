@@ -1,37 +1,5 @@
-"""An experiment's protocol: what to run, declared in a TOML file (docs/experiments.md).
-
-    name = "paper"                    # the experiment's name: its runs/ folder, its keys
-    trials = 10                       # trials per cell
-    seed = 0                          # trial k of every cell has sim.seed = seed + k
-    physics = "kinematic"             # or "mujoco"
-    strategies = ["off", "constant", "proportional"]
-    profile = "paper"                 # optional: a named profile (tendril/profiles/), which
-    settings = { "controller.rotations" = 6 }   # settings override; launch.py --set each
-
-    [[scenarios]]
-    name = "paper_100"
-    placements = "all"                # or "observable", "reachable", or a list of indexes
-
-    [sweep]                           # optional: every combination is a set of cells
-    "controller.contact_mm" = [3.0, 5.0]
-
-    [[variants]]                      # optional: each a set of cells, one setting changed
-    label = "defaults"                # at a time (a sensitivity's design), times the sweep
-    [[variants]]
-    "controller.restore_mm" = 4.0
-    strategies = ["proportional"]     # optional: only these; the others are taken from
-    others_from = "defaults"          # the variant of this label (default: the first),
-                                      # for settings that reach only these
-
-    equivalence_mm = 1.0              # optional: the margin of "the same" (TOST)
-    assumed_sd_mm = 1.5               # optional: the placements' SD the power analysis takes
-    [predictions]                     # optional: what each claim will show, written before
-    "off vs proportional" = "..."     # the run; recorded with it, reported beside the outcome
-
-A cell is one sweep point, scenario, placement and strategy; its trials differ by seed
-(the sensor noise), and trial k has the same seed in every strategy of its placement, so
-that strategies compare paired over trials.
-"""
+"""An experiment's protocol: what to run, declared in a TOML file whose keys `load` shows
+(docs/experiments.md)."""
 
 from __future__ import annotations
 
@@ -60,6 +28,10 @@ class ProtocolError(ValueError):
 
 @dataclass(frozen=True)
 class Protocol:
+    """What to run (`load`). A cell is one sweep point, scenario, placement and strategy;
+    its trials differ by seed (the sensor noise), and trial k has the same seed in every
+    strategy of its placement, so that strategies compare paired over trials."""
+
     path: Path
     name: str
     trials: int
@@ -148,7 +120,36 @@ class Protocol:
 
 
 def load(path: str | Path) -> Protocol:
-    """The protocol in the TOML file at `path`; ProtocolError naming what is wrong."""
+    """The protocol in the TOML file at `path`; ProtocolError naming what is wrong:
+
+        name = "paper"                    # the experiment's name: its runs/ folder, its keys
+        trials = 10                       # trials per cell
+        seed = 0                          # trial k of every cell has sim.seed = seed + k
+        physics = "kinematic"             # or "mujoco"
+        strategies = ["off", "constant", "proportional"]
+        profile = "paper"                 # optional: a named profile (tendril/profiles/), which
+        settings = { "controller.rotations" = 6 }   # settings override; launch.py --set each
+
+        [[scenarios]]
+        name = "paper_100"
+        placements = "all"                # or "observable", "reachable", or a list of indexes
+
+        [sweep]                           # optional: every combination is a set of cells
+        "controller.contact_mm" = [3.0, 5.0]
+
+        [[variants]]                      # optional: each a set of cells, one setting changed
+        label = "defaults"                # at a time (a sensitivity's design), times the sweep
+        [[variants]]
+        "controller.restore_mm" = 4.0
+        strategies = ["proportional"]     # optional: only these; the others are taken from
+        others_from = "defaults"          # the variant of this label (default: the first),
+                                          # for settings that reach only these
+
+        equivalence_mm = 1.0              # optional: the margin of "the same" (TOST)
+        assumed_sd_mm = 1.5               # optional: the placements' SD the power analysis takes
+        [predictions]                     # optional: what each claim will show, written before
+        "off vs proportional" = "..."     # the run; recorded with it, reported beside the outcome
+    """
     path = Path(path)
     data = config.read_toml(path, "protocol", ProtocolError)
 

@@ -1,18 +1,5 @@
-"""The runner: one experiment's trials handed out over Zenoh, its results kept.
-
-It opens a Zenoh router, answers `experiment/next` with the next trial not yet done and
-not out with a worker, and keeps each `experiment/result` in `<out>/results.jsonl` (one
-JSON line a trial, the trial's spec and its result) as it comes. A trial goes back to
-the queue when its worker's liveliness token goes away (the worker, or its machine,
-died) or when it has been out LEASE_S; a failed trial is tried again, up to ATTEMPTS
-times. A result for a trial already done is left out (a slow worker's, after a retry):
-trials are lockstep episodes of fixed seeds, so whichever worker ran one, its result is
-the same. Started again on the same `--out`, it runs only the trials not yet done, also
-of the same protocol with more trials. With a shard (`--shard I/N`) it runs only the trials
-whose index is I modulo N: N runners, each with its own router and folder (a cluster
-scheduler's job array, say), run a protocol between them with no central service, and
-`report` merges their folders.
-"""
+"""The runner: one experiment's trials handed out over Zenoh, its results kept in
+`<out>/results.jsonl` (docs/experiments.md)."""
 
 from __future__ import annotations
 
@@ -34,6 +21,7 @@ from tendril.files import write_atomic
 from tendril.messages import BadPayload, TrialResult, as_dict, decode, encode
 
 RESULTS = "results.jsonl"
+"""One JSON line a trial, the trial's spec and its result, written as it comes."""
 PROTOCOL = "protocol.toml"
 RECORDED = "recorded.json"
 """When the run first recorded its protocol (its predictions with it), before any result:
@@ -76,6 +64,19 @@ def parse_shard(text: str) -> Shard:
 
 
 class Runner:
+    """A Zenoh router that answers `experiment/next` with the next trial not yet done and
+    not out with a worker, and keeps each `experiment/result` in RESULTS.
+
+    A trial goes back to the queue when its worker's liveliness token goes away (the
+    worker, or its machine, died) or when it has been out LEASE_S; a failed trial is tried
+    again, up to ATTEMPTS times. A result for a trial already done is left out (a slow
+    worker's, after a retry): trials are lockstep episodes of fixed seeds, so whichever
+    worker ran one, its result is the same. Started again on the same `out`, it runs only
+    the trials not yet done, also of the same protocol with more trials (`extends`). With a
+    shard (`--shard I/N`) it runs only the trials whose index is I modulo N: N runners,
+    each with its own router and folder (a cluster scheduler's job array, say), run a
+    protocol between them with no central service, and `report` merges their folders."""
+
     def __init__(self, protocol: Protocol, out: Path, listen: str, shard: Shard = (0, 1)
                  ) -> None:
         self.protocol, self.out, self.endpoint = protocol, out, listen

@@ -1,21 +1,6 @@
-"""The statistics of an experiment's trials, and its report beside the paper's Table I.
-
-Per cell and per group of targets (reachable or not, as Table I clusters them, among the
-targets a sensor can see: with none seen the arm never reaches, whatever its strategy): mean,
-standard deviation and a 95% confidence interval (Student's t). Between strategies, as
-Table I compares them, "A vs B" is B's value minus A's (negative: B comes closer), paired
-over trials: the same sweep point, scenario, placement and seed; with a paired t-test
-(SciPy's `ttest_rel`) and its two-sided p-value.
-
-At the placement (`at_placements`): the trials of one placement differ by sensor noise and
-jitter alone, so the independent unit is the placement. Each placement's mean paired
-difference, over the placements: its mean with a t interval, d_z (mean over SD), the
-Wilcoxon signed-rank test (SciPy), p-values corrected by Holm's method across the report
-(statsmodels), and the two one-sided tests of equivalence within a margin the protocol
-states (statsmodels' `ttost_paired`: the paper says the strategies come out "the same" on
-targets not reachable). The paper's ± is of unstated kind (SD or SE), so its
-values are set beside, not tested against.
-"""
+"""The statistics of an experiment's trials, and its report beside the paper's Table I: per
+cell and group of targets, between strategies paired over trials, and at the placement, the
+independent unit (docs/experiments.md, Table I at the placement)."""
 
 from __future__ import annotations
 
@@ -128,7 +113,9 @@ def summary(values: Sequence[float]) -> Summary | None:
 
 
 def paired(first: Sequence[float], second: Sequence[float]) -> Paired | None:
-    """`second` minus `first`, paired in order, with the paired t-test's p-value."""
+    """`second` minus `first`, paired in order, with the paired t-test's p-value (SciPy's
+    `ttest_rel`, two-sided). Between strategies, as Table I compares them, "A vs B" is B's
+    value minus A's (negative: B comes closer), paired over trials (`pairing`)."""
     differences = [b - a for a, b in zip(first, second, strict=True)]
     s = summary(differences)
     if s is None:
@@ -177,7 +164,15 @@ def pairs_of(rows: Iterable[dict], metric: str, a: str, b: str) -> tuple[list[fl
 
 @dataclass(frozen=True)
 class AtPlacements:
-    """B minus A with the placement as the unit: one mean paired difference per placement."""
+    """B minus A with the placement as the unit: one mean paired difference per placement.
+
+    The trials of one placement differ by sensor noise and jitter alone, so the independent
+    unit is the placement: over the placements' mean paired differences, their mean with a
+    t interval, d_z and the Wilcoxon signed-rank test (SciPy); the report corrects the
+    p-values by Holm's method across it (`holm`, statsmodels) and tests equivalence within
+    the protocol's margin (`equivalence_p`: the paper says the strategies come out "the
+    same" on targets not reachable). The paper's ± is of unstated kind (SD or SE), so its
+    values are set beside, not tested against."""
 
     n: int
     mean: float
@@ -229,8 +224,8 @@ def holm(ps: Sequence[float]) -> list[float]:
 
 def equivalence_p(differences: Sequence[float], margin_mm: float) -> float:
     """The larger p of the two one-sided paired t-tests that the placements' mean
-    difference lies within +-`margin_mm` (TOST): below 0.05, equivalent at that margin;
-    nan with fewer than two placements."""
+    difference lies within +-`margin_mm` (TOST, statsmodels' `ttost_paired`): below 0.05,
+    equivalent at that margin; nan with fewer than two placements."""
     if len(differences) < 2:
         return math.nan
     d = np.asarray(differences, float)
@@ -254,6 +249,8 @@ def values(rows: Iterable[dict], metric: str) -> list[float]:
 
 
 GROUPS = ("not reachable", "reachable")
+"""As Table I clusters the targets, among those a sensor can see: with none seen the arm
+never reaches, whatever its strategy."""
 Grouping = Callable[[str, int], str | None]
 """A placement's group of GROUPS by (scenario, placement index); None: not observable."""
 

@@ -1,16 +1,5 @@
-"""One cell of a protocol traced tick by tick, its strategies side by side: the data of
-the paper's figures of a trial (sim.experiments.figures.draw_trace).
-
-Each strategy's trial is the one the protocol runs (the same TrialSpec: scenario,
-placement, seed, settings, physics), run here with the Rerun bridge on, so that its run
-folder `<out>/<strategy>/` holds `recording.rrd` (every key of the arm, with the
-curvature and bending angle of each section) beside the knowledge base.
-
-What a trace holds comes from the arm's `sim/truth` (what motion capture shows) and its
-knowledge base: per section, the bending angle is the turn of the backbone's tangent
-across the section and the curvature that turn over the arc it spans; the arm's bending
-angle is the tip tangent's from the base's z axis (paper II, Fig. 3).
-"""
+"""One cell of a protocol traced tick by tick, its strategies side by side: the data of the
+paper's figures of a trial (sim.experiments.figures.draw_trace)."""
 
 from __future__ import annotations
 
@@ -40,7 +29,9 @@ class TraceError(RuntimeError):
 
 @dataclass(frozen=True)
 class Trace:
-    """One strategy's trial, tick by tick (index i is tick i)."""
+    """One strategy's trial, tick by tick (index i is tick i), from the arm's `sim/truth`
+    (what motion capture shows) and its knowledge base. The arm's bending angle is the tip
+    tangent's from the base's z axis (paper II, Fig. 3)."""
 
     spec: TrialSpec
     cfg: Config
@@ -131,7 +122,10 @@ def cell_specs(protocol: Protocol, scenario: str, placement: int, seed: int) -> 
 
 
 def trace_cell(specs: list[TrialSpec], out: Path) -> list[Trace]:
-    """Run each spec with the Rerun bridge on, in `out/<strategy>/`; their traces."""
+    """Run each spec with the Rerun bridge on, in `out/<strategy>/`; their traces. Each
+    strategy's trial is the one the protocol runs (the same TrialSpec: scenario, placement,
+    seed, settings, physics), so that its run folder holds `recording.rrd` (every key of the
+    arm, with the curvature and bending angle of each section) beside the knowledge base."""
     endpoint = bus.free_endpoint()
     router = bus.open_router(endpoint)
     session = bus.open_session(endpoint, "client")

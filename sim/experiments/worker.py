@@ -1,16 +1,6 @@
 """A worker: takes trials from an experiment's runner over Zenoh and runs them, one after
-another, as episodes of one composed process that it keeps (docs/benchmarks.md): the
-simulator and the behaviours, composed, on a router of the worker's own, so that only
-specs and results cross to the runner. The first trial starts that process; each next one
-is a new episode of the same agents (`agents/<name>/episode`, tendril.episodes), begun
-with the trial's config in the trial's folder: the process, its imports, its session and
-the router live on. The worker measures each trial from the arm's `sim/truth`
-(sim.experiments.metrics) and puts the result. A process that dies, or a trial that does
-not end in TRIAL_TIMEOUT_S, fails the trial and is started afresh for the next. The
-runner starts workers on its machine; a worker started on another (`python -m
-sim.experiments worker --connect tcp/<runner>:<port> --experiment NAME`) takes trials
-from the same queue. It stops when the runner says `done`.
-"""
+another, as episodes of one composed process that it keeps (docs/benchmarks.md). It stops
+when the runner says `done`."""
 
 from __future__ import annotations
 
@@ -30,7 +20,6 @@ from sim.experiments.metrics import measure, missing_ticks
 from sim.experiments.protocol import trial_config
 from tendril import bus, config, keys
 from tendril.episodes import EpisodeError, begin
-from tendril.launch_options import BEHAVIOURS, MODULES
 from tendril.messages import (
     BadPayload,
     EpisodeResult,
@@ -41,6 +30,7 @@ from tendril.messages import (
     decode,
     encode,
 )
+from tendril.roster import BEHAVIOURS, MODULES
 from tendril.zygote import die_with_parent
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -113,7 +103,14 @@ class Observer:
 
 
 class Trials:
-    """The worker's arm: its router, its composed agents, kept across trials."""
+    """The worker's arm: its router, its composed agents, kept across trials.
+
+    The simulator and the behaviours, composed, on a router of the worker's own, so that
+    only specs and results cross to the runner. The first trial starts that process; each
+    next one is a new episode of the same agents (`agents/<name>/episode`,
+    tendril.episodes), begun with the trial's config in the trial's folder: the process, its
+    imports, its session and the router live on. A process that dies, or a trial that does
+    not end in TRIAL_TIMEOUT_S, fails the trial and is started afresh for the next."""
 
     def __init__(self, out: Path, worker: str) -> None:
         self.out, self.worker = out, worker
@@ -178,7 +175,8 @@ class Trials:
 
 
 def run_trial(trials: Trials, spec: TrialSpec, worker: str) -> TrialResult:
-    """Run `spec` as one episode of the worker's agents and measure it."""
+    """Run `spec` as one episode of the worker's agents and measure it from the arm's
+    `sim/truth` (sim.experiments.metrics)."""
     started = time.monotonic()
     result, why = trials.run(spec)
     wall_s = time.monotonic() - started
@@ -214,7 +212,9 @@ def run_trial(trials: Trials, spec: TrialSpec, worker: str) -> TrialResult:
 
 def work(endpoint: str, experiment: str, out: Path) -> int:
     """Take trials from the runner of `experiment` until it says done: 0; 1 when the runner
-    cannot be reached or stops answering."""
+    cannot be reached or stops answering. The runner starts workers on its machine; one
+    started on another (`python -m sim.experiments worker --connect tcp/<runner>:<port>
+    --experiment NAME`) takes trials from the same queue."""
     name = worker_name()
     try:
         session = bus.open_session(endpoint, "client")

@@ -10,9 +10,9 @@ import msgspec
 import zenoh
 
 from tendril import keys
-from tendril.agent import info_in
 from tendril.cli import HELP_FORMAT
 from tendril.messages import AgentInfo, Message, as_dict
+from tendril.process import info_in
 
 AGENTS_HELP = """\
 List the live agents (those holding their liveliness token) with their info: pid,

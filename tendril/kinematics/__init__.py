@@ -1,19 +1,8 @@
-"""The arm model: tendon pulls to section shapes, frames, backbone and sensor poses.
-
-Piecewise constant curvature with tendon routing and no twist (docs/protocol.md,
-Conventions), in four parts, each beside its equations:
-
-- `routing`: pulls to segment lengths and back, tendon paths, the resistance gain alpha
-  (K1, K2, the paper's eq. 1);
-- `statics`: the shape of least spring energy under pulls, and the tensions (K3);
-- `arcs`: frames, backbone points and sensor poses of a shape (K4);
-- `model`: `Shape`, and each robot's constants, computed once.
-
-This module joins them in `forward`, and is the one the rest of tendril imports.
-Everything is vectorised over leading batch dimensions. The formulas are written once
-on components and run on Python floats for a single configuration (`forward` with one
-pull vector, many times faster than numpy on arrays of three) or on numpy arrays.
-"""
+"""The arm model: tendon pulls to section shapes, frames, backbone and sensor poses, piecewise
+constant curvature with tendon routing and no twist (docs/protocol.md, Conventions). Its
+parts, each beside its equations: `routing` (K1, K2, the paper's eq. 1), `statics` (K3),
+`arcs` (K4), `model` (`Shape`, and each robot's constants, computed once). This module joins
+them in `forward`, and is the one the rest of tendril imports."""
 
 from __future__ import annotations
 
@@ -106,7 +95,10 @@ def forward(pull_mm: ArrayLike, robot: Robot, sensors: Sensors | None = None,
     """Pulls (9,) or (..., 9) -> shape, backbone, tip and sensor poses, in one pass.
 
     One pull vector runs the formulas on Python floats; a batch runs them on arrays,
-    with the QP only for the rows that need it.
+    with the QP only for the rows that need it. Everything is vectorised over leading
+    batch dimensions: the formulas are written once on components and run on Python floats
+    for a single configuration (many times faster than numpy on arrays of three) or on
+    numpy arrays.
     """
     m = _model(robot)
     sm = _sensor_model(robot, sensors)

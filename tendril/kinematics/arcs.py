@@ -1,17 +1,5 @@
-"""Frames, backbone points and sensor poses of a shape: constant-curvature arcs (K4).
-
-Frames are the constant-curvature arcs of Webster & Jones (2010, section 3) without
-twist, rotation Rz(phi) Ry(theta) Rz(-phi). With n = (-theta_y, theta_x, 0) (the
-bending axis times |theta|), h = |theta| / 2, sigma = sin(u h) / h and c = cos(u h),
-the frame at arc fraction u of a section is, by Rodrigues' formula,
-
-    R(u) = I + sigma c [n]_x + 0.5 sigma^2 [n]_x^2                                  (K4)
-    p(u) = l (0.5 sigma^2 theta_x, 0.5 sigma^2 theta_y, sigma c)
-
-(`_arc_frame`): sin(u |theta|) / |theta| = sigma c and (1 - cos(u |theta|)) / |theta|^2
-= sigma^2 / 2, exact and smooth through theta = 0, with neither a 1 - cos cancellation
-nor a division by a vanishing angle (below h = 1e-150, sin(u h) / h is u exactly).
-"""
+"""Frames, backbone points and sensor poses of a shape: the constant-curvature arcs of Webster
+& Jones (2010, section 3) without twist (K4, at `_arc_frame`)."""
 
 from __future__ import annotations
 
@@ -86,7 +74,15 @@ def _arc_frame(arc: Any, tx: Any, ty: Any, sig: Any, cu: Any) -> Frame:
 
     sig = sin(u h) / h and cu = cos(u h) with h = |theta| / 2. This is Webster & Jones'
     Rz(phi) Ry(u theta) Rz(-phi), p = ((1 - cos)/kappa (cos phi, sin phi), sin/kappa)
-    at arc u l, rewritten in theta_x, theta_y with 1 - cos(u theta) = 2 sin^2(u h).
+    at arc u l, rewritten in theta_x, theta_y with 1 - cos(u theta) = 2 sin^2(u h). With
+    n = (-theta_y, theta_x, 0) (the bending axis times |theta|), by Rodrigues' formula,
+
+        R(u) = I + sig cu [n]_x + 0.5 sig^2 [n]_x^2                                  (K4)
+        p(u) = l (0.5 sig^2 theta_x, 0.5 sig^2 theta_y, sig cu)
+
+    since sin(u |theta|) / |theta| = sig cu and (1 - cos(u |theta|)) / |theta|^2 =
+    sig^2 / 2: exact and smooth through theta = 0, with neither a 1 - cos cancellation nor
+    a division by a vanishing angle (below h = _TINY, sin(u h) / h is u exactly).
     """
     q = 0.5 * sig * sig
     g = sig * cu

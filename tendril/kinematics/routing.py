@@ -1,21 +1,6 @@
-"""Tendon routing (K1, K2) and the paper's curvature equation (1): pulls to segment
-lengths and back, tendon paths, and the proportional-resistance gain alpha.
-
-Section j (0 = base) has arc length l_j and bend vector
-theta_j = (theta_x, theta_y) = l_j kappa_j (cos phi_j, sin phi_j), phi_j being the
-direction it bends toward. Its route-k tendon segment (hole offset d_j, route angle
-beta_k) is
-
-    seg_jk = l_j - d_j (theta_x cos beta_k + theta_y sin beta_k)                   (K1)
-
-Tendon m = 3 J + k ends at the top of section J and runs along route k through
-sections 0..J, so its path is sum_{j<=J} seg_jk, which the motor bounds by
-
-    sum_{j<=J} seg_jk <= sum_{j<=J} L_j - pull[J, k].                               (K2)
-
-With every tendon taut (K2 holds with equality) section j's route-k segment is
-shortened by pull[j, k] - pull[j-1, k] (`pull_mm`: docs/protocol.md, Conventions).
-"""
+"""Tendon routing (K1 at `_segments`, K2 at `commanded_paths`) and the paper's curvature
+equation (1): pulls to segment lengths and back, tendon paths, and the
+proportional-resistance gain alpha (docs/protocol.md, Conventions)."""
 
 from __future__ import annotations
 
@@ -27,7 +12,13 @@ from tendril.kinematics.model import FloatArray, Shape, _bend_vectors, _Model, _
 
 
 def _segments(arc: FloatArray, tx: FloatArray, ty: FloatArray, m: _Model) -> FloatArray:
-    """(K1): (..., S, 3) segment lengths."""
+    """(K1): (..., S, 3) segment lengths. Section j (0 = base) has arc length l_j and bend
+    vector theta_j = (theta_x, theta_y) = l_j kappa_j (cos phi_j, sin phi_j), phi_j being
+    the direction it bends toward. Its route-k tendon segment (hole offset d_j, route angle
+    beta_k) is
+
+        seg_jk = l_j - d_j (theta_x cos beta_k + theta_y sin beta_k)                   (K1)
+    """
     dc, ds = np.asarray(m.route_dc), np.asarray(m.route_ds)
     return arc[..., None] - dc * tx[..., None] - ds * ty[..., None]
 
@@ -44,7 +35,14 @@ def tendon_paths(shape: Shape, robot: Robot) -> FloatArray:
 
 
 def commanded_paths(pull_mm: ArrayLike, robot: Robot) -> FloatArray:
-    """(..., 9) the longest path each tendon allows: the right side of (K2)."""
+    """(..., 9) the longest path each tendon allows: the right side of (K2). Tendon
+    m = 3 J + k ends at the top of section J and runs along route k through sections
+    0..J, so its path is sum_{j<=J} seg_jk, which the motor bounds by
+
+        sum_{j<=J} seg_jk <= sum_{j<=J} L_j - pull[J, k].                               (K2)
+
+    With every tendon taut (K2 holds with equality) section j's route-k segment is
+    shortened by pull[j, k] - pull[j-1, k] (`segment_lengths`)."""
     return _model(robot).paths - np.asarray(pull_mm, float)
 
 

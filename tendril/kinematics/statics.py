@@ -1,19 +1,5 @@
-"""The arm's shape under given pulls: the least spring energy (K3) under the routing's
-bounds (K2).
-
-Tendons only pull, so in general the arm takes the shape of least spring energy
-
-    E = sum_j 0.5 EI / L_j |theta_j|^2 + 0.5 k_ax (l_j - L_j)^2 - F0 (l_j - L_j)    (K3)
-
-(F0 = robot.spring_preload_n: the spring pushes with F0 at rest length, so the tip
-tendons hold F0 / 3 each at rest and an antagonist keeps its hold while it can)
-
-subject to (K2) and solid_j <= l_j <= L_j: a strictly convex QP in 9 variables, solved
-exactly by a dual active-set method (`_qp`). A taut tendon's tension is the KKT
-multiplier of its (K2); the all-taut closed form (K2 with equality inverts K1 section by
-section, `_taut`) is the QP's solution exactly when those tensions are >= 0 and the
-springs are within solid..rest, which is checked first.
-"""
+"""The arm's shape under given pulls: the least spring energy (K3, at `shape_from_pulls`)
+under the routing's bounds (K2)."""
 
 from __future__ import annotations
 
@@ -247,7 +233,19 @@ def _batch(pull: ArrayLike) -> tuple[FloatArray, tuple[int, ...]]:
 
 def shape_from_pulls(pull_mm: ArrayLike, robot: Robot) -> Shape:
     """The arm's shape under pulls (..., 9): the all-taut closed form where it is the
-    solution (tensions >= 0, solid <= l <= L), else the least-energy QP (K3)."""
+    solution (tensions >= 0, solid <= l <= L), else the least-energy QP (K3).
+
+    Tendons only pull, so in general the arm takes the shape of least spring energy
+
+        E = sum_j 0.5 EI / L_j |theta_j|^2 + 0.5 k_ax (l_j - L_j)^2 - F0 (l_j - L_j)    (K3)
+
+    (F0 = robot.spring_preload_n: the spring pushes with F0 at rest length, so the tip
+    tendons hold F0 / 3 each at rest and an antagonist keeps its hold while it can)
+    subject to (K2) and solid_j <= l_j <= L_j: a strictly convex QP in 9 variables, solved
+    exactly by a dual active-set method (`_qp`). A taut tendon's tension is the KKT
+    multiplier of its (K2); the all-taut closed form (K2 with equality inverts K1 section
+    by section, `_taut`) is the QP's solution exactly when those tensions are >= 0 and the
+    springs are within solid..rest, which is checked first."""
     flat, lead = _batch(pull_mm)
     return _as_shape(*_shape_many(flat, _model(robot)), lead)
 

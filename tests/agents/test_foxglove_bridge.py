@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from tendril.launcher import EXIT_EPISODE_FAILED
+from launcher.summary import EXIT_EPISODE_FAILED
 from tests.conftest import ROOT, Launch, free_endpoint
 
 pytestmark = pytest.mark.timeout(300)

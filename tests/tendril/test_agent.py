@@ -11,9 +11,10 @@ import pytest
 import zenoh
 
 from tendril import config, keys
-from tendril.agent import Agent, add_common_arguments
+from tendril.agent import Agent
 from tendril.cli.agents import list_agents
 from tendril.messages import AgentInfo, BendCmd, Pull, decode, encode
+from tendril.process import add_common_arguments
 from tests.conftest import ROOT, rss_mb, wait_for
 
 FLOOD = 10_000

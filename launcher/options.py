@@ -6,28 +6,9 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from launcher.roles import role
 from tendril import config
-
-BEHAVIOURS = ("circumnutation", "bend", "resist", "knowledge", "reach", "arbiter")
-MODES = {
-    "sim": ("sim", *BEHAVIOURS, "rerun_bridge"),
-    "hardware": ("dynamixel", "proximity", *BEHAVIOURS, "rerun_bridge"),
-    "emulate": ("twin", "dynamixel", "proximity", *BEHAVIOURS, "rerun_bridge"),
-}
-"""The agents of each mode; `emulate` is `--hardware --emulate`, the dry run."""
-MODULES = {
-    "sim": "sim",
-    "twin": "sim.twin",
-    "dynamixel": "drivers.dynamixel",
-    "proximity": "drivers.proximity",
-    "rerun_bridge": "agents.rerun_bridge",
-    "foxglove_bridge": "agents.foxglove_bridge",
-    **{name: f"agents.{name}" for name in BEHAVIOURS},
-}
-BRIDGES = ("rerun_bridge", "foxglove_bridge")
-"""The views of the network, composed with no other (`--compose all` leaves them out)."""
-NOT_SECURE = ("foxglove_bridge",)
-"""Agents secure mode does not run: no identity of its access control (docs/security.md)."""
+from tendril.roster import MODES, MODULES
 
 
 class LaunchError(RuntimeError):
@@ -190,13 +171,13 @@ def composition(given: str, agents: dict[str, str], last: str | None, secure: bo
                           "which the secure router's access control cannot tell apart; run "
                           "without --compose in secure mode")
     if names == ["all"]:
-        names = [n for n in agents if n not in BRIDGES]
+        names = [n for n in agents if not role(n).view]
     if unknown := sorted(set(names) - set(agents)):
         raise LaunchError(f"--compose: {', '.join(unknown)} not among the agents of this "
                           f"launcher ({', '.join(agents)})")
-    if "twin" in names:
-        raise LaunchError("--compose: the digital twin starts before the others; compose it "
-                          "with none")
+    if first := [n for n in names if role(n).first]:
+        raise LaunchError(f"--compose: {first[0]} starts before the others and is composed "
+                          f"with none; leave it out of --compose")
     ordered = sorted(names, key=lambda n: (n == last, list(agents).index(n)))
     return {n: agents[n] for n in ordered}
 

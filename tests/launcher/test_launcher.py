@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from tendril import launch_options
+from launcher import options
 from tests.conftest import ROOT, free_endpoint
 
 
@@ -22,8 +22,8 @@ def test_unknown_agent_names_are_listed_with_the_known_ones():
 
 
 def test_only_and_without_pick_agents():
-    assert list(launch_options.select("sim", "sim,arbiter", None, "")) == ["sim", "arbiter"]
-    chosen = launch_options.select("hardware", None, "rerun_bridge,dynamixel", "lab.wiggle")
+    assert list(options.select("sim", "sim,arbiter", None, "")) == ["sim", "arbiter"]
+    chosen = options.select("hardware", None, "rerun_bridge,dynamixel", "lab.wiggle")
     assert "rerun_bridge" not in chosen and "dynamixel" not in chosen
     assert chosen["wiggle"] == "lab.wiggle" and chosen["proximity"] == "drivers.proximity"
 
