@@ -211,6 +211,7 @@ class Runtime:
             self._started = False
             retired = [old for old, _, _, _ in asked.values()]
             for old in retired:
+                guarded(old, old.teardown)
                 if old.dispatch.journal is not None:
                     old.dispatch.journal.close()
                 for handler in list(old.log.handlers):

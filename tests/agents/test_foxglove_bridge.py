@@ -117,3 +117,7 @@ def test_one_client_watches_every_episode_of_a_run(probe, tmp_path):
         launcher.stop()
     counts = next(e["counts"] for e in events if "counts" in e)
     assert counts["episode/result"] == 2 and counts["scene"] > 20, counts
+    for n in range(4):  # each episode's agent is torn down before the next begins
+        with (tmp_path / "run" / f"episode-{n:03d}" / "foxglove.mcap").open("rb") as f:
+            results = sum(1 for _ in make_reader(f).iter_messages(topics=["episode/result"]))
+        assert results == 1, f"episode {n}'s recording holds {results} results"
