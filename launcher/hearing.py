@@ -21,6 +21,9 @@ DIVERGED_AT = re.compile(rf"{DIVERGED} at tick (\d+):")
 
 
 class Hearing:
+    """The launcher's subscriptions, and what came on them; the callbacks run on Zenoh's
+    threads and only keep what they heard."""
+
     def __init__(self, session: zenoh.Session, arm: str, remotes: Remotes,
                  say: Callable[[str], None], lockstep_window: int) -> None:
         self.remotes = remotes

@@ -19,6 +19,8 @@ def no_flags(_: argparse.Namespace) -> list[str]:
 
 @dataclass(frozen=True)
 class Role:
+    """One agent's start-up, as data."""
+
     flags: Callable[[argparse.Namespace], list[str]] = no_flags
     """The launcher's flags passed on to this agent only."""
     emulated: Callable[[Path], tuple[list[str], dict[str, str]]] | None = None

@@ -52,6 +52,8 @@ NETWORK = "network.mcap"
 
 
 class Launcher:
+    """One `python launch.py`: its flags checked before anything starts, then `run`."""
+
     def __init__(self, args: argparse.Namespace, zygote: Zygote | None = None) -> None:
         self.args = args
         self.emulate = args.emulate

@@ -106,3 +106,12 @@ def test_the_check_sees_a_circle_and_an_arrow_up():
     """The check itself: a made-up circle is found."""
     assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [
         frozenset({"a", "b", "c"})]
+
+
+def test_the_lockstep_reads_no_environment_variable():
+    """Fault injection reaches the lockstep from whoever runs the agents (`--drop`), not
+    from the environment."""
+    tree = ast.parse((ROOT / "tendril" / "lockstep.py").read_text())
+    read = [ast.unparse(n) for n in ast.walk(tree) if isinstance(n, ast.Attribute | ast.Name)
+            and getattr(n, "attr", getattr(n, "id", "")) in ("environ", "getenv", "environb")]
+    assert not read, f"tendril/lockstep.py reads the environment: {read}"
