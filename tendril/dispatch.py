@@ -1,14 +1,7 @@
-"""An agent's messages to its handlers: once each decoded, in lockstep held for their tick
-and handled with it in a fixed order (tendril.lockstep), each tick journaled before it is
-handled (tendril.journal), what the handlers publish sent once the tick is done.
-
-A `Dispatch` runs under its process's lock (tendril.runtime), called on whichever thread
-the data arrived on: there is no hand-off between threads. A handler that yields an `Ask`
-(tendril.agent) goes on once the replies have come; meanwhile its tick stays open (what it
-publishes still belongs to the tick, and the next tick waits), and the other agents of the
-process go on. The wire (tendril.wire) puts what the dispatch sends, and follows the
-TickDones of the members it names.
-"""
+"""An agent's messages to its handlers: each decoded once, in lockstep held for its tick
+and handled with it in a fixed order (tendril.lockstep, docs/protocol.md, Lockstep), each
+tick journaled before it is handled (tendril.journal), what the handlers publish sent once
+the tick is done."""
 
 from __future__ import annotations
 
@@ -45,7 +38,13 @@ TICK_DONE = -1
 
 
 class Dispatch:
-    """One agent's part of the lockstep, and the calls of its handlers."""
+    """One agent's part of the lockstep, and the calls of its handlers. It runs under its
+    process's lock (tendril.runtime), called on whichever thread the data arrived on: there
+    is no hand-off between threads. A handler that yields an `Ask` goes on once the replies
+    have come; meanwhile its tick stays open (what it publishes still belongs to the tick,
+    and the next tick waits), and the other agents of the process go on. The wire
+    (tendril.wire) puts what the dispatch sends, and follows the TickDones of the members it
+    names."""
 
     def __init__(self, agent: Agent) -> None:
         self.agent = agent

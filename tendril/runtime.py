@@ -1,22 +1,5 @@
 """The process: one Zenoh session for its agents (one, or several composed), one lock
-their handlers run under, their timers, signals, logging and lifecycle.
-
-Data is handled where it arrives: each Zenoh callback runs the agent's dispatch
-(tendril.dispatch) on Zenoh's own thread, under the lock; what an agent sends to another of
-the same process is handed over under the same lock once the handler that sent it has
-returned, never by one agent reaching into another. A thread that finds the lock taken
-leaves its work to the thread holding it, which does all that waits in the order it came
-(`Runtime.pump`), and the timers (`@every`) as they fall due: no thread waits for another,
-and a lockstep whose every stage is in this process (which never leaves the lock) still
-runs its timers and hears an estop. The main thread sleeps until a timer is due, and every
-LOOK_EVERY_S looks for new members and for ticks waited on too long.
-
-The lifecycle: open the session; declare everything but the agent tokens; take in the
-liveliness history; set each agent up, open its journal (replaying it with --resume), say
-it is live; serve until one stops; say each leaves (unless it failed or is to be resumed),
-tear it down, close the session. The exit code is the worst of the agents'; a failure is
-logged, and EXIT_FATAL when a restart cannot help.
-"""
+their handlers run under, their timers, signals, logging and lifecycle."""
 
 from __future__ import annotations
 
@@ -62,9 +45,15 @@ that vanished is noticed after Zenoh's lease, 10 s)."""
 
 class Runtime:
     """The agents of one process, their lock, and the work waiting for it: samples that
-    came, what the agents hand each other, and the timers. Whichever thread holds the lock
-    does the work of the others, in the order it came (`pump`): no thread waits for
-    another."""
+    came, what the agents hand each other, and the timers. Data is handled where it arrives:
+    each Zenoh callback runs the agent's dispatch on Zenoh's own thread, under the lock;
+    what an agent sends to another of the process is handed over under the same lock once
+    the handler that sent it has returned, never by one agent reaching into another. A
+    thread that finds the lock taken leaves its work to the thread holding it, which does
+    all that waits in the order it came (`pump`), and the timers as they fall due: no thread
+    waits for another, and a lockstep whose every stage is in this process still runs its
+    timers and hears an estop. The main thread sleeps until a timer is due, and every
+    LOOK_EVERY_S looks for new members and for ticks waited on too long (`loop`)."""
 
     def __init__(self, agents: Sequence[Agent], composed: bool = False) -> None:
         self.agents = list(agents)
@@ -285,11 +274,16 @@ def _look(agent: Agent, now: float) -> None:
 
 
 def serve(agents: Sequence[Agent], composed: bool = False) -> int:
-    """Run `agents` in this process until one stops, on one Zenoh session (module
-    docstring): one agent (`Agent.run`), or several (tendril.compose), which hand each
-    other their messages at once and put them on Zenoh for every other process. With one
-    failed, the others do not leave the lockstep (the launcher restarts them together,
-    resumed). The log lines of `composed` agents carry their names."""
+    """Run `agents` in this process until one stops, on one Zenoh session: one agent
+    (`Agent.run`), or several (tendril.compose), which hand each other their messages at
+    once and put them on Zenoh for every other process. The lifecycle: open the session;
+    declare everything but the agent tokens; take in the liveliness history; set each agent
+    up, open its journal (replaying it with --resume), say it is live; serve until one
+    stops; say each leaves (unless it failed or is to be resumed), tear it down, close the
+    session. With one failed, the others do not leave the lockstep (the launcher restarts
+    them together, resumed). The exit code is the worst of the agents'; a failure is logged,
+    and EXIT_FATAL when a restart cannot help. The log lines of `composed` agents carry
+    their names."""
     first = agents[0]
     for agent in agents:
         setup_logging(agent, named=composed)

@@ -1,14 +1,6 @@
-"""An agent's declarations on the process's Zenoh session, and its puts and gets.
-
-Per agent: a publisher and a publisher token (`agents/<agent>/pub/<key>`) for every key it
-publishes, its TickDone publisher, a subscriber per input, the liveliness of the agents,
-its `agents/<agent>/info` and `agents/<agent>/join` queryables (the lockstep's joins), the
-queryables it answers, and a TickDone subscriber per member it follows.
-Every callback runs on Zenoh's own thread (docs/protocol.md, Transport: samples come in
-the order each link delivered them) and hands the sample to the agent's dispatch through
-the runtime, which holds the process's lock; a payload above `network.max_payload_bytes`
-goes on as its size only, neither copied nor unpacked.
-"""
+"""An agent's declarations on the process's Zenoh session, and its puts and gets; every
+callback runs on Zenoh's own thread (docs/protocol.md, Transport) and hands the sample to
+the agent's dispatch through the runtime, which holds the process's lock."""
 
 from __future__ import annotations
 
@@ -36,7 +28,13 @@ JOIN_SLACK_S = 0.1
 
 
 class Wire:
-    """One agent's publishers, subscribers, tokens and queryables."""
+    """One agent's publishers, subscribers, tokens and queryables: a publisher and a
+    publisher token (`agents/<agent>/pub/<key>`) for every key it publishes, its TickDone
+    publisher, a subscriber per input, the liveliness of the agents, its
+    `agents/<agent>/info` and `agents/<agent>/join` queryables (the lockstep's joins), the
+    queryables it answers, and a TickDone subscriber per member it follows. Samples come in
+    the order each link delivered them; a payload above `network.max_payload_bytes` goes on
+    as its size only, neither copied nor unpacked."""
 
     def __init__(self, agent: Agent, session: zenoh.Session, runtime: Runtime) -> None:
         self.agent = agent
