@@ -2,12 +2,7 @@
 agent's link to the router as a slow network would have it (tests/test_remote_agents.py,
 and the remote-latency rows of `python -m benchmarks`).
 
-    python -m benchmarks.delay_proxy --upstream tcp/127.0.0.1:7447 --delay-ms 5
-
-The agent connects to the proxy's endpoint (printed) instead of the router's, in client
-mode so that all of its traffic takes the proxy. Bytes keep their order; each chunk read
-leaves `delay_ms` after it came.
-"""
+    python -m benchmarks.delay_proxy --upstream tcp/127.0.0.1:7447 --delay-ms 5"""
 
 from __future__ import annotations
 
@@ -25,7 +20,8 @@ CHUNK = 65536
 
 class DelayProxy:
     """Listens on the loopback; every connection is carried to `upstream` (host, port),
-    delayed by `delay_s` each way."""
+    delayed by `delay_s` each way. The agent connects to the proxy's `endpoint` (printed)
+    instead of the router's, in client mode so that all of its traffic takes the proxy."""
 
     def __init__(self, upstream: tuple[str, int], delay_s: float) -> None:
         self.upstream = upstream
@@ -62,7 +58,8 @@ class DelayProxy:
 
 class _Carry:
     """One direction of one connection: a reader that stamps what comes, and a writer that
-    sends each chunk once its time is up."""
+    sends each chunk once its time is up. Bytes keep their order; each chunk read leaves
+    `delay_s` after it came."""
 
     def __init__(self, source: socket.socket, sink: socket.socket, delay_s: float,
                  closed: threading.Event) -> None:

@@ -1,12 +1,6 @@
-"""Hops across processes: the Agent base's against raw zenoh-python's, side by side.
-
-A pinger in this process puts a MotorGoal on the first key of a chain of relay processes
-and times its return from the last: one relay is a hop there and back (`hop`), four are
-the realtime chain of a reading to a goal (circumnutation, bend, resist, arbiter) and,
-with the pinger, a ring of the lockstep's five processes (`ring_ticks_per_s`). The Agent
-chain (benchmarks/relay.py) and the raw one (benchmarks/raw_relay.py) run at the same
-time, on one router, pinged in alternate rounds, so that the machine's load falls on both.
-"""
+"""Hops across processes: the Agent base's against raw zenoh-python's, side by side, each
+timed from a pinger through a chain of relay processes and back (docs/benchmarks.md, Hop
+and Realtime chain)."""
 
 from __future__ import annotations
 
@@ -84,7 +78,12 @@ class Pinger:
 
 @contextmanager
 def chains(endpoint: str, length: int) -> Iterator[tuple[Pinger, Pinger]]:
-    """(Agent-base pinger, raw pinger), each at the head of `length` relay processes."""
+    """(Agent-base pinger, raw pinger), each at the head of `length` relay processes: a
+    pinger in this process puts a MotorGoal on the chain's first key and times its return
+    from the last. One relay is a hop there and back; four are the realtime chain of a
+    reading to a goal (circumnutation, bend, resist, arbiter) and, with the pinger, a ring
+    of the lockstep's five processes. The Agent chain (benchmarks/relay.py) and the raw one
+    (benchmarks/raw_relay.py) run at the same time, on one router."""
     with ExitStack() as stack, tempfile.TemporaryDirectory() as run_dir:
         session = bus.open_session(endpoint)
         stack.callback(session.close)
@@ -109,7 +108,8 @@ def chains(endpoint: str, length: int) -> Iterator[tuple[Pinger, Pinger]]:
 
 
 def side_by_side(agent: Pinger, raw: Pinger, count: int) -> tuple[Latency, Latency]:
-    """`count` round trips of each, in ROUNDS alternate rounds after a warm-up."""
+    """`count` round trips of each, in ROUNDS alternate rounds after a warm-up, so that the
+    machine's load falls on both."""
     agent.ping(100)
     raw.ping(100)
     a, r = [], []

@@ -1,12 +1,7 @@
-"""One raw zenoh-python process of a traffic replay (benchmarks/traffic.py): an agent's
-subscriptions and puts, and nothing else.
+"""One raw zenoh-python process of a traffic replay (benchmarks/traffic.py; docs/benchmarks.md,
+Raw replay): an agent's subscriptions and puts, and nothing else.
 
-    python -m benchmarks.raw_stage ENDPOINT SPEC NAME
-
-It puts its messages of a tick once it has heard what its agent waited for in that tick
-(the simulator's of tick n+1 once it has heard tick n's), from Zenoh's own thread; the
-simulator starts at `rawbench/go` and, after its last tick, prints the ticks per second.
-"""
+    python -m benchmarks.raw_stage ENDPOINT SPEC NAME"""
 
 from __future__ import annotations
 
@@ -26,6 +21,11 @@ PREFIX = "rawbench"
 
 
 def main() -> None:
+    """Replay agent NAME's traffic of SPEC (its file from benchmarks/traffic.py) on the router
+    at ENDPOINT. It puts its messages of a tick once it has heard what its agent waited for
+    in that tick (the simulator's of tick n+1 once it has heard tick n's), from Zenoh's own
+    thread; the simulator starts at `rawbench/go` and, after its last tick, prints the ticks
+    per second."""
     endpoint, spec_path, name = sys.argv[1:4]
     spec = msgpack.unpackb(Path(spec_path).read_bytes(), strict_map_key=False)
     session = bus.open_session(endpoint)

@@ -1,11 +1,7 @@
 """A relay agent for the benchmarks: every MotorGoal heard on one key is sent on the next,
 decoded and encoded by the Agent base on the way, as a behaviour's hop.
 
-    TENDRIL_BENCH_RELAY=bench/0,bench/1 python -m benchmarks.relay --arm A --connect E
-
-The keys come from the environment because a behaviour's keys are fixed where its class
-is written; the benchmark chains several relays, each on its own pair.
-"""
+    TENDRIL_BENCH_RELAY=bench/0,bench/1 python -m benchmarks.relay --arm A --connect E"""
 
 from __future__ import annotations
 
@@ -16,6 +12,8 @@ from tendril.keys import Key
 from tendril.messages import MotorGoal
 
 RELAY_ENV = "TENDRIL_BENCH_RELAY"
+"""The relay's keys, `HEARD,SENT`: from the environment because a behaviour's keys are fixed
+where its class is written; the benchmark chains several relays, each on its own pair."""
 HEARD, SENT = os.environ.get(RELAY_ENV, "bench/0,bench/1").split(",")
 
 

@@ -1,12 +1,6 @@
-"""The Dynamixel XM430-W210-R control table, Protocol 2.0, one named constant per register.
-
-After the ROBOTIS e-Manual, XM430-W210-T/R page, "Control Table of EEPROM Area" and
-"Control Table of RAM Area": address, size, access, initial value and range of every
-register. Values are little-endian; a `signed` register holds a two's complement
-number. Addresses below `EEPROM_END` can only be written while Torque Enable is 0
-("Control Table Description"); they are kept in flash, so a driver writes them only
-when they differ. RAM registers take their initial values at power-on and at a reboot.
-"""
+"""The Dynamixel XM430-W210-R control table, Protocol 2.0, one named constant per register:
+address, size, access, initial value and range of each, after the ROBOTIS e-Manual,
+XM430-W210-T/R page, "Control Table of EEPROM Area" and "Control Table of RAM Area"."""
 
 from __future__ import annotations
 
@@ -22,6 +16,9 @@ TICKS_PER_TURN = 4096
 
 
 class Register(NamedTuple):
+    """One register of the control table. Values are little-endian; a `signed` register
+    holds a two's complement number."""
+
     name: str
     address: int
     size: int
@@ -80,6 +77,9 @@ MIN_POSITION_LIMIT = _r("Min Position Limit", 52, 4, 0, 0, 4095)
 STARTUP_CONFIGURATION = _r("Startup Configuration", 60, 1, 0, 0, 3)
 SHUTDOWN = _r("Shutdown", 63, 1, 52, 0, 255)
 EEPROM_END = 64
+"""Addresses below it can only be written while Torque Enable is 0 (e-Manual, "Control
+Table Description"); they are kept in flash, so a driver writes them only when they differ.
+RAM registers, from here on, take their initial values at power-on and at a reboot."""
 
 # RAM area
 TORQUE_ENABLE = _r("Torque Enable", 64, 1, 0, 0, 1)

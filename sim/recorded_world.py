@@ -1,13 +1,6 @@
 """The bench played back from a recording (sim.replay): each tick's readings as they were
-recorded, whatever the goals (tendril.recording).
-
-A recorded lockstep episode is re-driven into the behaviours as it was sensed: the
-simulator sends tick n's recorded `motor/state`, `sensor/proximity` and `sim/truth`,
-waits for tick n's goal as always, and steps to tick n+1's. The behaviours unchanged, their
-goals are the recording's byte for byte; changed, they see the sensor stream of the
-original run, open loop, and the first tick whose goal differs from the recording's is
-logged.
-"""
+recorded, whatever the goals (tendril.recording), so that a recorded lockstep episode is
+re-driven into the behaviours as it was sensed."""
 
 from __future__ import annotations
 
@@ -34,7 +27,11 @@ class RecordingEnded(RecordingError):
 
 
 class RecordedWorld:
-    """The readings of a recorded lockstep episode, tick by tick."""
+    """The readings of a recorded lockstep episode, tick by tick: the simulator sends tick
+    n's recorded `motor/state`, `sensor/proximity` and `sim/truth`, waits for tick n's goal
+    as always, and steps to tick n+1's. The behaviours unchanged, their goals are the
+    recording's byte for byte; changed, they see the sensor stream of the original run, open
+    loop, and the first tick whose goal differs from the recording's is logged (DIVERGED)."""
 
     def __init__(self, path: Path, log: logging.Logger) -> None:
         self.path, self.log = path, log

@@ -1,11 +1,6 @@
-"""The nine Dynamixel XM430-W210-R servos winding the tendons on their spools.
-
-After the ROBOTIS XM430-W210-R e-Manual: in extended position mode the servo
-follows its goal with a trapezoidal velocity profile, bounded by the Profile
-Velocity (rpm) and the Profile Acceleration (rev/min^2); it reports present
-position, current, temperature and a hardware error status. The tendon units
-(tendril.servo) are the ones the hardware driver uses too.
-"""
+"""The nine Dynamixel XM430-W210-R servos winding the tendons on their spools, after the
+ROBOTIS XM430-W210-R e-Manual, in the tendon units (tendril.servo) that the hardware driver
+uses too."""
 
 from __future__ import annotations
 
@@ -56,7 +51,10 @@ def profile_speed(error: float, velocity: float, max_accel: float, max_speed: fl
 
 
 class ServoBank:
-    """The servos of the arm, each tracking its goal pull with a trapezoidal profile.
+    """The servos of the arm, each tracking its goal pull with a trapezoidal profile, as in
+    extended position mode (e-Manual), bounded by the Profile Velocity (rpm) and the Profile
+    Acceleration (rev/min^2); each reports its present position, current, temperature and
+    hardware error status.
 
     Per step of `dt_s`, a motor's velocity (its displacement over `dt_s`) stays within
     the profile velocity, changes by at most the profile acceleration times `dt_s`,

@@ -1,11 +1,5 @@
 """The simulated bench: servos turning spools, the arm's shape, the ToF sensors, the targets.
-
-One `step` advances the servos toward the goal, solves the arm's shape from the
-present pulls (`tendril.kinematics`), and reads the sensors against the targets.
-It knows nothing of Zenoh; `sim/__main__.py` puts it on the network. `Scene` is the
-part without servos, which the digital twin (sim/twin.py) shares. With sim.physics =
-"mujoco", the simulator runs the physical bench of sim/physical_world.py instead.
-"""
+It knows nothing of Zenoh; `sim/__main__.py` puts it on the network."""
 
 from __future__ import annotations
 
@@ -144,7 +138,9 @@ class Scene:
 
 
 class World(Scene):
-    """The simulated bench: the scene with modelled servos (sim.servo_model)."""
+    """The simulated bench: the scene with modelled servos (sim.servo_model). With
+    sim.physics = "mujoco", the simulator runs the physical bench of sim/physical_world.py
+    instead."""
 
     def __init__(self, cfg: Config, targets: tuple[Target, ...]) -> None:
         super().__init__(cfg, targets)
@@ -152,7 +148,9 @@ class World(Scene):
         self.t_s = 0.0
 
     def step(self, goal_pull_mm: np.ndarray, dt_s: float, tick: int) -> Reading:
-        """Advance `dt_s` toward the goal; `dt_s = 0` reads the bench as it is."""
+        """Advance the servos `dt_s` toward the goal, solve the arm's shape from the present
+        pulls (tendril.kinematics), and read the sensors against the targets; `dt_s = 0`
+        reads the bench as it is."""
         arm = self.arm(self.servos.pull_mm)
         if dt_s > 0:
             self.servos.step(goal_pull_mm, dt_s, arm.shape.tension_n)

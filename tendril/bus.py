@@ -1,13 +1,6 @@
-"""Opening Zenoh sessions the one way tendril does: no multicast scouting, explicit endpoints.
-
-Agents open peer sessions connected to the router's endpoint, so that data flows
-straight between processes once the router has introduced them (docs/protocol.md, Transport);
-`client` sends everything through the router instead.
-
-In secure mode (docs/security.md) every session is a `client` of the router over `tls/`,
-presenting its machine's certificate and its identity's password, so that every message
-passes the router's access control: a peer link between agents would bypass it.
-"""
+"""Opening Zenoh sessions the one way tendril does: no multicast scouting, explicit endpoints;
+the agents peers of their router (docs/protocol.md, Transport), or in secure mode its clients
+over TLS (docs/security.md)."""
 
 from __future__ import annotations
 
@@ -128,7 +121,11 @@ def peer_listen_endpoint(connect: str) -> str:
 def open_session(connect: str, mode: str = "peer", secure: config.Security | None = None,
                  user: str | None = None, *, block_puts: bool = False) -> zenoh.Session:
     """A session joined to the router at `connect` (a Zenoh endpoint, e.g. tcp/127.0.0.1:7447).
-    With `secure` enabled: a client over TLS as identity `user` (default `secure.user`).
+    A `peer`, as agents are, so that data flows straight between processes once the router
+    has introduced them; a `client` sends everything through the router instead. With
+    `secure` enabled: a client over TLS as identity `user` (default `secure.user`),
+    presenting its machine's certificate and its identity's password, so that every message
+    passes the router's access control (a peer link between agents would bypass it).
     `block_puts`: every put of the session waits for room in a full queue instead of being
     let go (Zenoh's default for a put): for a tool whose every message must arrive."""
     me = _identity(connect, secure, user or (secure.user if secure else ""))

@@ -1,11 +1,6 @@
-"""Beginning a new episode with agents that are running already (docs/protocol.md, Agents):
-each is asked on `agents/<name>/episode` with the episode's config and folder, and answers
-once it is live in it, in the same process, session and imports: a new episode costs a
-fraction of a second, not a new process per agent.
-
-The lockstep's clock (the simulator) is asked last, once every other agent has begun, as
-a launcher starts it last: its first tick must find every stage in the new episode.
-"""
+"""Beginning a new episode with agents that are running already (docs/protocol.md, Agents,
+Episodes), in the same process, session and imports: a new episode costs a fraction of a
+second, not a new process per agent."""
 
 from __future__ import annotations
 
@@ -28,9 +23,12 @@ class EpisodeError(RuntimeError):
 def begin(session: zenoh.Session, arm: str, names: Iterable[str], episode: int,
           config_text: str, run_dir: str, timeout_s: float = BEGIN_WAIT_S
           ) -> dict[str, AgentInfo]:
-    """Ask every agent of `names` at once to begin episode `episode` of `arm` with the
-    config `config_text` (TOML) and its files in `run_dir`; each one's info once all have
-    begun it. EpisodeError naming the first that did not."""
+    """Ask every agent of `names` at once, on `agents/<name>/episode`, to begin episode
+    `episode` of `arm` with the config `config_text` (TOML) and its files in `run_dir`; each
+    one's info once all have begun it (each answers once it is live in it). EpisodeError
+    naming the first that did not. The lockstep's clock (the simulator) is asked last, by a
+    call of its own once every other agent has begun, as a launcher starts it last: its first
+    tick must find every stage in the new episode."""
     payload = encode(EpisodeBegin(episode=episode, config=config_text, run_dir=run_dir))
     asked = {name: session.get(keys.agent_episode(name).on(arm), payload=payload,
                                timeout=timeout_s) for name in names}

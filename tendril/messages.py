@@ -1,13 +1,5 @@
-"""Every message of the network, defined once, with its msgpack codec (docs/protocol.md).
-
-A message is a frozen msgspec Struct; its type hints are its schema, which msgspec checks
-in C as it decodes the msgpack map straight into the message. `decode` accepts only a map
-with exactly the message's fields, of the right types, vector lengths and finite values,
-and raises `BadPayload` with the reason otherwise. `encode` checks the same on the way
-out, so no agent can send what no agent would accept. The wire is a plain msgpack map, as
-any msgpack library writes and reads it, the base's `t` and `tick` first (hence every
-message class's `kw_only=True`: msgspec puts the fields of a class without it first).
-"""
+"""Every message of the network, defined once, with its msgpack codec (docs/protocol.md):
+a frozen msgspec Struct whose type hints are its schema, checked on the way in and out."""
 
 from __future__ import annotations
 
@@ -71,7 +63,10 @@ class Value(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 class Message(Value, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Fields every payload carries: `t`, seconds on the sender's clock (simulated time
-    under the simulator), and `tick`, the lockstep tick or -1 outside lockstep."""
+    under the simulator), and `tick`, the lockstep tick or -1 outside lockstep. The wire is a
+    plain msgpack map, as any msgpack library writes and reads it, these two first (hence
+    every message class's `kw_only=True`: msgspec puts the fields of a class without it
+    first)."""
 
     t: Finite = 0.0
     tick: int = -1
@@ -384,15 +379,18 @@ M = TypeVar("M", bound=Message)
 
 
 def encode(msg: Message) -> bytes:
-    """The msgpack bytes of `msg`; numpy arrays and scalars become plain lists and numbers."""
+    """The msgpack bytes of `msg`; numpy arrays and scalars become plain lists and numbers.
+    Checked as `decode` checks, so no agent can send what no agent would accept."""
     payload = _ENCODER.encode(msg)
     _check(type(msg), payload)
     return payload
 
 
 def decode(cls: type[M], payload: bytes) -> M:
-    """The `cls` message in `payload`, or `BadPayload` saying what is wrong with it. It is
-    decoded once, into `strict(cls)`, a subclass of `cls` whose every field is required
+    """The `cls` message in `payload`, or `BadPayload` saying what is wrong with it: only a
+    map with exactly the message's fields, of the right types, vector lengths and finite
+    values, is one. msgspec checks the type hints in C as it decodes the map straight into
+    the message, once, into `strict(cls)`, a subclass of `cls` whose every field is required
     (msgspec would fill a missing field that has a default)."""
     try:
         return _decoder(cls).decode(payload)

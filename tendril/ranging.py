@@ -1,20 +1,14 @@
 """What a VL53L0X measurement means on the network, in one place for the simulator
-(sim/proximity_model.py) and the hardware driver (drivers/proximity.py).
-
-A raw measurement is a range in mm and the device's range status (bits 6:3 of
-RESULT_RANGE_STATUS, 0x14). The ST API turns that into a RangeStatus code
-(`range_status`, after VL53L0X_get_pal_range_status in the API's vl53l0x_api_core.c;
-the codes are those of RangeStatus in the API user manual UM2039);
-`reading_from_device_mm` turns a range and a RangeStatus into the reading of
-`sensor/proximity`: a range, or None with a nonzero status (docs/protocol.md, Keys).
-"""
+(sim/proximity_model.py) and the hardware driver (drivers/proximity.py): its RangeStatus,
+after the ST API, and the reading of `sensor/proximity` (docs/protocol.md, Keys)."""
 
 from __future__ import annotations
 
 from tendril.config import Sensors
 
 STATUS_VALID = 0
-"""VL53L0X RangeStatus: the range is valid."""
+"""VL53L0X RangeStatus (the codes of RangeStatus in the API user manual UM2039): the range
+is valid."""
 STATUS_SIGMA_FAIL = 1
 """RangeStatus: the estimated standard deviation of the range is above its limit."""
 STATUS_SIGNAL_FAIL = 2
@@ -45,7 +39,9 @@ _DEVICE_RANGE_STATUS = {
 
 
 def range_status(device_status: int) -> int:
-    """The RangeStatus of a device range status, `(RESULT_RANGE_STATUS & 0x78) >> 3`.
+    """The RangeStatus of a device range status, `(RESULT_RANGE_STATUS & 0x78) >> 3` (bits
+    6:3 of register 0x14; a raw measurement is a range in mm and this status), as the ST API
+    maps it (VL53L0X_get_pal_range_status in its vl53l0x_api_core.c).
 
     The API's software limit checks (sigma estimate, signal reference clip, range
     ignore threshold) need more of the result registers and are not applied: a sigma
@@ -57,8 +53,8 @@ def range_status(device_status: int) -> int:
 def reading_from_device_mm(
     raw_mm: float, device_status: int, sensors: Sensors
 ) -> tuple[float | None, int]:
-    """The network reading (range in mm, or None; status) of one raw VL53L0X measurement
-    with RangeStatus `device_status`.
+    """The reading of `sensor/proximity` (range in mm, or None; status) of one raw VL53L0X
+    measurement with RangeStatus `device_status`.
 
     A nonzero RangeStatus passes through with no range; the no-target value
     (`sensors.no_target_mm`, 8190 on the device) and anything beyond

@@ -4,10 +4,8 @@
     python -m tendril.runs clean --keep 10        remove all but the newest 10 runs
     python -m tendril.runs clean --older-than 7   remove the runs of more than 7 days ago
 
-A run folder is one the launcher wrote: it holds config.toml, or episode-NNN folders
-that do. Nothing else under the folder is touched. `clean` says what it would remove and
-asks first; `--yes` removes without asking, `--dry-run` only says.
-"""
+`clean` says what it would remove and asks first (`--yes` does not ask, `--dry-run` only
+says)."""
 
 from __future__ import annotations
 
@@ -48,7 +46,9 @@ class Run:
 
 
 def find_runs(folder: Path) -> list[Run]:
-    """The run folders directly in `folder`, oldest first."""
+    """The run folders directly in `folder`, oldest first: those the launcher wrote, which
+    hold config.toml, or episode-NNN folders that do. Nothing else under `folder` is
+    touched."""
     if not folder.is_dir():
         return []
     runs = []
@@ -85,6 +85,8 @@ def to_clean(runs: Sequence[Run], keep: int | None, older_than_days: float | Non
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """List the runs, or `clean`: say what it would remove and ask first; `--yes` removes
+    without asking, `--dry-run` only says."""
     p = argparse.ArgumentParser(prog="python -m tendril.runs", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dir", type=Path, default=RUNS,

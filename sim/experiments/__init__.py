@@ -1,10 +1,5 @@
-"""The paper's experiments, as declared protocols run over many trials.
+"""The paper's experiments, as declared protocols run over many trials (docs/experiments.md):
+an experiment's TOML file, a runner that hands its trials out over Zenoh, workers that run
+them as whole `launch.py --sim` episodes, and the statistics beside the paper's Table I.
 
-- `protocol`: the TOML file of an experiment and its trials.
-- `runner`: hands the trials out over Zenoh and keeps the results.
-- `worker`: runs trials as whole `launch.py --sim` episodes and measures them.
-- `metrics`: what a trial measured, from its `sim/truth`.
-- `stats`: the statistics and the report beside the paper's Table I.
-
-    python -m sim.experiments run docs/protocols/paper.toml --workers 2
-"""
+    python -m sim.experiments run docs/protocols/paper.toml --workers 2"""

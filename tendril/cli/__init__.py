@@ -1,12 +1,8 @@
 """The verbs of `tendril` (`python -m tendril`, tendril/__main__.py), one module each, and
 what they share: the network flags, and the keys of the protocol a key expression names.
-
-Each verb module has `register(verbs, network)`, which adds its parser with the network
-flags (`network`) and sets its defaults: `run(session, args) -> exit code`; optionally
-`prepare(args)`, the checks of its arguments (and of `args.cfg`, the config loaded) before
-any session opens, raising UsageError (exit 2); and `offline`, what it leaves out when no
-router answers, for a verb that can do without one.
-"""
+A verb module's `register(verbs, network)` adds its parser and sets its defaults: `run(session,
+args) -> exit code`; optionally `prepare(args)`, its checks before any session opens
+(UsageError), and `offline`, what it leaves out when no router answers."""
 
 from __future__ import annotations
 
@@ -29,7 +25,9 @@ given as --arm)."""
 
 
 class UsageError(ValueError):
-    """Arguments a verb cannot act on; the text says why and what to give instead."""
+    """Arguments a verb cannot act on; the text says why and what to give instead. A verb's
+    `prepare(args)` raises it, checking its arguments (and `args.cfg`, the config loaded)
+    before any session opens: exit 2."""
 
 
 def reader_gone() -> None:
@@ -41,8 +39,9 @@ def reader_gone() -> None:
 
 
 def network_flags(parser: argparse.ArgumentParser, default: bool) -> None:
-    """--arm, --connect, --config; `default` False for a verb's own copy, so that they
-    may come before or after the verb and one given before is kept."""
+    """--arm, --connect, --config; `default` False for a verb's own copy (the `network`
+    parser each verb's parser takes as a parent), so that they may come before or after the
+    verb and one given before is kept."""
     unset = argparse.SUPPRESS
     parser.add_argument("--arm", default=ARM if default else unset,
                         help=f"arm name, or an experiment's name for its keys (default: {ARM})")

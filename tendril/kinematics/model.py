@@ -1,10 +1,4 @@
-"""The arm's shape and the constants of one robot, for the rest of the arm model.
-
-`Shape` is what the model computes of a configuration (tendril.kinematics.statics) and
-what its frames are taken from (tendril.kinematics.arcs); `_Model` holds, once per
-`Robot`, the routing (K1, K2) and the least-energy QP's (K3) constants in Python floats,
-for the scalar path of `forward`.
-"""
+"""The arm's shape and the constants of one robot, for the rest of the arm model."""
 
 from __future__ import annotations
 
@@ -37,7 +31,9 @@ BoolArray = NDArray[np.bool_]
 
 @dataclass(frozen=True, eq=False)
 class Shape:
-    """The arm's shape: per section (base to tip) and per tendon (motor order)."""
+    """The arm's shape: per section (base to tip) and per tendon (motor order). What the
+    model computes of a configuration (tendril.kinematics.statics), and what its frames are
+    taken from (tendril.kinematics.arcs)."""
 
     length_mm: FloatArray
     """(..., S) arc length l_j."""
@@ -79,7 +75,8 @@ def _bend_vectors(shape: Shape) -> tuple[FloatArray, FloatArray, FloatArray]:
 
 
 class _Model:
-    """Constants of one `Robot`, computed once (Python floats for the scalar path)."""
+    """Constants of one `Robot`, computed once: the routing's (K1, K2) and the least-energy
+    QP's (K3), in Python floats for the scalar path of `forward`."""
 
     def __init__(self, robot: Robot) -> None:
         s = self.sections = robot.sections
