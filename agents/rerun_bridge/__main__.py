@@ -229,6 +229,8 @@ class RerunBridge(Agent):
         except RuntimeError as e:  # the file has it all; a viewer that went away has not
             self.log.warning("the viewer did not take everything within %.1f s: %s",
                              FLUSH_TIMEOUT_S, e)
+        if self.args.rerun not in VIEWERS:  # the file sink dropped writes the RRD footer; a
+            self.rec.disconnect()  # viewer's sink may hold it up: then the exit closes it
         usage = resource.getrusage(resource.RUSAGE_SELF)
         self.log.info("logged %d messages, dropped %d (the bridge behind), skipped %d repeats "
                       "(a tick's message sent again by the lockstep), in %.1f s of CPU",

@@ -118,6 +118,16 @@ def test_every_log_line_after_the_bridge_came_is_a_text_log(episode):
         assert logged == written[-len(logged):] and logged, name
 
 
+def test_the_saved_recording_ends_with_its_footer(episode):
+    """The bridge's way out closes the file: an RRD with its footer and manifest, which
+    the SDK indexes without reading it all (`store()`)."""
+    out, _, _ = episode
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        RrdReader(out / rb.RECORDING).store()
+    assert not [w for w in said if "footer" in str(w.message)]
+
+
 def test_every_tick_of_the_episode_is_logged_at_its_simulated_time(episode):
     _, summary, rows = episode
     ticks = list(range(summary["ticks"] + 1))  # tick 0 to the tick of the result
