@@ -1,5 +1,6 @@
-"""The launcher's command line: its flags, the agents of each mode, the agents it picks
-and composes, and the config values its flags set (`python launch.py --help`)."""
+"""The launcher's command line: its flags, the agents it picks (of the mode's, in
+tendril.roster) and composes, and the config values its flags set (`python launch.py
+--help`)."""
 
 from __future__ import annotations
 
