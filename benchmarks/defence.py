@@ -189,13 +189,16 @@ def on_and_off(make: Callable[[], Attack], endpoint: str, switched: list[tuple[f
     """The attack, on and off, from a process of its own for as long as the block runs, as
     a stranger's would be: its puts of megabytes share no interpreter with the router and
     the listeners of this test's process (a CI run beside them gave 0.66 of the rate off
-    for 200k_targets, where runs here give 0.95 to 1.16); `switched` gets its switches."""
+    for 200k_targets, where runs here give 0.95 to 1.16); `switched` gets its switches.
+    The block runs once the attack is on: a stranger's process that a loaded machine starts
+    late would otherwise miss a short episode."""
     context = multiprocessing.get_context("spawn")  # no fork of a process running Zenoh
     stop, switches = context.Event(), context.Queue()
     process = context.Process(target=stranger,
                               args=(make, endpoint, stop, switches, identity))
     process.start()
     try:
+        switched.append(switches.get(timeout=60))
         yield
     finally:
         stop.set()
