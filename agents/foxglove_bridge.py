@@ -12,7 +12,6 @@ from typing import Any, ClassVar
 
 import foxglove
 import msgspec
-import zenoh
 from foxglove import Capability, Parameter
 
 from tendril import config, keys, scene
@@ -20,6 +19,7 @@ from tendril.agent import Agent, every
 from tendril.cli.agents import list_agents
 from tendril.messages import BadPayload, Estop, Message, ParamChanged, ParamSet, decode
 from tendril.scene import Scene
+from tendril.tap import Tap
 
 FLUSH_S = 0.1
 """How often the main thread takes what has come: the scene is drawn as often. As the Rerun
@@ -57,9 +57,7 @@ class FoxgloveBridge(Agent):
                             help="the server's port (default: %(default)s)")
 
     def setup(self) -> None:
-        self.prefix_len = len(keys.prefix(self.arm)) + 1
-        self.inbox = self.session.declare_subscriber(f"{keys.prefix(self.arm)}/**",
-                                                     zenoh.handlers.RingChannel(QUEUE_MAX))
+        self.tap = Tap(self.session, self.arm, QUEUE_MAX, self.cfg.network.max_payload_bytes)
         self.asked: deque[ParamSet | tuple[str | None, bytes]] = deque()
         """What clients sent, for the main thread: parameters set, and (topic, data) of a
         message on a client channel."""
@@ -116,10 +114,8 @@ class FoxgloveBridge(Agent):
                 self.publish(keys.PARAM_SET, what)
             else:
                 self.client_message(*what)
-        for _ in range(QUEUE_MAX):
-            if (sample := self.inbox.try_recv()) is None:
-                break
-            self.deliver(str(sample.key_expr)[self.prefix_len:], sample.payload.to_bytes())
+        for key, sample in self.tap.round(self.drop):
+            self.deliver(key, sample.payload.to_bytes())
         if (update := self.scene.update()) is not None:
             self.served.scene.log(update)
             self.served.transforms.log(scene.BASE)
@@ -137,13 +133,10 @@ class FoxgloveBridge(Agent):
             self.drop(keys.ESTOP.expr, f"a client's estop that is not an Estop: {e}")
 
     def deliver(self, key: str, payload: bytes) -> None:
-        """A message of the arm to its channel; a payload that does not decode, or above
-        network.max_payload_bytes, is dropped and counted, as in every agent."""
+        """A message of the arm to its channel; a payload that does not decode is dropped
+        and counted, as in every agent."""
         found = keys.for_key(key)
         if found is None or found.queryable:
-            return
-        if len(payload) > self.cfg.network.max_payload_bytes:
-            self.drop(key, f"{len(payload)} bytes, above network.max_payload_bytes; not read")
             return
         try:
             msg = decode(found.message, payload)

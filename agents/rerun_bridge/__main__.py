@@ -19,6 +19,7 @@ from tendril.agent import Agent, every
 from tendril.cli.agents import list_agents
 from tendril.lockstep import parse_source
 from tendril.messages import AgentInfo, BadPayload
+from tendril.tap import Tap
 from tendril.throttle import worth_a_line
 
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
@@ -111,7 +112,6 @@ class RerunBridge(Agent):
         if not self.logging_on:
             self.log.info("rerun off: logging nothing")
             return
-        self.prefix_len = len(keys.prefix(self.arm)) + 1
         self.changed = threading.Event()
         """Set when an agent came or went."""
         self.done = threading.Event()
@@ -123,8 +123,7 @@ class RerunBridge(Agent):
         self.sent: dict[tuple[str, str, int, bytes], None] = {}
         """(key, agent, seq, payload) of the newest lockstep messages, oldest first."""
         self.copies = 0
-        self.inbox = self.session.declare_subscriber(
-            f"{prefix}/**", zenoh.handlers.RingChannel(self.queue))
+        self.tap = Tap(self.session, self.arm, self.queue, self.cfg.network.max_payload_bytes)
         self.liveliness = self.session.liveliness().declare_subscriber(
             f"{prefix}/{keys.AGENTS_ANY}", lambda _: self.changed.set(), history=True)
         self.querier = threading.Thread(target=self.query_agents, name="agents", daemon=True)
@@ -174,19 +173,9 @@ class RerunBridge(Agent):
             return
         if self.recorder is None:
             self.open()
-        for _ in range(self.queue):
-            sample = self.inbox.try_recv()
-            if sample is None:
-                break
-            key = str(sample.key_expr)[self.prefix_len:]
-            if (size := len(sample.payload)) > self.cfg.network.max_payload_bytes:
-                self.drop(key, f"{size} bytes, above network.max_payload_bytes; not read")
-            elif not self.sent_again(key, sample.attachment,
-                                     payload := sample.payload.to_bytes()):
+        for key, sample in self.tap.round(self.drop):
+            if not self.sent_again(key, sample.attachment, payload := sample.payload.to_bytes()):
                 self.deliver(key, payload)
-        else:  # the ring was full: Zenoh let the oldest go
-            self.drop("**", f"the bridge fell behind by {self.queue} messages; older "
-                       "ones were let go")
         if self.agents is not self.agents_logged:
             self.agents_logged = self.agents
             self.recorder.network(self.agents_logged)
