@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import itertools
 import os
 import secrets
 from pathlib import Path
@@ -33,6 +34,15 @@ def disk_error(e: OSError, path: Path, doing: str) -> DiskError:
     why, remedy = REASONS.get(e.errno, ((e.strerror or str(e)).lower(),
                                         "check the disk or choose another --out"))
     return DiskError(f"cannot {doing} {path}: {why} ({code}); {remedy}")
+
+
+def unused(path: Path) -> Path:
+    """`path` if nothing is there, else the first `<stem>.<n><suffix>` beside it that is
+    free (n from 1): where a file that must not be written over goes, or is moved aside."""
+    if not path.exists():
+        return path
+    return next(p for n in itertools.count(1)
+                if not (p := path.with_suffix(f".{n}{path.suffix}")).exists())
 
 
 def fsync_file(f: BinaryIO) -> None:

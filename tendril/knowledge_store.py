@@ -6,12 +6,11 @@ every whole, valid record, those after damage too, and cuts off only a torn tail
 
 from __future__ import annotations
 
-import itertools
 import logging
 import os
 from pathlib import Path
 
-from tendril.files import DiskError, disk_error, fsync_file
+from tendril.files import DiskError, disk_error, fsync_file, unused
 from tendril.frames import read_frames, seal, unseal
 from tendril.messages import KnowledgeRecord, decode, encode
 
@@ -62,9 +61,7 @@ class KnowledgeStore:
         self.path = knowledge_path(run_dir, arm)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if not resume and self.path.exists():
-            aside = next(p for n in itertools.count(1) if not (
-                p := self.path.with_suffix(f".{n}{self.path.suffix}")).exists())
-            self.path.rename(aside)
+            self.path.rename(aside := unused(self.path))
             log.info("a knowledge base of another episode was there: moved to %s", aside)
         self.records = load(self.path, log)
         self._file = self.path.open("ab")

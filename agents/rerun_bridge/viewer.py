@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import itertools
 import logging
 import os
 import signal
@@ -21,6 +20,7 @@ import rerun as rr
 
 from agents.rerun_bridge.blueprint import blueprint
 from agents.rerun_bridge.entities import APP_ID, RECORDING
+from tendril.files import unused
 from tendril.zygote import die_with_parent
 
 GRPC_PORT = 9876
@@ -72,11 +72,7 @@ def open_recording(args: argparse.Namespace, arm: str, log: logging.Logger
     run_dir = Path(args.run_dir)
     rec = rr.RecordingStream(APP_ID, recording_id=f"{arm}-{run_dir.resolve().name}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    path = run_dir / RECORDING
-    for n in itertools.count(1):  # a restarted bridge keeps what its predecessor saved
-        if not path.exists():
-            break
-        path = run_dir / f"recording.{n}.rrd"
+    path = unused(run_dir / RECORDING)  # a restarted bridge keeps what its predecessor saved
     sinks: list[Any] = [rr.FileSink(str(path))]
     try:
         if args.rerun != "save":
