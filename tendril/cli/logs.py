@@ -35,6 +35,8 @@ LINE = re.compile(r"(\d\d:\d\d:\d\d\.\d{3}) (DEBUG|INFO|WARNING|ERROR|CRITICAL) 
 """A log line as the launcher keeps it (tendril.runtime.setup_logging)."""
 NAMED = re.compile(r"([A-Za-z0-9_]+): (.*)")
 """In a composed process's log, a line's message begins with its agent's name."""
+CLOCK = "%H:%M:%S.%f"
+"""A line's time of day, cut to milliseconds ([:12])."""
 SPAN = re.compile(r"(\d+(?:\.\d+)?)(s|m|h)")
 UNIT_S = {"s": 1.0, "m": 60.0, "h": 3600.0}
 
@@ -73,7 +75,8 @@ def _prepare(args: argparse.Namespace) -> None:
     except re.error as e:
         raise UsageError(f"--grep {args.grep!r}: not a regular expression ({e})") from None
     args.agents = set(args.agent.split(",")) if args.agent else None
-    args.since_at = since(args.since, datetime.datetime.now()) if args.since else None
+    args.since_at = since(args.since, datetime.datetime.now()).strftime(CLOCK)[:12] \
+        if args.since else None
     if not args.follow:
         args.folder = args.folder or newest_run()
         if not any(args.folder.glob("logs/*.log")) and \
@@ -131,7 +134,7 @@ def merged(run: Path) -> Iterator[Line]:
 
 def wanted(line: Line, args: argparse.Namespace) -> bool:
     return ((args.agents is None or line.agent in args.agents)
-            and (args.since_at is None or line.at >= args.since_at.strftime("%H:%M:%S.%f")[:12])
+            and (args.since_at is None or line.at >= args.since_at)
             and (args.pattern is None or args.pattern.search(str(line)) is not None))
 
 
@@ -152,7 +155,7 @@ def _follow(session: zenoh.Session, args: argparse.Namespace) -> int:
             log = decode(Log, sample.payload.to_bytes())
         except BadPayload:
             return
-        at = datetime.datetime.fromtimestamp(log.t).strftime("%H:%M:%S.%f")[:12]
+        at = datetime.datetime.fromtimestamp(log.t).strftime(CLOCK)[:12]
         line = Line(at, str(sample.key_expr).rsplit("/", 1)[-1], log.level, log.msg)
         with lock:
             if done.is_set() or not wanted(line, args):
