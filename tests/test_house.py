@@ -6,6 +6,7 @@ counts, at the top of a module or inside a function, but those only for type che
 from __future__ import annotations
 
 import ast
+from collections.abc import Sequence
 from pathlib import Path
 
 from tests.conftest import ROOT
@@ -81,20 +82,24 @@ def circles(edges: dict[str, set[str]]) -> list[frozenset[str]]:
     return found
 
 
+def arrows(importers: Sequence[str], imported: Sequence[str]) -> list[tuple[str, str]]:
+    """(module, what it imports) of every import from a package of `importers` of a
+    package of `imported`."""
+    return sorted((name, dep) for name, deps in graph().items()
+                  if name.split(".")[0] in importers
+                  for dep in deps if dep.split(".")[0] in imported)
+
+
 def test_the_library_imports_nothing_above_it():
-    upward = {(name, dep) for name, deps in graph().items()
-              if name.split(".")[0] == "tendril"
-              for dep in deps if dep.split(".")[0] in ABOVE}
-    assert not upward, f"tendril/ imports above it: {sorted(upward)}"
+    upward = arrows(["tendril"], ABOVE)
+    assert not upward, f"tendril/ imports above it: {upward}"
 
 
 def test_nothing_below_the_launcher_imports_it():
     """It imports what it runs (the scenarios, the placed targets, the twin's paths); the
     benchmarks, which run it as a command, stand beside it."""
-    upward = {(name, dep) for name, deps in graph().items()
-              if name.split(".")[0] in ("tendril", "agents", "drivers", "sim")
-              for dep in deps if dep.split(".")[0] == "launcher"}
-    assert not upward, f"imports of the launcher from below it: {sorted(upward)}"
+    upward = arrows(["tendril", "agents", "drivers", "sim"], ["launcher"])
+    assert not upward, f"imports of the launcher from below it: {upward}"
     assert "sim.world" in graph()["launcher.plan"]
 
 
