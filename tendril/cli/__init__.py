@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 
 import zenoh
 
@@ -36,6 +37,32 @@ def reader_gone() -> None:
     null = os.open(os.devnull, os.O_WRONLY)
     os.dup2(null, sys.stdout.fileno())
     os.close(null)
+
+
+class Lines:
+    """A verb's output, printed from Zenoh's threads one line at a time until `count` lines
+    (0 or None: no end) or until its reader closes the pipe; `done` is set then, and a
+    line that comes after is not printed."""
+
+    def __init__(self, count: int | None) -> None:
+        self.count = count
+        self.printed = 0
+        self.done = threading.Event()
+        self._lock = threading.Lock()
+
+    def say(self, line: str) -> None:
+        with self._lock:
+            if self.done.is_set():
+                return
+            try:
+                print(line, flush=True)
+            except BrokenPipeError:  # in Zenoh's thread: the main one ends the verb
+                reader_gone()
+                self.done.set()
+                return
+            self.printed += 1
+            if self.count and self.printed >= self.count:
+                self.done.set()
 
 
 def network_flags(parser: argparse.ArgumentParser, default: bool) -> None:

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import threading
 
 import zenoh
 
 from tendril import keys
-from tendril.cli import HELP_FORMAT, complete_keys, message_key, published, reader_gone
+from tendril.cli import HELP_FORMAT, Lines, complete_keys, message_key, published
 from tendril.messages import BadPayload, as_dict, decode
 
 HELP = """\
@@ -36,11 +35,9 @@ def register(verbs: argparse._SubParsersAction, network: argparse.ArgumentParser
 
 
 def _echo(session: zenoh.Session, args: argparse.Namespace) -> int:
-    done = threading.Event()
-    count = 0
+    lines = Lines(args.count)
 
     def show(sample: zenoh.Sample) -> None:
-        nonlocal count
         rel = str(sample.key_expr).removeprefix(keys.prefix(args.arm) + "/")
         key = message_key(rel)
         payload = sample.payload.to_bytes()
@@ -48,17 +45,9 @@ def _echo(session: zenoh.Session, args: argparse.Namespace) -> int:
             body = as_dict(decode(key.message, payload)) if key else {"raw": payload.hex()}
         except BadPayload as e:
             body = {"bad_payload": str(e)}
-        try:
-            print(json.dumps({"key": rel, **body}), flush=True)
-        except BrokenPipeError:  # in Zenoh's thread: the main one ends the verb
-            reader_gone()
-            done.set()
-            return
-        count += 1
-        if args.count and count >= args.count:
-            done.set()
+        lines.say(json.dumps({"key": rel, **body}))
 
     sub = session.declare_subscriber(f"{keys.prefix(args.arm)}/{args.key}", show)
-    done.wait(args.duration)
+    lines.done.wait(args.duration)
     sub.undeclare()
     return 0

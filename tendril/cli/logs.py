@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import re
-import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +12,7 @@ from pathlib import Path
 import zenoh
 
 from tendril import keys
-from tendril.cli import HELP_FORMAT, UsageError
+from tendril.cli import HELP_FORMAT, Lines, UsageError
 from tendril.messages import BadPayload, Log, decode
 from tendril.runs import RUNS, find_runs
 
@@ -148,7 +147,7 @@ def _logs(session: zenoh.Session | None, args: argparse.Namespace) -> int:
 
 
 def _follow(session: zenoh.Session, args: argparse.Namespace) -> int:
-    done, printed, lock = threading.Event(), [0], threading.Lock()
+    lines = Lines(args.count)
 
     def heard(sample: zenoh.Sample) -> None:
         try:
@@ -157,17 +156,12 @@ def _follow(session: zenoh.Session, args: argparse.Namespace) -> int:
             return
         at = datetime.datetime.fromtimestamp(log.t).strftime(CLOCK)[:12]
         line = Line(at, str(sample.key_expr).rsplit("/", 1)[-1], log.level, log.msg)
-        with lock:
-            if done.is_set() or not wanted(line, args):
-                return
-            print(line, flush=True)
-            printed[0] += 1
-            if args.count is not None and printed[0] >= args.count:
-                done.set()
+        if wanted(line, args):
+            lines.say(str(line))
 
     subscriber = session.declare_subscriber(keys.LOG_ANY.on(args.arm), heard)
     try:
-        while not done.wait(0.2):
+        while not lines.done.wait(0.2):
             pass
     finally:
         subscriber.undeclare()
